@@ -1,0 +1,1 @@
+"""Actors: own environments, act with the newest policy, publish trajectories, evaluate."""

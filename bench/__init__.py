@@ -1,0 +1,1 @@
+"""Benchmarks and measurements: `zenpref bench ...` (figures, never timed assertions)."""

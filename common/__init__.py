@@ -1,0 +1,1 @@
+"""Shared pieces every role imports: environments, networks, configs, data types, the wire."""

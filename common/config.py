@@ -1,0 +1,309 @@
+"""One frozen dataclass per role, gathered in `ExperimentConfig`; presets and methods are data.
+
+Defaults are B-Pref's quadruped_walk values (reference.md) unless a field says otherwise.
+A config is resolved as defaults <- preset <- method <- `--set section.field=value`
+overrides, and written to `config.json` so a run can be repeated exactly.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import typing
+from dataclasses import dataclass, field
+from typing import Any
+
+METHODS = ("sac-gt", "pebble", "triplet", "ad", "ours", "surf")
+QUERY_SCHEMES = (
+    "uniform",
+    "disagreement",
+    "entropy",
+    "kcenter",
+    "kcenter_disagreement",
+    "kcenter_entropy",
+)
+
+
+class ConfigError(ValueError):
+    """A config value or override that cannot be used; the message says which and why."""
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    task: str = "dmc:quadruped-walk"
+    """Task id: dmc:DOMAIN-TASK, metaworld:NAME or gym:ID."""
+    metaworld_mode: str = "bpref"
+    """Meta-World only: bpref (random object/goal per reset, goal hidden) or mt1."""
+
+
+@dataclass(frozen=True)
+class ScheduleConfig:
+    total_env_steps: int = 1_000_000
+    """Environment steps of the whole run, counted across all actors."""
+    seed_steps: int = 1000
+    """Steps of uniform random actions before any update."""
+    unsup_steps: int = 9000
+    """Steps of unsupervised pre-training on kNN state entropy after the seed steps."""
+    eval_every: int = 10_000
+    """Evaluate the deterministic policy every this many env steps."""
+    eval_episodes: int = 10
+
+
+@dataclass(frozen=True)
+class ActorConfig:
+    envs: int = 1
+    """Environments per actor process, stepped together with one batched policy call."""
+    chunk_steps: int = 50
+    """Transitions per published trajectory chunk (an episode end also closes a chunk)."""
+
+
+@dataclass(frozen=True)
+class SACConfig:
+    hidden: int = 1024
+    depth: int = 2
+    actor_lr: float = 1e-4
+    critic_lr: float = 1e-4
+    alpha_lr: float = 1e-4
+    batch_size: int = 1024
+    init_temperature: float = 0.1
+    discount: float = 0.99
+    critic_tau: float = 0.005
+    critic_target_update_every: int = 2
+    actor_update_every: int = 1
+    log_std_min: float = -5.0
+    log_std_max: float = 2.0
+
+
+@dataclass(frozen=True)
+class LearnerConfig:
+    sac: SACConfig = field(default_factory=SACConfig)
+    replay_capacity: int = 1_000_000
+    knn_k: int = 5
+    """k of the kNN state-entropy reward (the sample itself excluded)."""
+    reset_updates: int = 100
+    """Extra gradient steps after the critic reset that follows the first reward model."""
+    updates_per_step: float = 1.0
+    """SAC updates per env step (B-Pref: 1)."""
+    publish_every: int = 1
+    """Publish policy weights every this many updates."""
+    relabel_chunk: int = 16384
+    reward_source: str = "model"
+    """model: the learned reward; env: the environment's reward (the sac-gt baseline only)."""
+    device: str = "cpu"
+
+
+@dataclass(frozen=True)
+class RewardConfig:
+    members: int = 3
+    hidden: int = 256
+    depth: int = 3
+    lr: float = 3e-4
+    segment: int = 50
+    """Steps per queried segment (SURF stores segment + 2 * surf_crop_window)."""
+    bank_episodes: int = 100
+    """Trajectory bank: FIFO of the last finished episodes (queries and anchors come from it)."""
+    queries_per_round: int = 100
+    num_interact: int = 30_000
+    """Env steps between feedback rounds after the first."""
+    max_feedback: int = 1000
+    """Query budget of the run (queries answered, skips included, as B-Pref counts)."""
+    max_epochs: int = 50
+    """Epochs over all labels per round (B-Pref's reward_update)."""
+    early_stop_accuracy: float = 0.97
+    batch_pairs: int = 128
+    query_scheme: str = "disagreement"
+    """Scheme after the first round, which is always uniform."""
+    candidate_factor: int = 10
+    """Candidates drawn per query for the informed schemes (B-Pref's large_batch)."""
+    ce_weight: float = 1.0
+    triplet_weight: float = 0.5
+    ad_weight: float = 3.0
+    triplet_margin: float = 1.0
+    triplet_squared_negative: bool = False
+    """False: eq. 3 as printed (squared to the positive, plain to the negative)."""
+    ad_recent_episodes: int = 10
+    """Action-distance pairs come only from this many most recent episodes (the paper's k)."""
+    ad_max_gap: int = 50
+    """Largest step gap j - i of an action-distance pair."""
+    ad_gap_scale: float = 50.0
+    """The regression target is (j - i) / ad_gap_scale (see docs/losses.md for why)."""
+    ad_batch: int = 128
+    surf: bool = False
+    surf_threshold: float = 0.99
+    surf_lambda: float = 1.0
+    surf_mu: int = 4
+    surf_unlabeled_ratio: int = 10
+    surf_crop_window: int = 5
+    surf_unlabeled_capacity: int = 20_000
+    device: str = "cpu"
+
+
+@dataclass(frozen=True)
+class OracleConfig:
+    teacher: str = "oracle"
+    """A B-Pref teacher preset: oracle, mistake, noisy, skip, myopic, equal."""
+    beta: float | None = None
+    gamma: float | None = None
+    eps_mistake: float | None = None
+    eps_skip: float | None = None
+    eps_equal: float | None = None
+    truth_episodes: int = 400
+    """Episodes of ground truth the oracle keeps for answering (more than the bank holds)."""
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    name: str = "zenpref"
+    preset: str = "quadruped-walk"
+    method: str = "ours"
+    seed: int = 12345
+    threads: int = 0
+    """torch threads per role process; 0 = share the machine's cores between roles."""
+    env: EnvConfig = field(default_factory=EnvConfig)
+    schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
+    actor: ActorConfig = field(default_factory=ActorConfig)
+    learner: LearnerConfig = field(default_factory=LearnerConfig)
+    reward: RewardConfig = field(default_factory=RewardConfig)
+    oracle: OracleConfig = field(default_factory=OracleConfig)
+
+    @property
+    def uses_reward_model(self) -> bool:
+        return self.learner.reward_source == "model"
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+
+
+def _field_types(cls: type) -> dict[str, Any]:
+    return typing.get_type_hints(cls)
+
+
+def from_dict(cls: type, data: dict[str, Any], where: str = "") -> Any:
+    """Build a (nested) config dataclass from plain data, refusing unknown keys."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where or 'config'} must be a mapping, got {type(data).__name__}")
+    types = _field_types(cls)
+    unknown = set(data) - set(types)
+    if unknown:
+        raise ConfigError(
+            f"unknown key(s) {', '.join(sorted(unknown))} in {where or cls.__name__}; "
+            f"known: {', '.join(sorted(types))}"
+        )
+    values = {}
+    for key, value in data.items():
+        typ = types[key]
+        path = f"{where}.{key}" if where else key
+        values[key] = (
+            from_dict(typ, value, path)
+            if dataclasses.is_dataclass(typ)
+            else _coerce(typ, value, path)
+        )
+    return cls(**values)
+
+
+def _coerce(typ: Any, value: Any, where: str) -> Any:
+    args = [a for a in typing.get_args(typ) if a is not type(None)]
+    optional = type(None) in typing.get_args(typ)
+    base = args[0] if optional else typ
+    if value is None or (optional and value in ("none", "null", "None")):
+        if optional:
+            return None
+        raise ConfigError(f"{where} may not be null")
+    if isinstance(value, bool) and base is not bool:
+        return _bad(where, f"a {base.__name__}", value)
+    if base is bool:
+        if isinstance(value, bool):
+            return value
+        if isinstance(value, str) and value.lower() in _BOOL_WORDS:
+            return _BOOL_WORDS[value.lower()]
+        return _bad(where, "true or false", value)
+    if base is int:
+        number = _number(value)
+        if number is None or not float(number).is_integer():
+            return _bad(where, "an integer", value)
+        return int(number)
+    if base is float:
+        number = _number(value)
+        return _bad(where, "a number", value) if number is None else float(number)
+    if base is str:
+        return value if isinstance(value, str) else _bad(where, "a string", value)
+    raise ConfigError(f"{where}: unsupported field type {typ}")
+
+
+_BOOL_WORDS = {"true": True, "1": True, "yes": True, "false": False, "0": False, "no": False}
+
+
+def _number(value: Any) -> float | int | None:
+    if isinstance(value, int | float):
+        return value
+    if isinstance(value, str):
+        try:
+            return float(value.replace("_", ""))
+        except ValueError:
+            return None
+    return None
+
+
+def _bad(where: str, what: str, value: Any) -> Any:
+    raise ConfigError(f"{where} must be {what}, got {value!r}")
+
+
+def merge(base: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
+    """Deep-merge plain dicts; override values win."""
+    merged = dict(base)
+    for key, value in overrides.items():
+        if isinstance(value, dict) and isinstance(merged.get(key), dict):
+            merged[key] = merge(merged[key], value)
+        else:
+            merged[key] = value
+    return merged
+
+
+def parse_override(text: str) -> dict[str, Any]:
+    """`reward.max_feedback=200` -> {"reward": {"max_feedback": "200"}} (typed later)."""
+    path, sep, value = text.partition("=")
+    if not sep or not path:
+        raise ConfigError(f"override {text!r} is not SECTION.FIELD=VALUE")
+    keys = path.strip().split(".")
+    nested: dict[str, Any] = {keys[-1]: value.strip()}
+    for key in reversed(keys[:-1]):
+        nested = {key: nested}
+    return nested
+
+
+def validate(cfg: ExperimentConfig) -> ExperimentConfig:
+    """Cross-field checks that a dataclass alone cannot express."""
+    problems = []
+    if cfg.method not in METHODS:
+        problems.append(f"method {cfg.method!r} not in {', '.join(METHODS)}")
+    if cfg.reward.query_scheme not in QUERY_SCHEMES:
+        problems.append(f"reward.query_scheme {cfg.reward.query_scheme!r} not in {QUERY_SCHEMES}")
+    if cfg.learner.reward_source not in ("model", "env"):
+        problems.append("learner.reward_source must be model or env")
+    if cfg.learner.reward_source == "env" and cfg.method != "sac-gt":
+        problems.append("learner.reward_source=env is the sac-gt baseline only")
+    positive = {
+        "schedule.total_env_steps": cfg.schedule.total_env_steps,
+        "actor.envs": cfg.actor.envs,
+        "actor.chunk_steps": cfg.actor.chunk_steps,
+        "learner.sac.batch_size": cfg.learner.sac.batch_size,
+        "learner.replay_capacity": cfg.learner.replay_capacity,
+        "reward.segment": cfg.reward.segment,
+        "reward.queries_per_round": cfg.reward.queries_per_round,
+        "reward.members": cfg.reward.members,
+        "reward.batch_pairs": cfg.reward.batch_pairs,
+        "reward.num_interact": cfg.reward.num_interact,
+        "learner.publish_every": cfg.learner.publish_every,
+        "schedule.eval_every": cfg.schedule.eval_every,
+    }
+    problems += [f"{k} must be positive, got {v}" for k, v in positive.items() if v <= 0]
+    if cfg.schedule.seed_steps < 0 or cfg.schedule.unsup_steps < 0:
+        problems.append("schedule.seed_steps and schedule.unsup_steps must be >= 0")
+    if not cfg.reward.ad_max_gap > 0:
+        problems.append("reward.ad_max_gap must be positive")
+    if problems:
+        raise ConfigError("invalid config: " + "; ".join(problems))
+    return cfg

@@ -1,0 +1,74 @@
+"""Meta-World v3 adapter in two modes.
+
+- `bpref`: B-Pref's setting: a fresh random object and goal at every reset, goal hidden.
+  The class comes from `ALL_V3_ENVIRONMENTS` with `_freeze_rand_vec=False` and
+  `_set_task_called=True`; `seeded_rand_vec` draws the positions from the env's seeded RNG.
+- `mt1`: the MT1 benchmark: one of 50 fixed goals per reset, goal visible.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from zenpref.common.envs import EnvSpec, StepResult, rescale_action
+
+
+class MetaWorldEnv:
+    def __init__(self, name: str, seed: int, mode: str) -> None:
+        import metaworld
+        from metaworld.env_dict import ALL_V3_ENVIRONMENTS
+
+        env_name = name if name.endswith("-v3") else f"{name}-v3"
+        if env_name not in ALL_V3_ENVIRONMENTS:
+            raise ValueError(f"Meta-World has no task {env_name}")
+        self._tasks = None
+        if mode == "mt1":
+            benchmark = metaworld.MT1(env_name, seed=seed)
+            self._env = benchmark.train_classes[env_name]()
+            self._tasks = list(benchmark.train_tasks)
+            self._task_rng = np.random.default_rng(seed)
+            self._env.set_task(self._tasks[0])
+        else:
+            self._env = ALL_V3_ENVIRONMENTS[env_name]()
+            self._env._freeze_rand_vec = False
+            self._env._set_task_called = True
+            self._env.seeded_rand_vec = True
+            self._env._partially_observable = True
+        self._env.seed(seed)
+        space = self._env.action_space
+        self._low, self._high = space.low.astype(np.float64), space.high.astype(np.float64)
+        obs_dim = int(self._env.observation_space.shape[0])
+        self.spec = EnvSpec(
+            f"metaworld:{name}", obs_dim, int(space.shape[0]), int(self._env.max_path_length), True
+        )
+
+    def reset(self, seed: int | None = None) -> np.ndarray:
+        if seed is not None:
+            self._env.seed(seed)
+            if self._tasks is not None:
+                self._task_rng = np.random.default_rng(seed)
+        if self._tasks is not None:
+            self._env.set_task(self._tasks[int(self._task_rng.integers(len(self._tasks)))])
+        obs, _ = self._env.reset()
+        return np.asarray(obs, dtype=np.float32)
+
+    def step(self, action: np.ndarray) -> StepResult:
+        obs, reward, terminated, truncated, info = self._env.step(
+            rescale_action(action, self._low, self._high).astype(np.float32)
+        )
+        return StepResult(
+            obs=np.asarray(obs, dtype=np.float32),
+            reward=float(reward),
+            terminated=bool(terminated),
+            truncated=bool(truncated),
+            success=float(info.get("success", 0.0)),
+        )
+
+    def physics_state(self) -> np.ndarray:
+        data = self._env.data
+        return np.concatenate(
+            [data.qpos, data.qvel, data.mocap_pos.ravel(), data.mocap_quat.ravel()]
+        )
+
+    def close(self) -> None:
+        self._env.close()

@@ -1,0 +1,98 @@
+"""The environment interface the actors use, and `make_env` for task ids like `dmc:quadruped-walk`.
+
+Every adapter takes actions in [-1, 1] and rescales them to the task's own bounds, returns
+float32 observations, and separates *terminated* (a true end: do not bootstrap) from
+*truncated* (a time limit: SAC bootstraps through it).
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+# Training needs no rendering; without this dm_control and Meta-World warn about a missing
+# display. A renderer (the human oracle) sets MUJOCO_GL itself before importing them.
+os.environ.setdefault("MUJOCO_GL", "disabled")
+
+FAMILIES = ("dmc", "metaworld", "gym")
+METAWORLD_MODES = ("bpref", "mt1")
+
+
+@dataclass(frozen=True)
+class EnvSpec:
+    task: str
+    obs_dim: int
+    act_dim: int
+    max_episode_steps: int
+    has_success: bool
+
+
+@dataclass(frozen=True)
+class StepResult:
+    obs: np.ndarray
+    reward: float
+    terminated: bool
+    truncated: bool
+    success: float
+
+
+class Env(Protocol):
+    spec: EnvSpec
+
+    def reset(self, seed: int | None = None) -> np.ndarray:
+        """Start an episode; a seed re-seeds the task's randomness, None continues its stream."""
+        ...
+
+    def step(self, action: np.ndarray) -> StepResult: ...
+
+    def physics_state(self) -> np.ndarray | None:
+        """The simulator state that reproduces this frame when rendering, if the task has one."""
+        ...
+
+    def close(self) -> None: ...
+
+
+def rescale_action(action: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
+    """Map a policy action in [-1, 1] (clipped) onto [low, high]."""
+    unit = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
+    return low + (unit + 1.0) * 0.5 * (high - low)
+
+
+def parse_task(task: str) -> tuple[str, str]:
+    family, sep, name = task.partition(":")
+    if not sep or family not in FAMILIES or not name:
+        raise ValueError(
+            f"task {task!r} is not FAMILY:NAME with FAMILY one of {', '.join(FAMILIES)} "
+            "(e.g. dmc:quadruped-walk, metaworld:sweep-into, gym:Pendulum-v1)"
+        )
+    return family, name
+
+
+def make_env(task: str, seed: int, metaworld_mode: str = "bpref") -> Env:
+    """Build an environment from a task id; `seed` fixes all of its randomness."""
+    family, name = parse_task(task)
+    if family == "dmc":
+        from zenpref.common.env_dmc import DmControlEnv
+
+        return DmControlEnv(name, seed)
+    if family == "metaworld":
+        from zenpref.common.env_metaworld import MetaWorldEnv
+
+        if metaworld_mode not in METAWORLD_MODES:
+            raise ValueError(f"metaworld mode {metaworld_mode!r} not in {METAWORLD_MODES}")
+        return MetaWorldEnv(name, seed, metaworld_mode)
+    from zenpref.common.env_gym import GymEnv
+
+    return GymEnv(name, seed)
+
+
+def probe_spec(task: str, metaworld_mode: str = "bpref") -> EnvSpec:
+    """The spec of a task, from a throwaway instance."""
+    env = make_env(task, seed=0, metaworld_mode=metaworld_mode)
+    try:
+        return env.spec
+    finally:
+        env.close()

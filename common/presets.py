@@ -1,0 +1,140 @@
+"""Presets and methods as data, and `resolve()`, which turns them into an ExperimentConfig.
+
+Resolution order: dataclass defaults <- PRESETS[preset]["base"] <- METHOD_OVERRIDES[method]
+<- PRESETS[preset]["methods"][method] <- the user's `--set` overrides.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from zenpref.common.config import (
+    METHODS,
+    ConfigError,
+    ExperimentConfig,
+    from_dict,
+    merge,
+    parse_override,
+    validate,
+)
+
+# What each method changes relative to the paper's full method (`ours`).
+METHOD_OVERRIDES: dict[str, dict[str, Any]] = {
+    "ours": {},
+    "pebble": {"reward": {"triplet_weight": 0.0, "ad_weight": 0.0}},
+    "triplet": {"reward": {"ad_weight": 0.0}},
+    "ad": {"reward": {"triplet_weight": 0.0}},
+    "surf": {"reward": {"triplet_weight": 0.0, "ad_weight": 0.0, "surf": True}},
+    # The upper baseline: SAC on the environment's reward, 5000 random steps, no pre-training.
+    "sac-gt": {
+        "learner": {"reward_source": "env"},
+        "schedule": {"seed_steps": 5000, "unsup_steps": 0},
+    },
+}
+
+PRESETS: dict[str, dict[str, Any]] = {
+    # B-Pref's quadruped_walk scripts; the dataclass defaults already are these values.
+    "quadruped-walk": {"base": {"env": {"task": "dmc:quadruped-walk"}}},
+    # B-Pref's sweep_into scripts (sweep-into-v2 there; v3 with the same B-Pref-like resets here).
+    "sweep-into": {
+        "base": {
+            "env": {"task": "metaworld:sweep-into", "metaworld_mode": "bpref"},
+            "learner": {
+                "sac": {
+                    "hidden": 256,
+                    "depth": 3,
+                    "actor_lr": 3e-4,
+                    "critic_lr": 3e-4,
+                    "batch_size": 512,
+                }
+            },
+            "reward": {
+                "queries_per_round": 50,
+                "num_interact": 5000,
+                "max_feedback": 10_000,
+                "max_epochs": 10,
+            },
+        }
+    },
+    # Tiny networks and budgets on a cheap task: for tests and for trying the system out.
+    "smoke": {
+        "base": {
+            # Tiny networks gain nothing from a second thread, and roles share two cores.
+            "threads": 1,
+            "env": {"task": "gym:Pendulum-v1"},
+            "schedule": {
+                "total_env_steps": 12_000,
+                "seed_steps": 500,
+                "unsup_steps": 500,
+                "eval_every": 2000,
+                "eval_episodes": 5,
+            },
+            "actor": {"chunk_steps": 25},
+            "learner": {
+                "sac": {
+                    "hidden": 64,
+                    "depth": 2,
+                    "actor_lr": 1e-3,
+                    "critic_lr": 1e-3,
+                    "alpha_lr": 1e-3,
+                    "batch_size": 128,
+                },
+                "replay_capacity": 20_000,
+                "reset_updates": 20,
+            },
+            "reward": {
+                "members": 3,
+                "hidden": 32,
+                "depth": 2,
+                "segment": 25,
+                "bank_episodes": 20,
+                "queries_per_round": 20,
+                "num_interact": 1000,
+                "max_feedback": 200,
+                "max_epochs": 20,
+                "batch_pairs": 64,
+                "ad_max_gap": 25,
+                "ad_gap_scale": 25.0,
+                "ad_recent_episodes": 5,
+                "ad_batch": 64,
+            },
+        },
+        "methods": {"sac-gt": {"schedule": {"seed_steps": 1000, "unsup_steps": 0}}},
+    },
+}
+
+
+def resolve(
+    preset: str = "quadruped-walk",
+    method: str = "ours",
+    overrides: list[str] | tuple[str, ...] = (),
+    **top: Any,
+) -> ExperimentConfig:
+    """The ExperimentConfig for a preset, a method and `section.field=value` overrides."""
+    if preset not in PRESETS:
+        raise ConfigError(f"unknown preset {preset!r}; presets: {', '.join(sorted(PRESETS))}")
+    if method not in METHODS:
+        raise ConfigError(f"unknown method {method!r}; methods: {', '.join(METHODS)}")
+    spec = PRESETS[preset]
+    data: dict[str, Any] = {"preset": preset, "method": method}
+    data = merge(data, spec.get("base", {}))
+    data = merge(data, METHOD_OVERRIDES[method])
+    data = merge(data, spec.get("methods", {}).get(method, {}))
+    data = merge(data, {k: v for k, v in top.items() if v is not None})
+    for text in overrides:
+        data = merge(data, parse_override(text))
+    return validate(from_dict(ExperimentConfig, data))
+
+
+def load_config(path: str) -> ExperimentConfig:
+    """Read a config.json written by a run (or by hand), with the same strict checks."""
+    import json
+
+    try:
+        with open(path) as handle:
+            data = json.load(handle)
+    except FileNotFoundError as err:
+        raise ConfigError(f"config file {path} does not exist") from err
+    except json.JSONDecodeError as err:
+        raise ConfigError(f"config file {path} is not valid JSON: {err}") from err
+    return validate(from_dict(ExperimentConfig, data))

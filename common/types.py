@@ -1,0 +1,115 @@
+"""The data that flows between roles, as typed records.
+
+`Experience` is everything the learner and the reward service may see of an actor's
+trajectory; the true reward and success live only in `TrajectoryChunk`, which the oracle and
+the evaluation read. Keeping them in different types is what makes "the learner never reads
+the true reward" structural rather than a convention.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+# Reward-label versions stored with every replay row.
+REWARD_VERSION_NONE = -1  # not labelled yet (seed and unsupervised phases)
+REWARD_VERSION_ENV = -2  # labelled with the environment's reward (the sac-gt baseline only)
+
+
+@dataclass(frozen=True)
+class Experience:
+    """A run of consecutive transitions of one episode, without any ground truth."""
+
+    actor_id: str
+    episode_id: str
+    step_index: int
+    seq: int
+    policy_version: np.ndarray  # [T] int64: the policy version that chose each action
+    obs: np.ndarray
+    action: np.ndarray
+    next_obs: np.ndarray
+    terminated: np.ndarray
+    truncated: np.ndarray
+    # Only the sac-gt baseline fills this (see `with_env_reward`); None everywhere else.
+    env_reward: np.ndarray | None = None
+
+    @property
+    def length(self) -> int:
+        return int(self.obs.shape[0])
+
+    @property
+    def ends_episode(self) -> bool:
+        return bool(self.terminated[-1] or self.truncated[-1])
+
+
+@dataclass(frozen=True)
+class TrajectoryChunk:
+    """What an actor publishes: the experience plus the ground truth for oracle and metrics."""
+
+    experience: Experience
+    true_reward: np.ndarray
+    success: np.ndarray
+    physics: np.ndarray | None = None
+
+
+def with_env_reward(chunk: TrajectoryChunk) -> Experience:
+    """The experience labelled with the environment's reward: for `sac-gt` and nothing else."""
+    return replace(chunk.experience, env_reward=chunk.true_reward.astype(np.float32))
+
+
+@dataclass(frozen=True)
+class SegmentRef:
+    """`length` steps of one episode starting at step `start`."""
+
+    episode_id: str
+    start: int
+    length: int
+
+
+@dataclass(frozen=True)
+class Query:
+    """A preference question about two segments.
+
+    The teacher judges steps [judge_offset, judge_offset + judge_length) of each segment:
+    the whole segment normally, the central 50 of SURF's 60-step segments.
+    """
+
+    query_id: str
+    round: int
+    first: SegmentRef
+    second: SegmentRef
+    judge_offset: int = 0
+    judge_length: int = 0
+
+    def judged_window(self) -> tuple[int, int]:
+        length = self.judge_length or self.first.length
+        return self.judge_offset, self.judge_offset + length
+
+
+# Labels, as the losses take them: 1.0 = second segment preferred, 0.0 = first, 0.5 = equal.
+LABEL_FIRST, LABEL_SECOND, LABEL_EQUAL = 0.0, 1.0, 0.5
+
+
+@dataclass(frozen=True)
+class Answer:
+    """The teacher's answer to a query; `label` None means the teacher skipped it."""
+
+    query_id: str
+    label: float | None
+    teacher: str
+    answered_at: float
+
+    @property
+    def skipped(self) -> bool:
+        return self.label is None
+
+
+@dataclass(frozen=True)
+class EvalResult:
+    env_steps: int
+    policy_version: int
+    episodes: int
+    true_return: float
+    success_rate: float
+    returns: tuple[float, ...]

@@ -1,0 +1,1 @@
+"""The learner: replay buffer with reward relabelling, kNN-entropy pre-training and SAC."""

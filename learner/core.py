@@ -1,0 +1,142 @@
+"""The learner's core: replay, phases (seed -> unsupervised -> learned reward), SAC updates.
+
+Transport-free: it is fed `Experience` and reward weights, and asked for updates and policy
+weights. It never sees a true reward unless the experiment is the sac-gt baseline, where
+the runtime hands it experience labelled by `with_env_reward`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from zenpref.common.config import LearnerConfig, RewardConfig, ScheduleConfig
+from zenpref.common.envs import EnvSpec
+from zenpref.common.reward_model import RewardEnsemble
+from zenpref.common.types import REWARD_VERSION_ENV, REWARD_VERSION_NONE, Experience
+from zenpref.common.weights import load_arrays, module_arrays
+from zenpref.learner.replay import ReplayBuffer
+from zenpref.learner.sac import SACAgent, sac_update
+from zenpref.learner.state_entropy import RunningMeanStd, knn_distance
+
+
+class LearnerError(ValueError):
+    """Input the learner refuses (e.g. a true reward where the experiment forbids one)."""
+
+
+class LearnerCore:
+    def __init__(
+        self,
+        spec: EnvSpec,
+        cfg: LearnerConfig,
+        schedule: ScheduleConfig,
+        reward_cfg: RewardConfig,
+        seed: int,
+    ) -> None:
+        self.cfg, self.schedule = cfg, schedule
+        self.device = torch.device(cfg.device)
+        torch.manual_seed(seed)
+        self.rng = np.random.default_rng(seed)
+        self.agent = SACAgent(spec.obs_dim, spec.act_dim, cfg.sac, self.device)
+        self.buffer = ReplayBuffer(cfg.replay_capacity, spec.obs_dim, spec.act_dim)
+        self.env_reward = cfg.reward_source == "env"
+        self.reward_model = RewardEnsemble.from_config(spec.obs_dim, spec.act_dim, reward_cfg)
+        self.reward_model.requires_grad_(False)
+        self.reward_version = REWARD_VERSION_ENV if self.env_reward else REWARD_VERSION_NONE
+        self.entropy_stats = RunningMeanStd()
+        self.env_steps = 0
+        self.updates = 0
+        self.policy_version = 0
+        self.relabelled_rows = 0
+
+    # --- data -------------------------------------------------------------------------------
+    def observe(self, exp: Experience) -> None:
+        if self.env_reward:
+            if exp.env_reward is None:
+                raise LearnerError("sac-gt learner got experience without the environment reward")
+            self.buffer.add(exp, exp.env_reward, REWARD_VERSION_ENV)
+        else:
+            if exp.env_reward is not None:
+                raise LearnerError("this learner must not see the environment's reward")
+            reward = self._label(exp.obs, exp.action) if self.has_reward_model else None
+            self.buffer.add(exp, reward, self.reward_version)
+        self.env_steps += exp.length
+
+    @property
+    def has_reward_model(self) -> bool:
+        return self.reward_version > 0
+
+    def _label(self, obs: np.ndarray, action: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            return self.reward_model.mean_reward(
+                torch.from_numpy(obs), torch.from_numpy(action)
+            ).numpy()
+
+    def set_reward_weights(self, arrays: dict[str, np.ndarray], version: int) -> dict[str, float]:
+        """Load a new reward model and relabel the whole buffer with it.
+
+        The first model ends the unsupervised phase: the critic is reset (the actor kept)
+        and `reset_updates` extra updates follow, as PEBBLE does.
+        """
+        if self.env_reward:
+            raise LearnerError("the sac-gt learner takes no reward model")
+        if version <= self.reward_version:
+            return {}
+        load_arrays(self.reward_model, arrays)
+        first = not self.has_reward_model
+        self.reward_version = version
+        self.relabelled_rows = self.buffer.relabel(self._label, version, self.cfg.relabel_chunk)
+        metrics: dict[str, float] = {"learner/relabelled_rows": float(self.relabelled_rows)}
+        if first:
+            self.agent.reset_critic()
+            for index in range(self.cfg.reset_updates):
+                metrics.update(self._gradient_step(index))
+        return metrics
+
+    # --- updates ----------------------------------------------------------------------------
+    @property
+    def phase(self) -> str:
+        if self.env_steps < self.schedule.seed_steps:
+            return "seed"
+        if not self.env_reward and not self.has_reward_model:
+            return "unsupervised"
+        return "reward"
+
+    def updates_owed(self) -> int:
+        """Updates due so far: updates_per_step per env step beyond the seed steps."""
+        if self.phase == "seed" or len(self.buffer) < 2:
+            return 0
+        due = int((self.env_steps - self.schedule.seed_steps) * self.cfg.updates_per_step)
+        return max(0, due - self.updates)
+
+    def update(self) -> dict[str, float]:
+        metrics = self._gradient_step(self.updates)
+        self.updates += 1
+        return metrics
+
+    def _gradient_step(self, step: int) -> dict[str, float]:
+        idx = self.buffer.sample_indices(self.cfg.sac.batch_size, self.rng)
+        batch = self.buffer.batch(idx, self.device)
+        if self.phase == "unsupervised":
+            reward = self._state_entropy_reward(batch.obs)
+        else:
+            reward = batch.reward
+        return sac_update(self.agent, batch, reward, step)
+
+    def _state_entropy_reward(self, obs: torch.Tensor) -> torch.Tensor:
+        pool = torch.from_numpy(self.buffer.observations()).to(self.device)
+        k = min(self.cfg.knn_k, pool.shape[0] - 1)
+        entropy = knn_distance(obs, pool, k)
+        self.entropy_stats.update(entropy)
+        return (entropy / max(self.entropy_stats.std, 1e-8)).unsqueeze(1)
+
+    # --- weights ----------------------------------------------------------------------------
+    def publish_due(self) -> bool:
+        return self.updates > 0 and (
+            self.policy_version == 0 or self.updates % self.cfg.publish_every == 0
+        )
+
+    def policy_weights(self) -> tuple[dict[str, np.ndarray], int]:
+        """The actor's weights under a new policy version."""
+        self.policy_version += 1
+        return module_arrays(self.agent.actor), self.policy_version

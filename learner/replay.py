@@ -1,0 +1,78 @@
+"""The replay buffer: transitions without true reward, labelled by the reward model's versions."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import NamedTuple
+
+import numpy as np
+import torch
+
+from zenpref.common.types import REWARD_VERSION_NONE, Experience
+
+
+class TransitionBatch(NamedTuple):
+    obs: torch.Tensor
+    action: torch.Tensor
+    reward: torch.Tensor  # [B, 1]
+    next_obs: torch.Tensor
+    not_done: torch.Tensor  # [B, 1]: 0 only at a true termination (time limits bootstrap)
+
+
+class ReplayBuffer:
+    """A ring of transitions. Every row records the policy version that acted and the
+    reward-model version that labelled it; rewards are rewritten by `relabel`."""
+
+    def __init__(self, capacity: int, obs_dim: int, act_dim: int) -> None:
+        self.capacity = capacity
+        self.obs = np.zeros((capacity, obs_dim), np.float32)
+        self.next_obs = np.zeros((capacity, obs_dim), np.float32)
+        self.action = np.zeros((capacity, act_dim), np.float32)
+        self.reward = np.zeros((capacity, 1), np.float32)
+        self.not_done = np.zeros((capacity, 1), np.float32)
+        self.policy_version = np.zeros(capacity, np.int64)
+        self.reward_version = np.full(capacity, REWARD_VERSION_NONE, np.int64)
+        self.index = 0
+        self.full = False
+
+    def __len__(self) -> int:
+        return self.capacity if self.full else self.index
+
+    def add(self, exp: Experience, reward: np.ndarray | None, reward_version: int) -> None:
+        """Append a chunk; `reward` is its label under `reward_version` (None: not labelled yet)."""
+        n = exp.length
+        rows = (self.index + np.arange(n)) % self.capacity
+        self.obs[rows] = exp.obs
+        self.next_obs[rows] = exp.next_obs
+        self.action[rows] = exp.action
+        self.not_done[rows, 0] = 1.0 - exp.terminated.astype(np.float32)
+        self.policy_version[rows] = exp.policy_version
+        self.reward[rows, 0] = 0.0 if reward is None else reward
+        self.reward_version[rows] = reward_version if reward is not None else REWARD_VERSION_NONE
+        self.full = self.full or self.index + n >= self.capacity
+        self.index = int((self.index + n) % self.capacity)
+
+    def sample_indices(self, batch: int, rng: np.random.Generator) -> np.ndarray:
+        return rng.integers(0, len(self), size=batch)
+
+    def batch(self, idx: np.ndarray, device: torch.device) -> TransitionBatch:
+        def t(a: np.ndarray) -> torch.Tensor:
+            return torch.from_numpy(a[idx]).to(device, non_blocking=True)
+
+        return TransitionBatch(
+            t(self.obs), t(self.action), t(self.reward), t(self.next_obs), t(self.not_done)
+        )
+
+    def relabel(
+        self, reward_fn: Callable[[np.ndarray, np.ndarray], np.ndarray], version: int, chunk: int
+    ) -> int:
+        """Rewrite every row's reward with `reward_fn(obs, action)`; returns rows relabelled."""
+        n = len(self)
+        for start in range(0, n, chunk):
+            stop = min(start + chunk, n)
+            self.reward[start:stop, 0] = reward_fn(self.obs[start:stop], self.action[start:stop])
+            self.reward_version[start:stop] = version
+        return n
+
+    def observations(self) -> np.ndarray:
+        return self.obs[: len(self)]

@@ -1,0 +1,115 @@
+"""Soft Actor-Critic as B-Pref runs it, with the double-Q critic as one batched ensemble."""
+
+from __future__ import annotations
+
+import copy
+import math
+
+import torch
+from torch import nn
+
+from zenpref.common.config import SACConfig
+from zenpref.common.nets import EnsembleMLP, orthogonal_init
+from zenpref.common.policy import SquashedGaussianActor
+from zenpref.learner.replay import TransitionBatch
+
+
+def make_critic(obs_dim: int, act_dim: int, cfg: SACConfig) -> EnsembleMLP:
+    """Two Q-networks over concat(obs, action), evaluated together: output `[2, B, 1]`."""
+    critic = EnsembleMLP(2, obs_dim + act_dim, cfg.hidden, cfg.depth, 1, activation="relu")
+    critic.apply(orthogonal_init)
+    return critic
+
+
+class SACAgent:
+    """Networks, target network, temperature and optimisers of one SAC learner."""
+
+    def __init__(self, obs_dim: int, act_dim: int, cfg: SACConfig, device: torch.device) -> None:
+        self.cfg, self.device = cfg, device
+        self.obs_dim, self.act_dim = obs_dim, act_dim
+        self.actor = SquashedGaussianActor(
+            obs_dim, act_dim, cfg.hidden, cfg.depth, (cfg.log_std_min, cfg.log_std_max)
+        ).to(device)
+        self.log_alpha = torch.tensor(
+            math.log(cfg.init_temperature), device=device, requires_grad=True
+        )
+        self.target_entropy = -float(act_dim)
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.actor_lr)
+        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.alpha_lr)
+        self.reset_critic()
+
+    def reset_critic(self) -> None:
+        """Fresh critic, target and critic optimiser; the actor and temperature are kept."""
+        self.critic = make_critic(self.obs_dim, self.act_dim, self.cfg).to(self.device)
+        self.critic_target = copy.deepcopy(self.critic)
+        self.critic_target.requires_grad_(False)
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=self.cfg.critic_lr)
+
+    @property
+    def alpha(self) -> torch.Tensor:
+        return self.log_alpha.exp()
+
+
+def _sa(obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+    return torch.cat([obs, action], dim=-1)
+
+
+def sac_update(
+    agent: SACAgent,
+    batch: TransitionBatch,
+    reward: torch.Tensor,
+    step: int,
+    update_actor: bool = True,
+) -> dict[str, float]:
+    """One SAC gradient step on `batch` with `reward` `[B, 1]`; returns namespaced metrics."""
+    cfg = agent.cfg
+    alpha = agent.alpha.detach()
+
+    # Critic: soft Bellman target from the target critic, min over the two heads.
+    with torch.no_grad():
+        next_action, next_log_prob = agent.actor.sample(batch.next_obs)
+        target_q = agent.critic_target(_sa(batch.next_obs, next_action)).min(dim=0).values
+        target_q = reward + batch.not_done * cfg.discount * (target_q - alpha * next_log_prob)
+    q = agent.critic(_sa(batch.obs, batch.action))  # [2, B, 1]
+    critic_loss = (q - target_q).pow(2).mean(dim=(1, 2)).sum()  # MSE per head, summed
+    agent.critic_opt.zero_grad(set_to_none=True)
+    critic_loss.backward()
+    agent.critic_opt.step()
+    metrics = {
+        "losses/critic_loss": float(critic_loss.detach()),
+        "values/q": float(q.detach().mean()),
+        "values/batch_reward": float(reward.mean()),
+    }
+
+    # Actor and temperature, against the just-updated critic (frozen for this step).
+    if update_actor and step % cfg.actor_update_every == 0:
+        action, log_prob = agent.actor.sample(batch.obs)
+        agent.critic.requires_grad_(False)
+        q_pi = agent.critic(_sa(batch.obs, action)).min(dim=0).values
+        agent.critic.requires_grad_(True)
+        actor_loss = (alpha * log_prob - q_pi).mean()
+        agent.actor_opt.zero_grad(set_to_none=True)
+        actor_loss.backward()
+        agent.actor_opt.step()
+        alpha_loss = (agent.alpha * (-log_prob - agent.target_entropy).detach()).mean()
+        agent.alpha_opt.zero_grad(set_to_none=True)
+        alpha_loss.backward()
+        agent.alpha_opt.step()
+        metrics.update(
+            {
+                "losses/actor_loss": float(actor_loss.detach()),
+                "losses/alpha_loss": float(alpha_loss.detach()),
+                "values/alpha": float(agent.alpha.detach()),
+                "values/entropy": float(-log_prob.detach().mean()),
+            }
+        )
+
+    if step % cfg.critic_target_update_every == 0:
+        soft_update(agent.critic, agent.critic_target, cfg.critic_tau)
+    return metrics
+
+
+@torch.no_grad()
+def soft_update(source: nn.Module, target: nn.Module, tau: float) -> None:
+    for s, t in zip(source.parameters(), target.parameters(), strict=True):
+        t.lerp_(s, tau)

@@ -1,0 +1,62 @@
+"""PEBBLE's unsupervised reward: distance to the k-th nearest neighbour over a running std."""
+
+from __future__ import annotations
+
+import torch
+
+
+@torch.no_grad()
+def knn_distance(
+    batch: torch.Tensor, pool: torch.Tensor, k: int, chunk: int = 8192
+) -> torch.Tensor:
+    """Distance from each row of `batch` to its k-th nearest row of `pool`, itself excluded.
+
+    The batch is drawn from the pool, so each row meets itself at distance 0; the (k+1)-th
+    smallest distance is therefore the k-th neighbour other than itself (B-Pref's
+    kthvalue(k + 1)). The pool is scanned in chunks keeping a running k+1 smallest.
+    """
+    keep = k + 1
+    best = torch.full((batch.shape[0], 0), float("inf"), dtype=batch.dtype)
+    for start in range(0, pool.shape[0], chunk):
+        dist = torch.cdist(batch, pool[start : start + chunk])
+        best = torch.cat([best, dist], dim=1)
+        if best.shape[1] > keep:
+            best = torch.topk(best, keep, dim=1, largest=False).values
+    if best.shape[1] < keep:
+        raise ValueError(f"the pool has {pool.shape[0]} rows; the k={k} neighbour needs {keep}")
+    return best.max(dim=1).values
+
+
+class RunningMeanStd:
+    """Running mean and variance over batches (Chan et al.'s parallel update).
+
+    new_mean = mean + delta * n_b / n; M2 = var * n_a + var_b * n_b + delta^2 * n_a * n_b / n.
+    B-Pref's version adds `delta + n_b / n` to the mean, a typo not copied here.
+    """
+
+    def __init__(self, epsilon: float = 1e-4) -> None:
+        self.mean = 0.0
+        self.var = 1.0
+        self.count = epsilon
+
+    def update(self, values: torch.Tensor) -> None:
+        values = values.reshape(-1).double()
+        batch_count = values.numel()
+        if batch_count == 0:
+            return
+        batch_mean = float(values.mean())
+        batch_var = float(values.var(unbiased=False))
+        delta = batch_mean - self.mean
+        total = self.count + batch_count
+        self.mean = self.mean + delta * batch_count / total
+        m2 = (
+            self.var * self.count
+            + batch_var * batch_count
+            + delta**2 * self.count * batch_count / total
+        )
+        self.var = m2 / total
+        self.count = total
+
+    @property
+    def std(self) -> float:
+        return self.var**0.5

@@ -1,0 +1,1 @@
+"""The oracle: answers preference queries, with a scripted teacher or (later) a person."""

@@ -1,0 +1,104 @@
+"""B-Pref's scripted teachers: labels from the true rewards of two segments.
+
+beta > 0: stochastic (Bradley-Terry with rationality beta); beta <= 0: deterministic.
+gamma: myopia, step t of H weighs gamma^(H-1-t). eps_mistake: flip probability.
+eps_skip / eps_equal: fractions of the reference segment return under which a query is
+skipped (max of the two returns below it) or marked equal (returns closer than it).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from zenpref.common.config import OracleConfig
+from zenpref.common.types import LABEL_EQUAL
+
+
+@dataclass(frozen=True)
+class TeacherParams:
+    beta: float = -1.0
+    gamma: float = 1.0
+    eps_mistake: float = 0.0
+    eps_skip: float = 0.0
+    eps_equal: float = 0.0
+
+
+TEACHER_PRESETS: dict[str, TeacherParams] = {
+    "oracle": TeacherParams(),
+    "mistake": TeacherParams(eps_mistake=0.1),
+    "noisy": TeacherParams(beta=1.0),
+    "skip": TeacherParams(eps_skip=0.1),
+    "myopic": TeacherParams(gamma=0.9),
+    "equal": TeacherParams(eps_equal=0.1),
+}
+
+
+def teacher_params(cfg: OracleConfig) -> TeacherParams:
+    """The preset named by `cfg.teacher`, with any explicitly set value overriding it."""
+    if cfg.teacher not in TEACHER_PRESETS:
+        raise ValueError(f"unknown teacher {cfg.teacher!r}; presets: {', '.join(TEACHER_PRESETS)}")
+    base = TEACHER_PRESETS[cfg.teacher]
+    explicit = {
+        name: getattr(cfg, name)
+        for name in ("beta", "gamma", "eps_mistake", "eps_skip", "eps_equal")
+        if getattr(cfg, name) is not None
+    }
+    return TeacherParams(**{**base.__dict__, **explicit})
+
+
+def thresholds(
+    params: TeacherParams, mean_episode_return: float, segment: int, episode_length: int
+) -> tuple[float, float]:
+    """(skip, equal) thresholds: eps x the reference return of one segment.
+
+    The reference is the mean true return of recent episodes scaled to a segment,
+    mean_return * segment / episode_length; eps multiplies it once (B-Pref multiplies by
+    eps a second time after the first round, a bug not copied here).
+    """
+    margin = mean_episode_return * segment / episode_length
+    return params.eps_skip * margin, params.eps_equal * margin
+
+
+def myopic_returns(rewards: np.ndarray, gamma: float) -> np.ndarray:
+    """sum_t gamma^(H-1-t) r_t over the last axis: the latest steps weigh most."""
+    horizon = rewards.shape[-1]
+    weights = gamma ** np.arange(horizon - 1, -1, -1, dtype=np.float64)
+    return (rewards * weights).sum(-1)
+
+
+def label_pairs(
+    r0: np.ndarray,
+    r1: np.ndarray,
+    params: TeacherParams,
+    skip_threshold: float,
+    equal_threshold: float,
+    rng: np.random.Generator,
+) -> np.ndarray:
+    """Labels for N pairs of true-reward segments `[N, H]`.
+
+    Returns float labels: 1.0 second preferred, 0.0 first (ties go to the first), 0.5 equal,
+    NaN skipped. The order of the checks follows B-Pref's get_label.
+    """
+    r0, r1 = np.asarray(r0, np.float64), np.asarray(r1, np.float64)
+    sum0, sum1 = r0.sum(-1), r1.sum(-1)
+    skipped = np.zeros(len(sum0), bool)
+    if params.eps_skip > 0:
+        skipped = np.maximum(sum0, sum1) <= skip_threshold
+    equal = (
+        np.abs(sum0 - sum1) < equal_threshold if params.eps_equal > 0 else np.zeros_like(skipped)
+    )
+    g0, g1 = myopic_returns(r0, params.gamma), myopic_returns(r1, params.gamma)
+    if params.beta > 0:
+        logits = params.beta * np.stack([g0, g1], -1)
+        logits -= logits.max(-1, keepdims=True)
+        p_second = np.exp(logits[:, 1]) / np.exp(logits).sum(-1)
+        labels = (rng.random(len(g0)) < p_second).astype(np.float64)
+    else:
+        labels = (g0 < g1).astype(np.float64)
+    mistakes = rng.random(len(labels)) < params.eps_mistake
+    labels[mistakes] = 1.0 - labels[mistakes]
+    labels[equal] = LABEL_EQUAL
+    labels[skipped] = np.nan
+    return labels

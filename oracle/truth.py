@@ -1,0 +1,71 @@
+"""The oracle's own record of ground truth (true rewards, success, physics) per episode."""
+
+from __future__ import annotations
+
+from collections import OrderedDict, deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from zenpref.common.types import SegmentRef, TrajectoryChunk
+
+
+@dataclass
+class EpisodeTruth:
+    rewards: list[np.ndarray] = field(default_factory=list)
+    physics: list[np.ndarray] = field(default_factory=list)
+    length: int = 0
+    finished: bool = False
+
+    def reward_array(self) -> np.ndarray:
+        return np.concatenate(self.rewards) if self.rewards else np.zeros(0, np.float32)
+
+
+class TruthStore:
+    """Keeps the last `capacity` episodes' ground truth, keyed by episode id."""
+
+    def __init__(self, capacity: int, returns_window: int = 10) -> None:
+        self.capacity = capacity
+        self._episodes: OrderedDict[str, EpisodeTruth] = OrderedDict()
+        self._cache: dict[str, np.ndarray] = {}
+        self.recent_returns: deque[float] = deque(maxlen=returns_window)
+
+    def add(self, chunk: TrajectoryChunk) -> None:
+        exp = chunk.experience
+        episode = self._episodes.get(exp.episode_id)
+        if episode is None:
+            episode = self._episodes[exp.episode_id] = EpisodeTruth()
+            while len(self._episodes) > self.capacity:
+                old, _ = self._episodes.popitem(last=False)
+                self._cache.pop(old, None)
+        if exp.step_index != episode.length:
+            raise ValueError(
+                f"truth for {exp.episode_id} jumps from {episode.length} to {exp.step_index}"
+            )
+        episode.rewards.append(np.asarray(chunk.true_reward, np.float32))
+        if chunk.physics is not None:
+            episode.physics.append(np.asarray(chunk.physics))
+        episode.length += exp.length
+        self._cache.pop(exp.episode_id, None)
+        if exp.ends_episode:
+            episode.finished = True
+            self.recent_returns.append(float(episode.reward_array().sum()))
+
+    def segment_rewards(self, ref: SegmentRef) -> np.ndarray | None:
+        """True rewards of a segment, or None if the oracle has not (or no longer) seen it."""
+        episode = self._episodes.get(ref.episode_id)
+        if episode is None or episode.length < ref.start + ref.length:
+            return None
+        rewards = self._cache.get(ref.episode_id)
+        if rewards is None:
+            rewards = self._cache[ref.episode_id] = episode.reward_array()
+        return rewards[ref.start : ref.start + ref.length]
+
+    def segment_physics(self, ref: SegmentRef) -> np.ndarray | None:
+        episode = self._episodes.get(ref.episode_id)
+        if episode is None or not episode.physics or episode.length < ref.start + ref.length:
+            return None
+        return np.concatenate(episode.physics)[ref.start : ref.start + ref.length]
+
+    def mean_recent_return(self) -> float | None:
+        return float(np.mean(self.recent_returns)) if self.recent_returns else None

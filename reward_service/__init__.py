@@ -1,0 +1,1 @@
+"""The reward service: trajectory bank, feedback schedule, queries, labels, reward ensemble."""

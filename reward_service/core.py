@@ -1,0 +1,151 @@
+"""The reward service's core: bank, schedule, query selection, durable labels, training.
+
+Transport-free: the serial driver and the Zenoh service shell drive the same object.
+A round is `make_queries` -> (the oracle answers) -> `record` each answer -> `finish_round`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from zenpref.common.config import RewardConfig, ScheduleConfig
+from zenpref.common.envs import EnvSpec
+from zenpref.common.reward_model import RewardEnsemble
+from zenpref.common.types import Answer, Experience, Query
+from zenpref.common.weights import module_arrays
+from zenpref.reward_service.bank import BankError, TrajectoryBank
+from zenpref.reward_service.label_store import LabelStore
+from zenpref.reward_service.pairs import PairSet
+from zenpref.reward_service.queries import member_probabilities, pair_features, select
+from zenpref.reward_service.schedule import FeedbackSchedule
+from zenpref.reward_service.training import RewardTrainer, RoundStats
+
+
+@dataclass
+class PendingQuery:
+    query: Query
+    first_sa: np.ndarray
+    second_sa: np.ndarray
+
+
+class RewardCore:
+    def __init__(
+        self,
+        spec: EnvSpec,
+        cfg: RewardConfig,
+        schedule: ScheduleConfig,
+        store: LabelStore,
+        seed: int,
+    ) -> None:
+        self.spec, self.cfg = spec, cfg
+        self.rng = np.random.default_rng(seed)
+        torch.manual_seed(seed)
+        self.model = RewardEnsemble.from_config(spec.obs_dim, spec.act_dim, cfg)
+        self.trainer = RewardTrainer(self.model, cfg, self.rng)
+        self.bank = TrajectoryBank(cfg.bank_episodes, spec.obs_dim, spec.act_dim)
+        self.store = store
+        self.segment = cfg.segment + (2 * cfg.surf_crop_window if cfg.surf else 0)
+        dim = spec.obs_dim + spec.act_dim
+        self.pairs = PairSet(self.segment, dim)
+        self.unlabeled = PairSet(self.segment, dim, capacity=cfg.surf_unlabeled_capacity)
+        self.schedule = FeedbackSchedule(
+            first_at=schedule.seed_steps + schedule.unsup_steps,
+            every=cfg.num_interact,
+            per_round=cfg.queries_per_round,
+            budget=cfg.max_feedback,
+        )
+        self.pending: dict[str, PendingQuery] = {}
+        self.version = 0
+        self.labels = 0
+        self.round_answered = 0
+        self._reload_labels()
+
+    def _reload_labels(self) -> None:
+        stored = self.store.load()
+        if len(stored.label):
+            self.pairs.add(stored.sa0, stored.sa1, stored.label)
+        self.labels = len(stored.label)
+        self.schedule.used = stored.queries
+        self.schedule.rounds = self.store.rounds()
+
+    # --- data ---------------------------------------------------------------------------------
+    def observe(self, exp: Experience) -> None:
+        if exp.env_reward is not None:
+            raise BankError("the reward service must not see the environment's reward")
+        self.bank.add(exp)
+
+    # --- a feedback round -----------------------------------------------------------------------
+    def queries_due(self, env_steps: int) -> int:
+        """How many queries to ask now (0: none due, budget spent, or no usable episode yet)."""
+        if self.pending or not self.bank.eligible(self.segment):
+            return 0
+        return self.schedule.due(env_steps)
+
+    def make_queries(self, count: int) -> list[Query]:
+        """Choose `count` pairs: uniformly in the first round, by the configured scheme after."""
+        cfg = self.cfg
+        # The first round has no trained model to be informed by: always uniform.
+        scheme = "uniform" if self.version == 0 else cfg.query_scheme
+        draw = count if scheme == "uniform" else count * cfg.candidate_factor
+        refs0, sa0 = self.bank.sample_segments(draw, self.segment, self.rng)
+        refs1, sa1 = self.bank.sample_segments(draw, self.segment, self.rng)
+        probs = features = labelled = None
+        if scheme != "uniform":
+            probs = member_probabilities(self.model, sa0, sa1)
+        if scheme.startswith("kcenter"):
+            features = pair_features(sa0, sa1, self.spec.obs_dim)
+            if len(self.pairs):
+                labelled = pair_features(self.pairs.sa0, self.pairs.sa1, self.spec.obs_dim)
+        chosen = select(scheme, count, probs, features, labelled)
+        window = cfg.surf_crop_window if cfg.surf else 0
+        queries = []
+        for i, index in enumerate(chosen):
+            query = Query(
+                query_id=f"r{self.schedule.rounds}-{i}",
+                round=self.schedule.rounds,
+                first=refs0[index],
+                second=refs1[index],
+                judge_offset=window,
+                judge_length=cfg.segment,
+            )
+            self.pending[query.query_id] = PendingQuery(query, sa0[index], sa1[index])
+            queries.append(query)
+        if cfg.surf:
+            self._draw_unlabeled(count * cfg.surf_unlabeled_ratio)
+        self.round_answered = 0
+        return queries
+
+    def _draw_unlabeled(self, count: int) -> None:
+        _, u0 = self.bank.sample_segments(count, self.segment, self.rng)
+        _, u1 = self.bank.sample_segments(count, self.segment, self.rng)
+        self.unlabeled.add(u0, u1, np.full(count, np.nan, np.float32))
+
+    def record(self, answer: Answer) -> bool:
+        """Store an answer durably, then count it; False for unknown or duplicate answers."""
+        pending = self.pending.pop(answer.query_id, None)
+        if pending is None:
+            return False
+        if not self.store.add(pending.query, answer, pending.first_sa, pending.second_sa):
+            return False
+        self.round_answered += 1
+        if answer.label is not None:
+            self.pairs.add(
+                pending.first_sa[None], pending.second_sa[None], np.array([answer.label])
+            )
+            self.labels += 1
+        return True
+
+    def finish_round(self) -> RoundStats:
+        """Close the round (unanswered queries are dropped, not counted) and train."""
+        self.pending.clear()
+        self.schedule.round_done(self.round_answered)
+        stats = self.trainer.train(self.pairs, self.bank, self.unlabeled)
+        self.version += 1
+        return stats
+
+    # --- weights --------------------------------------------------------------------------------
+    def weights(self) -> dict[str, np.ndarray]:
+        return module_arrays(self.model)

@@ -1,0 +1,38 @@
+"""SURF's two ingredients as pure functions: temporal cropping and confident pseudo-labels."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+
+def crop_masks(
+    batch_shape: tuple[int, ...], stored: int, base: int, crop_range: int, rng: np.random.Generator
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Masks `[*batch_shape, stored]` selecting a random window of each segment of a pair.
+
+    Each pair gets one length L ~ U{base - crop_range, ..., base + crop_range}; the two
+    segments get independent starts in [0, stored - L], as SURF's get_cropping_mask does.
+    """
+    length = rng.integers(base - crop_range, base + crop_range + 1, size=batch_shape)
+    start0 = rng.integers(0, stored - length + 1)
+    start1 = rng.integers(0, stored - length + 1)
+    steps = np.arange(stored)
+    mask0 = (steps >= start0[..., None]) & (steps < (start0 + length)[..., None])
+    mask1 = (steps >= start1[..., None]) & (steps < (start1 + length)[..., None])
+    return torch.from_numpy(mask0.astype(np.float32)), torch.from_numpy(mask1.astype(np.float32))
+
+
+def pseudo_labels(
+    r0_central: torch.Tensor, r1_central: torch.Tensor, threshold: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Hard labels from the model's own prediction, and a mask of the confident ones.
+
+    r0_central, r1_central: `[..., H]` predicted rewards over the central (uncropped) window.
+    A pair is kept when max(P, 1 - P) >= threshold.
+    """
+    with torch.no_grad():
+        p_second = torch.sigmoid(r1_central.sum(-1) - r0_central.sum(-1))
+        label = (p_second > 0.5).float()
+        confident = torch.maximum(p_second, 1 - p_second) >= threshold
+    return label, confident.float()

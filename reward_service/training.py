@@ -1,0 +1,233 @@
+"""One feedback round of reward training: CE on labels + triplet + action distance (eq. 5), or SURF.
+
+Every member sees its own shuffle of the labels and the member losses are summed, as in
+B-Pref; the ensemble runs as one batched module.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from zenpref.common.config import RewardConfig
+from zenpref.common.reward_model import RewardEnsemble
+from zenpref.reward_service.bank import TrajectoryBank
+from zenpref.reward_service.losses import (
+    action_distance_loss,
+    preference_accuracy,
+    preference_loss,
+    triplet_loss,
+)
+from zenpref.reward_service.pairs import PairSet
+from zenpref.reward_service.surf import crop_masks, pseudo_labels
+
+
+@dataclass
+class RoundStats:
+    epochs: int = 0
+    steps: int = 0
+    skipped_steps: int = 0
+    accuracy: float = float("nan")
+    labels: int = 0
+    losses: dict[str, float] = field(default_factory=dict)
+
+    def metrics(self) -> dict[str, float]:
+        out = {f"reward/{name}": value for name, value in self.losses.items()}
+        out.update(
+            {
+                "reward/accuracy": self.accuracy,
+                "reward/epochs": self.epochs,
+                "reward/train_steps": self.steps,
+                "reward/skipped_steps": self.skipped_steps,
+            }
+        )
+        return out
+
+
+class RewardTrainer:
+    def __init__(self, model: RewardEnsemble, cfg: RewardConfig, rng: np.random.Generator) -> None:
+        self.model, self.cfg, self.rng = model, cfg, rng
+        self.opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+        self.members = model.members
+
+    # --- the objective -------------------------------------------------------------------
+    def loss_terms(
+        self, sa0: torch.Tensor, sa1: torch.Tensor, label: torch.Tensor, bank: TrajectoryBank
+    ) -> tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor]:
+        """Each term of eq. 5, member-averaged, for per-member batches `[E, B, H, D]`."""
+        cfg = self.cfg
+        r0, _ = self.model.per_member(sa0)
+        r1, _ = self.model.per_member(sa1)
+        terms = {"ce_loss": preference_loss(r0, r1, label)}
+        if cfg.triplet_weight > 0:
+            terms["triplet_loss"] = self._triplet(r0, r1, label, bank, sa0.shape[1], sa0.shape[2])
+        if cfg.ad_weight > 0:
+            terms["ad_loss"] = self._action_distance(bank)
+        return terms, r0, r1
+
+    def _triplet(
+        self,
+        r0: torch.Tensor,
+        r1: torch.Tensor,
+        label: torch.Tensor,
+        bank: TrajectoryBank,
+        batch: int,
+        length: int,
+    ) -> torch.Tensor:
+        # Anchors: unlabeled segments from the bank (assumption 1: the agent's own recent
+        # trajectories count as preferred); one anchor per labelled pair, shared by members.
+        _, anchors = bank.sample_segments(batch, length, self.rng)
+        ra = self.model(torch.from_numpy(anchors))  # [E, B, H]
+        strict = label != 0.5  # an "equal" pair has no preferred segment
+        second = (label > 0.5).unsqueeze(-1)
+        positive = torch.where(second, r1, r0)
+        negative = torch.where(second, r0, r1)
+        if not bool(strict.any()):
+            return ra.sum() * 0.0
+        return triplet_loss(
+            ra[strict],
+            positive[strict],
+            negative[strict],
+            self.cfg.triplet_margin,
+            squared_negative=self.cfg.triplet_squared_negative,
+        )
+
+    def _action_distance(self, bank: TrajectoryBank) -> torch.Tensor:
+        cfg = self.cfg
+        sa_i, sa_j, gap = bank.sample_state_pairs(
+            cfg.ad_batch, cfg.ad_recent_episodes, cfg.ad_max_gap, self.rng
+        )
+        _, e_i = self.model.forward_with_embedding(torch.from_numpy(sa_i))
+        _, e_j = self.model.forward_with_embedding(torch.from_numpy(sa_j))
+        target = torch.from_numpy(gap / cfg.ad_gap_scale).expand(self.members, -1)
+        return action_distance_loss(e_i, e_j, target)
+
+    def _step(self, terms: dict[str, torch.Tensor]) -> bool:
+        cfg = self.cfg
+        weights = {
+            "ce_loss": cfg.ce_weight,
+            "triplet_loss": cfg.triplet_weight,
+            "ad_loss": cfg.ad_weight,
+            "surf_unlabeled_loss": cfg.surf_lambda,
+        }
+        total = sum(weights[name] * value for name, value in terms.items())
+        # Members' losses are summed (B-Pref); the terms above are member means.
+        total = total * self.members
+        if not torch.isfinite(total):
+            return False  # skip the step: a non-finite loss never reaches the weights
+        self.opt.zero_grad(set_to_none=True)
+        total.backward()
+        self.opt.step()
+        return True
+
+    # --- a round ---------------------------------------------------------------------------
+    def train(
+        self, pairs: PairSet, bank: TrajectoryBank, unlabeled: PairSet | None = None
+    ) -> RoundStats:
+        if len(pairs) == 0:
+            return RoundStats()
+        if self.cfg.surf:
+            assert unlabeled is not None
+            return self._train_surf(pairs, bank, unlabeled)
+        return self._train_epochs(pairs, bank)
+
+    def _member_batches(self, n: int) -> list[np.ndarray]:
+        """Per-member shuffles cut into minibatches: a list of index arrays `[E, B]`."""
+        order = np.stack([self.rng.permutation(n) for _ in range(self.members)])
+        size = self.cfg.batch_pairs
+        return [order[:, i : i + size] for i in range(0, n, size)]
+
+    def _train_epochs(self, pairs: PairSet, bank: TrajectoryBank) -> RoundStats:
+        stats = RoundStats(labels=len(pairs))
+        for epoch in range(self.cfg.max_epochs):
+            sums: dict[str, float] = {}
+            correct = counted = 0.0
+            for idx in self._member_batches(len(pairs)):
+                label = torch.from_numpy(pairs.label[idx])
+                terms, r0, r1 = self.loss_terms(
+                    torch.from_numpy(pairs.sa0[idx]), torch.from_numpy(pairs.sa1[idx]), label, bank
+                )
+                strict = float((label != 0.5).sum())
+                correct += float(preference_accuracy(r0.detach(), r1.detach(), label)) * strict
+                counted += strict
+                stats.steps += 1
+                if not self._step(terms):
+                    stats.skipped_steps += 1
+                for name, value in terms.items():
+                    sums[name] = sums.get(name, 0.0) + float(value.detach())
+            batches = math.ceil(len(pairs) / self.cfg.batch_pairs)
+            stats.losses = {name: total / batches for name, total in sums.items()}
+            stats.epochs = epoch + 1
+            stats.accuracy = correct / counted if counted else float("nan")
+            if stats.accuracy > self.cfg.early_stop_accuracy:
+                break  # B-Pref stops once training accuracy passes 97 %
+        return stats
+
+    def _train_surf(self, pairs: PairSet, bank: TrajectoryBank, unlabeled: PairSet) -> RoundStats:
+        """SURF: cropped CE on labels plus confident pseudo-labels; no early stop."""
+        cfg = self.cfg
+        stats = RoundStats(labels=len(pairs))
+        iterations = math.ceil(cfg.max_epochs * len(pairs) / cfg.batch_pairs)
+        labelled = _Cycle(len(pairs), cfg.batch_pairs, self.members, self.rng)
+        u_batch = cfg.batch_pairs * cfg.surf_mu
+        unl = _Cycle(len(unlabeled), u_batch, self.members, self.rng) if len(unlabeled) else None
+        stored, base, window = pairs.length, cfg.segment, cfg.surf_crop_window
+        sums: dict[str, float] = {}
+        correct = counted = 0.0
+        for _ in range(iterations):
+            idx = labelled.next()
+            label = torch.from_numpy(pairs.label[idx])
+            r0, _ = self.model.per_member(torch.from_numpy(pairs.sa0[idx]))
+            r1, _ = self.model.per_member(torch.from_numpy(pairs.sa1[idx]))
+            m0, m1 = crop_masks(tuple(idx.shape), stored, base, window, self.rng)
+            terms = {"ce_loss": preference_loss(r0 * m0, r1 * m1, label)}
+            strict = float((label != 0.5).sum())
+            correct += float(preference_accuracy(r0.detach(), r1.detach(), label)) * strict
+            counted += strict
+            if unl is not None:
+                uidx = unl.next()
+                u0, _ = self.model.per_member(torch.from_numpy(unlabeled.sa0[uidx]))
+                u1, _ = self.model.per_member(torch.from_numpy(unlabeled.sa1[uidx]))
+                central = slice(window, stored - window)
+                target, confident = pseudo_labels(
+                    u0[..., central], u1[..., central], cfg.surf_threshold
+                )
+                um0, um1 = crop_masks(tuple(uidx.shape), stored, base, window, self.rng)
+                logits = torch.stack([(u0 * um0).sum(-1), (u1 * um1).sum(-1)], -1)
+                log_p = torch.log_softmax(logits, -1)
+                ce = -(log_p[..., 1] * target + log_p[..., 0] * (1 - target))
+                terms["surf_unlabeled_loss"] = (ce * confident).mean()
+                sums["surf_confident_fraction"] = sums.get("surf_confident_fraction", 0.0) + float(
+                    confident.mean()
+                )
+            stats.steps += 1
+            if not self._step(terms):
+                stats.skipped_steps += 1
+            for name, value in terms.items():
+                sums[name] = sums.get(name, 0.0) + float(value.detach())
+        stats.epochs = cfg.max_epochs
+        stats.losses = {name: total / max(iterations, 1) for name, total in sums.items()}
+        stats.accuracy = correct / counted if counted else float("nan")
+        return stats
+
+
+class _Cycle:
+    """Per-member shuffled minibatches that reshuffle when a pass ends (SURF's iteration)."""
+
+    def __init__(self, n: int, size: int, members: int, rng: np.random.Generator) -> None:
+        self.n, self.size, self.members, self.rng = n, size, members, rng
+        self._reshuffle()
+
+    def _reshuffle(self) -> None:
+        self.order = np.stack([self.rng.permutation(self.n) for _ in range(self.members)])
+        self.pos = 0
+
+    def next(self) -> np.ndarray:
+        if self.pos >= self.n:
+            self._reshuffle()
+        idx = self.order[:, self.pos : self.pos + self.size]
+        self.pos += self.size
+        return idx

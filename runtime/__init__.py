@@ -1,0 +1,1 @@
+"""Wiring: the CLI, the serial driver, the topology and the launcher of the roles."""

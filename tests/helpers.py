@@ -1,0 +1,55 @@
+"""Builders of small, real test data shared by the test modules (no fakes of the system's parts)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from zenpref.common.types import Experience, TrajectoryChunk
+
+
+def experience(
+    episode_id: str = "a/0/0",
+    start: int = 0,
+    length: int = 10,
+    obs_dim: int = 3,
+    act_dim: int = 2,
+    end: bool = False,
+    terminated: bool = False,
+    seed: int = 0,
+    actor_id: str = "a",
+    seq: int = 0,
+    policy_version: int = 0,
+) -> Experience:
+    rng = np.random.default_rng(seed)
+    term = np.zeros(length, bool)
+    trunc = np.zeros(length, bool)
+    if end:
+        (term if terminated else trunc)[-1] = True
+    return Experience(
+        actor_id=actor_id,
+        episode_id=episode_id,
+        step_index=start,
+        seq=seq,
+        policy_version=np.full(length, policy_version, np.int64),
+        obs=rng.normal(size=(length, obs_dim)).astype(np.float32),
+        action=rng.uniform(-1, 1, size=(length, act_dim)).astype(np.float32),
+        next_obs=rng.normal(size=(length, obs_dim)).astype(np.float32),
+        terminated=term,
+        truncated=trunc,
+    )
+
+
+def chunk(exp: Experience, rewards: np.ndarray | None = None) -> TrajectoryChunk:
+    rewards = (
+        np.zeros(exp.length, np.float32) if rewards is None else np.asarray(rewards, np.float32)
+    )
+    return TrajectoryChunk(exp, rewards, np.zeros(exp.length, np.float32))
+
+
+def episode_chunks(episode_id: str, length: int, chunk_len: int, **kw) -> list[Experience]:
+    """One episode cut into consecutive chunks, the last one ending it."""
+    out = []
+    for i, start in enumerate(range(0, length, chunk_len)):
+        n = min(chunk_len, length - start)
+        out.append(experience(episode_id, start, n, end=start + n >= length, seed=i, **kw))
+    return out

@@ -1,0 +1,75 @@
+"""The serial driver: deterministic for a seed, and it learns on the smoke preset."""
+
+import json
+
+import numpy as np
+import pytest
+
+from zenpref.common.envs import make_env
+from zenpref.common.metrics import read_metrics
+from zenpref.common.presets import resolve
+from zenpref.runtime.serial import run_serial
+
+
+def random_policy_return(task, episodes, seed):
+    env = make_env(task, seed)
+    rng = np.random.default_rng(seed)
+    returns = []
+    for _ in range(episodes):
+        env.reset()
+        total = 0.0
+        while True:
+            r = env.step(rng.uniform(-1, 1, env.spec.act_dim))
+            total += r.reward
+            if r.terminated or r.truncated:
+                break
+        returns.append(total)
+    return float(np.mean(returns))
+
+
+def test_same_seed_gives_the_same_run(tmp_path):
+    cfg = resolve("smoke", "ours", ["schedule.total_env_steps=2200", "schedule.eval_every=1100"])
+    a = run_serial(cfg, tmp_path / "a")
+    b = run_serial(cfg, tmp_path / "b")
+    assert [e.returns for e in a.evals] == [e.returns for e in b.evals]
+    assert a.labels == b.labels > 0 and a.reward_version == b.reward_version >= 2
+
+    def timeless(run_dir):
+        return [
+            {k: v for k, v in r.items() if k != "time"}
+            for r in read_metrics(run_dir / "metrics.jsonl")
+        ]
+
+    assert timeless(a.run_dir) == timeless(b.run_dir)
+
+
+def test_refuses_to_write_into_a_used_run_directory(tmp_path):
+    (tmp_path / "used").mkdir()
+    (tmp_path / "used" / "metrics.jsonl").write_text("{}\n")
+    with pytest.raises(FileExistsError):
+        run_serial(resolve("smoke", "ours"), tmp_path / "used")
+
+
+@pytest.mark.slow
+def test_smoke_preset_learns_from_scripted_preferences(tmp_path):
+    """`ours` with the oracle teacher on Pendulum ends well above a random policy.
+
+    Pendulum returns lie in about [-1600, 0]; a uniform random policy scores about -1200.
+    A policy that swings up and balances scores above -400. The margin asked for, 500 above
+    random, is far outside seed-to-seed noise of a random policy (+-100 over 5 episodes) and
+    well inside what the run reaches (about -160 in 12k steps, measured on this preset).
+    """
+    cfg = resolve("smoke", "ours")
+    result = run_serial(cfg, tmp_path / "run")
+    baseline = random_policy_return(cfg.env.task, 20, seed=99)
+    final = result.evals[-1].true_return
+    assert result.labels == cfg.reward.max_feedback
+    assert result.reward_version == cfg.reward.max_feedback // cfg.reward.queries_per_round
+    assert final > baseline + 500, (final, baseline)
+    config = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert config["method"] == "ours" and config["preset"] == "smoke"
+    records = read_metrics(tmp_path / "run" / "metrics.jsonl")
+    reward_records = [r for r in records if r["role"] == "reward"]
+    assert {"reward/ce_loss", "reward/triplet_loss", "reward/ad_loss", "reward/accuracy"} <= set(
+        reward_records[-1]
+    )
