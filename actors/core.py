@@ -55,8 +55,10 @@ class ActorCore:
         policy_cfg: SACConfig,
         seed: int,
         record_physics: bool = False,
+        incarnation: int = 0,
     ) -> None:
         self.actor_id, self.cfg = actor_id, cfg
+        self.incarnation = incarnation
         seeds = np.random.SeedSequence(seed).generate_state(cfg.envs + 2)
         self.streams = [
             _Stream(make_env(env_cfg.task, int(s), env_cfg.metaworld_mode), index)
@@ -132,7 +134,7 @@ class ActorCore:
         rows = stream.rows
         experience = Experience(
             actor_id=self.actor_id,
-            episode_id=f"{self.actor_id}/{stream.index}/{stream.episode}",
+            episode_id=f"{self.actor_id}/{self.incarnation:x}/{stream.index}/{stream.episode}",
             step_index=stream.start,
             seq=self.seq,
             policy_version=np.asarray(rows["version"], np.int64),
@@ -141,6 +143,7 @@ class ActorCore:
             next_obs=np.asarray(rows["next_obs"], np.float32),
             terminated=np.asarray(rows["terminated"], bool),
             truncated=np.asarray(rows["truncated"], bool),
+            incarnation=self.incarnation,
         )
         chunk = TrajectoryChunk(
             experience=experience,

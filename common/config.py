@@ -55,6 +55,8 @@ class ActorConfig:
     """Environments per actor process, stepped together with one batched policy call."""
     chunk_steps: int = 50
     """Transitions per published trajectory chunk (an episode end also closes a chunk)."""
+    max_policy_lag: int = 0
+    """Wait for newer weights when this many policy versions behind the learner (0: never)."""
 
 
 @dataclass(frozen=True)
@@ -86,6 +88,8 @@ class LearnerConfig:
     """SAC updates per env step (B-Pref: 1)."""
     publish_every: int = 1
     """Publish policy weights every this many updates."""
+    max_steps_ahead: int = 1000
+    """Flow control: how many env steps the actors may run ahead of the updates."""
     relabel_chunk: int = 16384
     reward_source: str = "model"
     """model: the learned reward; env: the environment's reward (the sac-gt baseline only)."""

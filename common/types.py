@@ -33,6 +33,8 @@ class Experience:
     truncated: np.ndarray
     # Only the sac-gt baseline fills this (see `with_env_reward`); None everywhere else.
     env_reward: np.ndarray | None = None
+    # Which start of the actor process made it: seq numbers count from 0 in each incarnation.
+    incarnation: int = 0
 
     @property
     def length(self) -> int:

@@ -38,6 +38,4 @@ def load_arrays(module: nn.Module, arrays: dict[str, np.ndarray]) -> None:
             )
     if not all_finite(arrays):
         raise WeightsError("weights contain NaN or inf")
-    module.load_state_dict(
-        {k: torch.from_numpy(np.asarray(v, np.float32)) for k, v in arrays.items()}
-    )
+    module.load_state_dict({k: torch.tensor(np.asarray(v, np.float32)) for k, v in arrays.items()})

@@ -12,6 +12,7 @@ import torch
 
 from zenpref.common.config import LearnerConfig, RewardConfig, ScheduleConfig
 from zenpref.common.envs import EnvSpec
+from zenpref.common.flow import SamplesPerInsertLimiter
 from zenpref.common.reward_model import RewardEnsemble
 from zenpref.common.types import REWARD_VERSION_ENV, REWARD_VERSION_NONE, Experience
 from zenpref.common.weights import load_arrays, module_arrays
@@ -44,6 +45,12 @@ class LearnerCore:
         self.reward_model.requires_grad_(False)
         self.reward_version = REWARD_VERSION_ENV if self.env_reward else REWARD_VERSION_NONE
         self.entropy_stats = RunningMeanStd()
+        self.limiter = SamplesPerInsertLimiter(
+            ratio=cfg.updates_per_step,
+            seed_steps=schedule.seed_steps,
+            slack=cfg.max_steps_ahead,
+            total=schedule.total_env_steps,
+        )
         self.env_steps = 0
         self.updates = 0
         self.policy_version = 0
@@ -104,10 +111,9 @@ class LearnerCore:
 
     def updates_owed(self) -> int:
         """Updates due so far: updates_per_step per env step beyond the seed steps."""
-        if self.phase == "seed" or len(self.buffer) < 2:
+        if len(self.buffer) < 2:
             return 0
-        due = int((self.env_steps - self.schedule.seed_steps) * self.cfg.updates_per_step)
-        return max(0, due - self.updates)
+        return self.limiter.updates_allowed(self.env_steps, self.updates)
 
     def update(self) -> dict[str, float]:
         metrics = self._gradient_step(self.updates)

@@ -138,6 +138,14 @@ class RewardCore:
             self.labels += 1
         return True
 
+    def drop(self, query_id: str) -> None:
+        """Give up on a query (the oracle never saw its segments); it is not counted."""
+        self.pending.pop(query_id, None)
+
+    @property
+    def round_open(self) -> bool:
+        return bool(self.pending)
+
     def finish_round(self) -> RoundStats:
         """Close the round (unanswered queries are dropped, not counted) and train."""
         self.pending.clear()

@@ -8,24 +8,18 @@ from pathlib import Path
 
 import typer
 
-from zenpref.common.config import ConfigError, ExperimentConfig
+from zenpref.common.config import METHODS, ConfigError, ExperimentConfig
 from zenpref.common.presets import PRESETS, resolve
+from zenpref.runtime import cli_bench, cli_roles
+from zenpref.runtime.cli_common import SET_HELP, fail
 
 app = typer.Typer(
     add_completion=False,
     no_args_is_help=True,
     help="zenpref: preference-based RL (PEBBLE + unlabeled-data losses) over Eclipse Zenoh.",
 )
-
 PRESET_HELP = f"Preset: {', '.join(PRESETS)}."
-SET_HELP = (
-    "Override a config field, SECTION.FIELD=VALUE (repeatable), e.g. reward.max_feedback=200."
-)
-
-
-def fail(message: str, code: int = 2) -> None:
-    typer.secho(f"zenpref: {message}", err=True, fg=typer.colors.RED)
-    raise typer.Exit(code)
+METHOD_HELP = f"Method: {', '.join(METHODS)}."
 
 
 def build_config(
@@ -38,7 +32,7 @@ def build_config(
         return resolve(preset, method, overrides, seed=seed, name=name or f"{preset}-{method}")
     except ConfigError as err:
         fail(str(err))
-        raise  # unreachable; keeps type checkers content
+        raise  # unreachable: fail() exits
 
 
 def default_run_dir(cfg: ExperimentConfig) -> Path:
@@ -48,78 +42,85 @@ def default_run_dir(cfg: ExperimentConfig) -> Path:
 @app.command()
 def run(
     preset: str = typer.Option("smoke", help=PRESET_HELP),
-    method: str = typer.Option("ours", help="sac-gt, pebble, triplet, ad, ours or surf."),
+    method: str = typer.Option("ours", help=METHOD_HELP),
     seed: int = typer.Option(None, help="Experiment seed (default: the preset's)."),
     steps: int = typer.Option(None, help="Total env steps (default: the preset's)."),
     sets: list[str] = typer.Option([], "--set", help=SET_HELP),
-    run_dir: Path = typer.Option(
-        None, help="Where to write the run (default: runs/NAME-sSEED-TIME)."
+    run_dir: Path = typer.Option(None, help="Run directory (default: runs/NAME-sSEED-TIME)."),
+    name: str = typer.Option(None, help="Run name, the Zenoh key space (default: PRESET-METHOD)."),
+    serial: bool = typer.Option(False, help="Run every role's core in this process, in lock-step."),
+    actors: int = typer.Option(1, min=1, help="Actor processes."),
+    listen: str = typer.Option(
+        None, help="Endpoint to listen on, e.g. tcp/0.0.0.0:7447, so that remote actors can join."
     ),
-    name: str = typer.Option(None, help="Run name (default: PRESET-METHOD)."),
-    serial: bool = typer.Option(False, help="Run every role in this process, in lock-step."),
+    timeout: float = typer.Option(None, help="Give up after this many seconds."),
 ) -> None:
-    """Run an experiment: every role, on this machine."""
+    """Run an experiment: one process per role on this machine, over loopback Zenoh."""
     cfg = build_config(preset, method, seed, steps, sets, name)
     directory = run_dir or default_run_dir(cfg)
-    if not serial:
-        fail("the distributed runtime is not built yet; use --serial")
-    from zenpref.runtime.serial import run_serial
-
-    typer.echo(
-        f"zenpref: {cfg.method} on {cfg.env.task}, {cfg.schedule.total_env_steps} env steps, serial"
-    )
+    how = "serial, one process" if serial else f"{actors} actor(s), one process per role"
+    steps_text = f"{cfg.schedule.total_env_steps:,} env steps"
+    typer.echo(f"zenpref: {cfg.method} on {cfg.env.task}, {steps_text}, {how}")
+    finished = True
     try:
-        result = run_serial(cfg, directory, progress=typer.echo)
+        if serial:
+            from zenpref.runtime.serial import run_serial
+
+            result = run_serial(cfg, directory, progress=typer.echo)
+            final = result.evals[-1].true_return if result.evals else float("nan")
+        else:
+            from zenpref.runtime.launcher import launch
+
+            result = launch(
+                cfg, directory, actors=actors, listen=listen, progress=typer.echo, timeout_s=timeout
+            )
+            final = result.evals[-1]["eval/true_return"] if result.evals else float("nan")
+            finished = result.finished
     except FileExistsError as err:
         fail(str(err))
-    final = result.evals[-1].true_return if result.evals else float("nan")
+    from zenpref.runtime.curves import plot_learning_curve
+
+    figure = plot_learning_curve(Path(directory), f"{cfg.method} on {cfg.env.task}")
+    outcome = "done" if finished else "stopped"
     typer.echo(
-        f"done in {result.wall_s:.0f}s: {result.env_steps} env steps, {result.updates} updates, "
-        f"{result.labels} labels, final eval return {final:.1f}\nrun directory: {directory}"
+        f"{outcome} in {result.wall_s:.0f}s: {result.env_steps:,} env steps, {result.updates:,} "
+        f"updates, {result.labels} labels, final eval return {final:.1f}"
     )
+    typer.echo(f"run directory: {directory}")
+    if figure is not None:
+        typer.echo(f"learning curve: {figure}")
+    if not finished:
+        typer.echo(
+            f"the run did not finish; the role logs are in {Path(directory) / 'logs'}", err=True
+        )
+        raise typer.Exit(1)
 
 
 @app.command()
 def config(
     preset: str = typer.Option("smoke", help=PRESET_HELP),
-    method: str = typer.Option("ours"),
+    method: str = typer.Option("ours", help=METHOD_HELP),
     seed: int = typer.Option(None),
     sets: list[str] = typer.Option([], "--set", help=SET_HELP),
 ) -> None:
-    """Print the resolved config as JSON (what a run would use)."""
+    """Print the resolved config as JSON: what a run with these options would use."""
     typer.echo(build_config(preset, method, seed, None, sets, None).to_json())
 
 
-bench_app = typer.Typer(no_args_is_help=True, help="Benchmarks and measurements (figures only).")
-app.add_typer(bench_app, name="bench")
+@app.command()
+def presets() -> None:
+    """List the presets and methods."""
+    for preset_name in PRESETS:
+        cfg = resolve(preset_name, "ours")
+        typer.echo(
+            f"{preset_name:16s} {cfg.env.task:24s} {cfg.schedule.total_env_steps:>9,} steps, "
+            f"{cfg.reward.max_feedback:>6,} labels"
+        )
+    typer.echo(f"methods: {', '.join(METHODS)}")
 
 
-def print_rows(rows: list[dict], as_json: bool) -> None:
-    import json
-
-    if as_json:
-        typer.echo(json.dumps(rows, indent=2))
-        return
-    columns = list(dict.fromkeys(key for row in rows for key in row))
-    typer.echo(" | ".join(columns))
-    for row in rows:
-        typer.echo(" | ".join(str(row.get(c, "")) for c in columns))
-
-
-@bench_app.command("losses")
-def bench_losses(
-    preset: str = typer.Option("quadruped-walk", help=PRESET_HELP),
-    episodes: int = typer.Option(20, help="Random-policy episodes in the bank."),
-    labels: int = typer.Option(200, help="Scripted-oracle labels to train on."),
-    epochs: int = typer.Option(20),
-    seed: int = typer.Option(0),
-    threads: int = typer.Option(2),
-    json_out: bool = typer.Option(False, "--json", help="Print JSON instead of a table."),
-) -> None:
-    """Magnitudes of the CE, triplet and action-distance terms under several AD scalings."""
-    from zenpref.bench.losses import measure
-
-    print_rows(measure(preset, episodes, labels, epochs, seed, threads), json_out)
+cli_roles.register(app)
+cli_bench.register(app)
 
 
 def main() -> None:

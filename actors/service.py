@@ -1,0 +1,125 @@
+"""The actor's service shell: policy weights and flow in, trajectory chunks and metrics out."""
+
+from __future__ import annotations
+
+import logging
+import time
+import zlib
+
+import torch
+
+from zenpref.actors.core import ActorCore
+from zenpref.common import wire
+from zenpref.common.bus import Bus, Every
+from zenpref.common.config import ExperimentConfig
+from zenpref.common.flow import may_send
+from zenpref.common.weights import WeightsError
+from zenpref.common.zenoh_config import BusSettings
+
+log = logging.getLogger("zenpref.actor")
+
+
+def actor_seed(seed: int, actor_id: str) -> int:
+    """Each actor's streams differ, and the same actor id reproduces its own."""
+    return (seed * 1_000_003 + zlib.crc32(actor_id.encode())) % 2**31
+
+
+def eval_steps(cfg: ExperimentConfig) -> list[int]:
+    every, total = cfg.schedule.eval_every, cfg.schedule.total_env_steps
+    return list(range(every, total + 1, every))
+
+
+def run_actor(
+    cfg: ExperimentConfig,
+    settings: BusSettings,
+    actor_id: str,
+    evaluator: bool = False,
+    threads: int = 1,
+) -> None:
+    torch.set_num_threads(threads)
+    core = ActorCore(
+        actor_id,
+        cfg.env,
+        cfg.actor,
+        cfg.learner.sac,
+        actor_seed(cfg.seed, actor_id),
+        incarnation=time.time_ns(),
+    )
+    spec = core.spec
+    pending_evals = eval_steps(cfg) if evaluator else []
+    with Bus(settings, cfg.name, "actor", actor_id) as bus:
+        out = bus.publisher(bus.keys.traj(actor_id))
+        policy = bus.latest(bus.keys.policy_weights, lambda p: wire.decode_weights(p, "policy"))
+        flow_in = bus.latest(bus.keys.flow, wire.decode_flow)
+        flow: wire.Flow | None = None
+        sent = chunks_sent = 0
+        waited = 0.0
+        heartbeat = Every(2.0)
+        rate_steps, rate_time = 0, time.monotonic()
+        log.info("actor %s up: %s, %d envs", actor_id, spec.task, cfg.actor.envs)
+        while not bus.stop_requested:
+            weights = policy.poll()
+            if weights is not None:
+                try:
+                    core.set_policy(weights.arrays, weights.version)
+                except WeightsError as err:
+                    bus.rejections.add("weights", f"policy v{weights.version}: {err}")
+            flow = flow_in.poll() or flow
+            if flow is None:  # the learner is not up yet
+                time.sleep(0.01)
+                continue
+            if (
+                pending_evals
+                and flow.received >= pending_evals[0]
+                and (pending_evals[0] < cfg.schedule.total_env_steps or flow.done)
+            ):
+                step_mark = pending_evals.pop(0)
+                result = core.evaluate(cfg.schedule.eval_episodes, step_mark)
+                bus.publish_metrics(
+                    step_mark,
+                    flow.labels,
+                    {
+                        "eval/true_return": result.true_return,
+                        "eval/success_rate": result.success_rate,
+                        "eval/episodes": result.episodes,
+                        "policy_version": result.policy_version,
+                        "reward_version": flow.reward_version,
+                    },
+                )
+                continue
+            lagging = cfg.actor.max_policy_lag > 0 and (
+                flow.policy_version - core.policy_version > cfg.actor.max_policy_lag
+            )
+            if (
+                flow.done
+                or lagging
+                or not may_send(
+                    flow.received, flow.allowance, sent, flow.per_actor.get(actor_id, 0)
+                )
+            ):
+                time.sleep(0.002)
+                waited += 0.002
+                continue
+            for chunk in core.step():
+                out.put(wire.encode_trajectory(chunk))
+                sent += chunk.experience.length
+                chunks_sent += 1
+            if heartbeat():
+                now = time.monotonic()
+                rate = (core.env_steps - rate_steps) / max(now - rate_time, 1e-9)
+                rate_steps, rate_time = core.env_steps, now
+                bus.publish_metrics(
+                    flow.received,
+                    flow.labels,
+                    {
+                        "actor/env_steps": core.env_steps,
+                        "actor/env_steps_per_s": rate,
+                        "actor/chunks_sent": chunks_sent,
+                        "actor/episodes": core.episodes_done,
+                        "actor/waiting_s": waited,
+                        "policy_version": core.policy_version,
+                        "reward_version": flow.reward_version,
+                    },
+                )
+        log.info("actor %s stopping: %s", actor_id, bus.stop_reason)
+    core.close()

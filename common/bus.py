@@ -1,0 +1,290 @@
+"""A role's service shell on Zenoh: session, reliable inboxes, latest values, liveliness, metrics.
+
+Nothing here blocks a Zenoh callback: reliable subscriptions use a FIFO channel drained by a
+pump thread that decodes off the Zenoh threads into a bounded queue; weights and flow use a
+ring of one (only the newest matters); queryables answer from stored bytes.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import Counter, deque
+from collections.abc import Callable
+from typing import Any, Generic, TypeVar
+
+import zenoh
+
+from zenpref.common import wire
+from zenpref.common.metrics import record
+from zenpref.common.zenoh_config import BusSettings, zenoh_config
+
+T = TypeVar("T")
+log = logging.getLogger("zenpref.bus")
+
+
+class Rejections:
+    """Counts rejected messages by reason, thread-safely; their totals go into the metrics."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self.by_reason: Counter[str] = Counter()
+        self.last_detail = ""
+
+    def add(self, reason: str, detail: str) -> None:
+        with self._lock:
+            self.by_reason[reason] += 1
+            self.last_detail = detail[:200]
+        log.warning("rejected a message: %s", detail[:200])
+
+    @property
+    def total(self) -> int:
+        with self._lock:
+            return sum(self.by_reason.values())
+
+    def fields(self) -> dict[str, int]:
+        with self._lock:
+            out = {f"wire/rejected_{reason}": n for reason, n in self.by_reason.items()}
+            out["wire/rejected"] = sum(self.by_reason.values())
+            return out
+
+
+class Inbox(Generic[T]):
+    """A reliable subscription: FIFO channel -> pump thread (decode, validate) -> bounded queue.
+
+    When the queue is full the pump waits, the FIFO channel fills and Zenoh's BLOCK
+    congestion control holds the publishers back: nothing is dropped on the way.
+    """
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        key: str,
+        decode: Callable[[bytes], T],
+        rejections: Rejections,
+        capacity: int = 20_000,
+    ) -> None:
+        self.key, self.capacity = key, capacity
+        self.received = 0
+        self._items: deque[T] = deque()
+        self._cond = threading.Condition()
+        self._decode, self._rejections = decode, rejections
+        self._sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(capacity))
+        self._thread = threading.Thread(target=self._pump, args=(self._sub.handler,), daemon=True)
+        self._thread.start()
+
+    def _pump(self, handler: Any) -> None:
+        while True:
+            try:
+                sample = handler.recv()
+            except zenoh.ZError:
+                return  # the subscriber was undeclared
+            self.received += 1
+            try:
+                item = self._decode(sample.payload.to_bytes())
+            except wire.WireError as err:
+                self._rejections.add(err.reason, f"{sample.key_expr}: {err}")
+                continue
+            except Exception as err:  # a decoder bug must not kill the pump either
+                self._rejections.add("decode", f"{sample.key_expr}: {type(err).__name__}: {err}")
+                continue
+            with self._cond:
+                while len(self._items) >= self.capacity:
+                    self._cond.wait(0.1)
+                self._items.append(item)
+                self._cond.notify_all()
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def drain(self, limit: int = 1_000_000) -> list[T]:
+        with self._cond:
+            count = min(limit, len(self._items))
+            out = [self._items.popleft() for _ in range(count)]
+            self._cond.notify_all()
+        return out
+
+    def wait(self, timeout: float) -> bool:
+        """Block up to `timeout` until an item is queued; True if one is."""
+        with self._cond:
+            if not self._items:
+                self._cond.wait(timeout)
+            return bool(self._items)
+
+    def close(self) -> None:
+        self._sub.undeclare()
+        self._thread.join(timeout=2.0)
+
+
+class Latest(Generic[T]):
+    """The newest value on a key (ring of one), fetched at once from its publisher's queryable."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        key: str,
+        decode: Callable[[bytes], T],
+        rejections: Rejections,
+    ) -> None:
+        self.key, self._session = key, session
+        self._decode, self._rejections = decode, rejections
+        self._sub = session.declare_subscriber(key, zenoh.handlers.RingChannel(1))
+        self._fetched: T | None = None
+        self.fetch()
+
+    def fetch(self, timeout: float = 1.0) -> T | None:
+        """Ask the publisher's queryable for the current value (late joiners start here)."""
+        for reply in self._session.get(self.key, timeout=timeout):
+            if reply.ok is not None:
+                value = self._accept(reply.ok.payload.to_bytes(), str(reply.ok.key_expr))
+                if value is not None:
+                    self._fetched = value
+        return self._fetched
+
+    def _accept(self, payload: bytes, key: str) -> T | None:
+        try:
+            return self._decode(payload)
+        except wire.WireError as err:
+            self._rejections.add(err.reason, f"{key}: {err}")
+        return None
+
+    def poll(self) -> T | None:
+        """The newest value since the last poll, or None."""
+        value, self._fetched = self._fetched, None
+        sample = self._sub.try_recv()
+        while sample is not None:
+            newer = self._accept(sample.payload.to_bytes(), str(sample.key_expr))
+            value = newer if newer is not None else value
+            sample = self._sub.try_recv()
+        return value
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+
+class LatestServer:
+    """Publishes a value reliably and answers queries on the same key with the newest one."""
+
+    def __init__(self, session: zenoh.Session, key: str) -> None:
+        self.key = key
+        self._payload: bytes | None = None
+        self._pub = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+        self._queryable = session.declare_queryable(key, self._answer, complete=True)
+
+    def _answer(self, query: zenoh.Query) -> None:
+        payload = self._payload
+        if payload is not None:
+            query.reply(self.key, payload)
+
+    def put(self, payload: bytes) -> None:
+        self._payload = payload
+        self._pub.put(payload)
+
+    def close(self) -> None:
+        self._queryable.undeclare()
+        self._pub.undeclare()
+
+
+class Bus:
+    """One role instance on the bus: the session and everything it declared."""
+
+    def __init__(self, settings: BusSettings, run: str, role: str, instance: str) -> None:
+        self.keys = wire.Keys(run)
+        self.role, self.instance = role, instance
+        self.rejections = Rejections()
+        self.session = zenoh.open(zenoh_config(settings))
+        self._closables: list[Any] = []
+        self._token = self.session.liveliness().declare_token(self.keys.alive(role, instance))
+        self._metrics_pub = self.session.declare_publisher(
+            self.keys.metrics(role), congestion_control=zenoh.CongestionControl.BLOCK
+        )
+        self._control = self.session.declare_subscriber(
+            self.keys.control, zenoh.handlers.FifoChannel(64)
+        )
+        self.stop_reason: str | None = None
+
+    # --- declarations ------------------------------------------------------------------------
+    def inbox(self, key: str, decode: Callable[[bytes], T], capacity: int = 20_000) -> Inbox[T]:
+        box = Inbox(self.session, key, decode, self.rejections, capacity)
+        self._closables.append(box)
+        return box
+
+    def latest(self, key: str, decode: Callable[[bytes], T]) -> Latest[T]:
+        value = Latest(self.session, key, decode, self.rejections)
+        self._closables.append(value)
+        return value
+
+    def serve_latest(self, key: str) -> LatestServer:
+        server = LatestServer(self.session, key)
+        self._closables.append(server)
+        return server
+
+    def publisher(self, key: str) -> zenoh.Publisher:
+        """A reliable publisher: BLOCK, so data that must arrive is never dropped on the way."""
+        pub = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+        self._closables.append(pub)
+        return pub
+
+    # --- control and metrics ------------------------------------------------------------------
+    @property
+    def stop_requested(self) -> bool:
+        sample = self._control.try_recv()
+        while sample is not None:
+            try:
+                command, reason = wire.decode_control(sample.payload.to_bytes())
+            except wire.WireError as err:
+                self.rejections.add(err.reason, f"control: {err}")
+            else:
+                if command == "stop":
+                    self.stop_reason = reason or "stop"
+            sample = self._control.try_recv()
+        return self.stop_reason is not None
+
+    def send_stop(self, reason: str) -> None:
+        self.session.put(
+            self.keys.control,
+            wire.encode_control("stop", reason),
+            congestion_control=zenoh.CongestionControl.BLOCK,
+        )
+
+    def publish_metrics(
+        self, env_steps: int, labels: int, fields: dict[str, Any]
+    ) -> dict[str, Any]:
+        rec = record(
+            self.role,
+            env_steps,
+            labels,
+            {"instance": self.instance, **fields, **self.rejections.fields()},
+        )
+        self._metrics_pub.put(wire.encode_metrics(rec))
+        return rec
+
+    def close(self) -> None:
+        for item in reversed(self._closables):
+            try:
+                item.close() if hasattr(item, "close") else item.undeclare()
+            except Exception as err:  # closing must go on for the rest
+                log.debug("closing %r: %s", item, err)
+        self._token.undeclare()
+        self.session.close()
+
+    def __enter__(self) -> Bus:
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self.close()
+
+
+class Every:
+    """True once per `period` seconds: heartbeats and periodic publications."""
+
+    def __init__(self, period: float) -> None:
+        self.period, self._next = period, 0.0
+
+    def __call__(self) -> bool:
+        now = time.monotonic()
+        if now >= self._next:
+            self._next = now + self.period
+            return True
+        return False

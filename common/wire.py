@@ -1,0 +1,514 @@
+"""The wire: every key expression and every message zenpref sends, with encode and decode.
+
+Messages are msgpack maps carrying `"v"` (the schema version) and `"t"` (the type); numpy
+arrays travel as `{"dtype", "shape", "data"}` typed buffers. Decoding validates everything
+(version, type, fields, dtypes, shapes, finiteness, ranges, sizes) and raises `WireError`
+with a short `reason`; a role counts the rejection and carries on. See docs/protocol.md.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import msgpack
+import numpy as np
+
+from zenpref.common.types import (
+    Answer,
+    Experience,
+    Query,
+    SegmentRef,
+    TrajectoryChunk,
+    with_env_reward,
+)
+
+SCHEMA_VERSION = 1
+MAX_PAYLOAD_BYTES = 512 * 1024 * 1024
+MAX_CHUNK_STEPS = 100_000
+MAX_QUERIES = 100_000
+_NAME = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
+_ID = re.compile(r"^[A-Za-z0-9_.:/-]{1,200}$")
+
+
+class WireError(ValueError):
+    """A message that cannot be accepted; `reason` is a short code used in the metrics."""
+
+    def __init__(self, reason: str, detail: str) -> None:
+        super().__init__(f"{reason}: {detail}")
+        self.reason = reason
+
+
+# --- key expressions ---------------------------------------------------------------------------
+class Keys:
+    """The key space of one run: everything lives under `zenpref/<run>/`."""
+
+    def __init__(self, run: str) -> None:
+        if not _NAME.match(run):
+            raise ValueError(f"run name {run!r} must be 1-64 of letters, digits, '.', '_', '-'")
+        self.run = run
+        self.root = f"zenpref/{run}"
+
+    def traj(self, actor_id: str) -> str:
+        return f"{self.root}/traj/{check_name(actor_id, 'actor id')}"
+
+    @property
+    def traj_all(self) -> str:
+        return f"{self.root}/traj/*"
+
+    @property
+    def policy_weights(self) -> str:
+        return f"{self.root}/weights/policy"
+
+    @property
+    def reward_weights(self) -> str:
+        return f"{self.root}/weights/reward"
+
+    @property
+    def oracle(self) -> str:
+        return f"{self.root}/oracle"
+
+    def metrics(self, role: str) -> str:
+        return f"{self.root}/metrics/{check_name(role, 'role')}"
+
+    @property
+    def metrics_all(self) -> str:
+        return f"{self.root}/metrics/*"
+
+    def alive(self, role: str, instance: str) -> str:
+        return f"{self.root}/alive/{check_name(role, 'role')}/{check_name(instance, 'instance id')}"
+
+    @property
+    def alive_all(self) -> str:
+        return f"{self.root}/alive/**"
+
+    @property
+    def control(self) -> str:
+        return f"{self.root}/control"
+
+    @property
+    def flow(self) -> str:
+        return f"{self.root}/flow"
+
+    @property
+    def config(self) -> str:
+        return f"{self.root}/config"
+
+
+def check_name(name: str, what: str) -> str:
+    if not _NAME.match(name):
+        raise ValueError(f"{what} {name!r} must be 1-64 of letters, digits, '.', '_', '-'")
+    return name
+
+
+def parse_alive_key(key: str) -> tuple[str, str] | None:
+    """(role, instance) of a liveliness key, or None if it is not one."""
+    parts = str(key).split("/")
+    if len(parts) == 5 and parts[0] == "zenpref" and parts[2] == "alive":
+        return parts[3], parts[4]
+    return None
+
+
+# --- envelope and arrays ------------------------------------------------------------------------
+def _pack(kind: str, body: dict[str, Any]) -> bytes:
+    return msgpack.packb({"v": SCHEMA_VERSION, "t": kind, **body}, use_bin_type=True)
+
+
+def _unpack(payload: bytes, kind: str) -> dict[str, Any]:
+    if not isinstance(payload, bytes | bytearray | memoryview):
+        raise WireError("decode", f"payload is {type(payload).__name__}, not bytes")
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        raise WireError("size", f"{len(payload)} bytes is over the {MAX_PAYLOAD_BYTES} limit")
+    try:
+        msg = msgpack.unpackb(bytes(payload), raw=False, strict_map_key=True, use_list=True)
+    except Exception as err:  # msgpack raises several unrelated types on garbage
+        raise WireError("decode", f"not msgpack: {type(err).__name__}") from None
+    if not isinstance(msg, dict):
+        raise WireError("schema", f"message is a {type(msg).__name__}, not a map")
+    if msg.get("v") != SCHEMA_VERSION:
+        raise WireError("version", f"schema version {msg.get('v')!r}, expected {SCHEMA_VERSION}")
+    if msg.get("t") != kind:
+        raise WireError("type", f"message type {msg.get('t')!r}, expected {kind!r}")
+    return msg
+
+
+def pack_array(a: np.ndarray) -> dict[str, Any]:
+    a = np.ascontiguousarray(a)
+    return {"dtype": a.dtype.str, "shape": list(a.shape), "data": a.tobytes()}
+
+
+_DTYPES = {"<f4", "<f8", "<i8", "<i4", "|b1", "|u1"}
+
+
+def _array(
+    msg: dict, name: str, dtype: str, shape: tuple[int | None, ...], finite: bool = True
+) -> np.ndarray:
+    """Field `name` as an array of `dtype` whose shape matches `shape` (None: any size)."""
+    raw = _field(msg, name, dict)
+    try:
+        kind, dims, data = raw["dtype"], raw["shape"], raw["data"]
+    except KeyError as err:
+        raise WireError("schema", f"{name}: array lacks {err}") from None
+    if kind not in _DTYPES or kind != np.dtype(dtype).str:
+        raise WireError("dtype", f"{name}: dtype {kind!r}, expected {np.dtype(dtype).str!r}")
+    if not (isinstance(dims, list) and all(isinstance(d, int) and d >= 0 for d in dims)):
+        raise WireError("shape", f"{name}: shape {dims!r} is not a list of sizes")
+    if len(dims) != len(shape) or any(
+        want is not None and got != want for got, want in zip(dims, shape, strict=False)
+    ):
+        raise WireError("shape", f"{name}: shape {dims}, expected {list(shape)}")
+    if not isinstance(data, bytes) or len(data) != math.prod(dims) * np.dtype(kind).itemsize:
+        raise WireError(
+            "shape",
+            f"{name}: {len(data) if isinstance(data, bytes) else '?'} bytes do not fill {dims}",
+        )
+    array = np.frombuffer(data, dtype=kind).reshape(dims)
+    if finite and array.dtype.kind == "f" and not np.isfinite(array).all():
+        raise WireError("nonfinite", f"{name} holds NaN or inf")
+    return array
+
+
+def _field(msg: dict, name: str, typ: type | tuple[type, ...]) -> Any:
+    if name not in msg:
+        raise WireError("schema", f"missing field {name!r}")
+    value = msg[name]
+    if not isinstance(value, typ) or (typ is int and isinstance(value, bool)):
+        raise WireError("schema", f"field {name!r} is {type(value).__name__}")
+    return value
+
+
+def _int(msg: dict, name: str, low: int = 0, high: int = 2**62) -> int:
+    value = _field(msg, name, int)
+    if isinstance(value, bool) or not low <= value <= high:
+        raise WireError("range", f"{name}={value!r} outside [{low}, {high}]")
+    return value
+
+
+def _str(msg: dict, name: str, pattern: re.Pattern = _ID) -> str:
+    value = _field(msg, name, str)
+    if not pattern.match(value):
+        raise WireError("schema", f"{name}={value[:40]!r} is not a valid identifier")
+    return value
+
+
+# --- trajectories -------------------------------------------------------------------------------
+def encode_trajectory(chunk: TrajectoryChunk) -> bytes:
+    exp = chunk.experience
+    body = {
+        "actor": exp.actor_id,
+        "episode": exp.episode_id,
+        "step": exp.step_index,
+        "seq": exp.seq,
+        "incarnation": exp.incarnation,
+        "policy_version": pack_array(exp.policy_version.astype(np.int64)),
+        "obs": pack_array(exp.obs.astype(np.float32)),
+        "action": pack_array(exp.action.astype(np.float32)),
+        "next_obs": pack_array(exp.next_obs.astype(np.float32)),
+        "terminated": pack_array(exp.terminated.astype(bool)),
+        "truncated": pack_array(exp.truncated.astype(bool)),
+        # Ground truth, for the oracle and the evaluation only (see decode_experience).
+        "truth": {
+            "reward": pack_array(chunk.true_reward.astype(np.float32)),
+            "success": pack_array(chunk.success.astype(np.float32)),
+            "physics": None
+            if chunk.physics is None
+            else pack_array(chunk.physics.astype(np.float64)),
+        },
+    }
+    return _pack("traj", body)
+
+
+def decode_experience(payload: bytes, obs_dim: int, act_dim: int) -> Experience:
+    """The part of a trajectory message the learner and the reward service may see.
+
+    The `truth` map is not read at all: no true reward is ever decoded here.
+    """
+    return _experience(_unpack(payload, "traj"), obs_dim, act_dim)
+
+
+def _experience(msg: dict, obs_dim: int, act_dim: int) -> Experience:
+    length = _array(msg, "terminated", "|b1", (None,)).shape[0]
+    if not 1 <= length <= MAX_CHUNK_STEPS:
+        raise WireError("shape", f"chunk of {length} steps (1..{MAX_CHUNK_STEPS})")
+    terminated = _array(msg, "terminated", "|b1", (length,))
+    truncated = _array(msg, "truncated", "|b1", (length,))
+    if (terminated[:-1] | truncated[:-1]).any():
+        raise WireError("schema", "an episode end before the last step of a chunk")
+    action = _array(msg, "action", "<f4", (length, act_dim))
+    if np.abs(action).max() > 1.0 + 1e-6:
+        raise WireError("range", "actions outside [-1, 1]")
+    versions = _array(msg, "policy_version", "<i8", (length,))
+    if versions.min() < 0:
+        raise WireError("range", "negative policy version")
+    return Experience(
+        actor_id=_str(msg, "actor", _NAME),
+        episode_id=_str(msg, "episode"),
+        step_index=_int(msg, "step", 0, 10**12),
+        seq=_int(msg, "seq", 0, 2**62),
+        policy_version=versions,
+        obs=_array(msg, "obs", "<f4", (length, obs_dim)),
+        action=action,
+        next_obs=_array(msg, "next_obs", "<f4", (length, obs_dim)),
+        terminated=terminated,
+        truncated=truncated,
+        incarnation=_int(msg, "incarnation", 0, 2**63 - 1),
+    )
+
+
+def decode_trajectory(payload: bytes, obs_dim: int, act_dim: int) -> TrajectoryChunk:
+    """A whole trajectory message, ground truth included: for the oracle and evaluation."""
+    msg = _unpack(payload, "traj")
+    exp = _experience(msg, obs_dim, act_dim)
+    truth = _field(msg, "truth", dict)
+    physics = truth.get("physics")
+    return TrajectoryChunk(
+        experience=exp,
+        true_reward=_array(truth, "reward", "<f4", (exp.length,)),
+        success=_array(truth, "success", "<f4", (exp.length,)),
+        physics=None if physics is None else _array(truth, "physics", "<f8", (exp.length, None)),
+    )
+
+
+# --- weights ------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Weights:
+    kind: str  # "policy" or "reward"
+    version: int
+    arrays: dict[str, np.ndarray]
+    env_steps: int = 0
+    labels: int = 0
+    meta: dict[str, Any] = field(default_factory=dict)
+
+
+def encode_weights(w: Weights) -> bytes:
+    body = {
+        "kind": w.kind,
+        "version": w.version,
+        "env_steps": w.env_steps,
+        "labels": w.labels,
+        "meta": w.meta,
+        "arrays": {name: pack_array(np.asarray(a, np.float32)) for name, a in w.arrays.items()},
+    }
+    return _pack("weights", body)
+
+
+def decode_weights(payload: bytes, kind: str) -> Weights:
+    msg = _unpack(payload, "weights")
+    if msg.get("kind") != kind:
+        raise WireError("type", f"weights of kind {msg.get('kind')!r}, expected {kind!r}")
+    arrays_raw = _field(msg, "arrays", dict)
+    if not arrays_raw:
+        raise WireError("schema", "no arrays")
+    arrays = {}
+    for name in arrays_raw:
+        if not isinstance(name, str) or not _ID.match(name):
+            raise WireError("schema", f"bad array name {str(name)[:40]!r}")
+        dims = arrays_raw[name].get("shape") if isinstance(arrays_raw[name], dict) else None
+        arrays[name] = _array(
+            arrays_raw, name, "<f4", tuple(dims) if isinstance(dims, list) else (None,)
+        )
+    meta = _field(msg, "meta", dict)
+    return Weights(
+        kind=kind,
+        version=_int(msg, "version", 1),
+        arrays=arrays,
+        env_steps=_int(msg, "env_steps"),
+        labels=_int(msg, "labels"),
+        meta=meta,
+    )
+
+
+# --- oracle queries and answers -----------------------------------------------------------------
+def _ref(ref: SegmentRef) -> dict[str, Any]:
+    return {"episode": ref.episode_id, "start": ref.start, "length": ref.length}
+
+
+def _unref(raw: Any) -> SegmentRef:
+    if not isinstance(raw, dict):
+        raise WireError("schema", "segment reference is not a map")
+    ref = SegmentRef(
+        _str(raw, "episode"), _int(raw, "start", 0, 10**12), _int(raw, "length", 1, MAX_CHUNK_STEPS)
+    )
+    return ref
+
+
+def encode_queries(queries: list[Query]) -> bytes:
+    body = {
+        "queries": [
+            {
+                "id": q.query_id,
+                "round": q.round,
+                "first": _ref(q.first),
+                "second": _ref(q.second),
+                "judge_offset": q.judge_offset,
+                "judge_length": q.judge_length,
+            }
+            for q in queries
+        ]
+    }
+    return _pack("queries", body)
+
+
+def decode_queries(payload: bytes) -> list[Query]:
+    msg = _unpack(payload, "queries")
+    raw = _field(msg, "queries", list)
+    if len(raw) > MAX_QUERIES:
+        raise WireError("size", f"{len(raw)} queries in one message")
+    out = []
+    for item in raw:
+        if not isinstance(item, dict):
+            raise WireError("schema", "a query is not a map")
+        q = Query(
+            query_id=_str(item, "id"),
+            round=_int(item, "round"),
+            first=_unref(item.get("first")),
+            second=_unref(item.get("second")),
+            judge_offset=_int(item, "judge_offset", 0, MAX_CHUNK_STEPS),
+            judge_length=_int(item, "judge_length", 0, MAX_CHUNK_STEPS),
+        )
+        if q.first.length != q.second.length:
+            raise WireError("schema", f"query {q.query_id}: segments of different lengths")
+        if q.judge_offset + (q.judge_length or q.first.length) > q.first.length:
+            raise WireError("range", f"query {q.query_id}: judged window exceeds the segment")
+        out.append(q)
+    return out
+
+
+@dataclass(frozen=True)
+class AnswerBatch:
+    answers: list[Answer]
+    pending: list[str]  # accepted, not answered yet (a person is looking)
+    missing: list[str]  # the oracle has not seen those segments (yet)
+
+
+def encode_answers(batch: AnswerBatch) -> bytes:
+    body = {
+        "answers": [
+            {"id": a.query_id, "label": a.label, "teacher": a.teacher, "at": a.answered_at}
+            for a in batch.answers
+        ],
+        "pending": batch.pending,
+        "missing": batch.missing,
+    }
+    return _pack("answers", body)
+
+
+def decode_answers(payload: bytes) -> AnswerBatch:
+    msg = _unpack(payload, "answers")
+    answers = []
+    for item in _field(msg, "answers", list):
+        if not isinstance(item, dict):
+            raise WireError("schema", "an answer is not a map")
+        label = item.get("label")
+        if label is not None and (isinstance(label, bool) or label not in (0.0, 0.5, 1.0)):
+            raise WireError("range", f"label {label!r} is not 0, 0.5, 1 or null")
+        at = _field(item, "at", float | int)
+        answers.append(
+            Answer(
+                _str(item, "id"),
+                None if label is None else float(label),
+                _str(item, "teacher"),
+                float(at),
+            )
+        )
+    ids = []
+    for name in ("pending", "missing"):
+        values = _field(msg, name, list)
+        if not all(isinstance(v, str) and _ID.match(v) for v in values):
+            raise WireError("schema", f"{name} holds a bad id")
+        ids.append(values)
+    return AnswerBatch(answers, ids[0], ids[1])
+
+
+# --- flow control, metrics, control, config ----------------------------------------------------
+@dataclass(frozen=True)
+class Flow:
+    """What the learner tells the actors: how far they may run ahead, and where it stands."""
+
+    received: int  # env steps the learner has taken in, all actors together
+    allowance: int  # total env steps the actors may have sent (the limiter's bound)
+    updates: int
+    policy_version: int
+    reward_version: int
+    labels: int  # labels behind the reward version the learner uses
+    done: bool
+    per_actor: dict[str, int]  # env steps received from each actor
+
+
+def encode_flow(flow: Flow) -> bytes:
+    return _pack("flow", {**flow.__dict__})
+
+
+def decode_flow(payload: bytes) -> Flow:
+    msg = _unpack(payload, "flow")
+    per_actor = _field(msg, "per_actor", dict)
+    if not all(isinstance(k, str) and isinstance(v, int) and v >= 0 for k, v in per_actor.items()):
+        raise WireError("schema", "per_actor must map actor ids to counts")
+    return Flow(
+        received=_int(msg, "received"),
+        allowance=_int(msg, "allowance"),
+        updates=_int(msg, "updates"),
+        policy_version=_int(msg, "policy_version"),
+        reward_version=_int(msg, "reward_version", -2),
+        labels=_int(msg, "labels"),
+        done=bool(_field(msg, "done", bool)),
+        per_actor=per_actor,
+    )
+
+
+_SCALAR = (int, float, str, bool, type(None))
+
+
+def encode_metrics(record: dict[str, Any]) -> bytes:
+    return _pack("metrics", {"record": record})
+
+
+def decode_metrics(payload: bytes) -> dict[str, Any]:
+    record = _field(_unpack(payload, "metrics"), "record", dict)
+    if len(record) > 1000 or not all(
+        isinstance(k, str) and isinstance(v, _SCALAR) for k, v in record.items()
+    ):
+        raise WireError("schema", "a metric record maps names to scalars")
+    for key in ("role", "env_steps", "labels", "time"):
+        if key not in record:
+            raise WireError("schema", f"metric record lacks {key!r}")
+    return record
+
+
+CONTROL_COMMANDS = ("stop",)
+
+
+def encode_control(command: str, reason: str = "") -> bytes:
+    return _pack("control", {"command": command, "reason": reason})
+
+
+def decode_control(payload: bytes) -> tuple[str, str]:
+    msg = _unpack(payload, "control")
+    command = _field(msg, "command", str)
+    if command not in CONTROL_COMMANDS:
+        raise WireError("range", f"unknown command {command[:40]!r}")
+    return command, _field(msg, "reason", str)
+
+
+def experience_decoder(
+    reward_source: str, obs_dim: int, act_dim: int
+) -> Callable[[bytes], Experience]:
+    """How the learner decodes trajectories: without any truth, except for the sac-gt baseline.
+
+    `reward_source="env"` is the one sanctioned exception: the upper baseline trains SAC on
+    the environment's reward, so its experience carries that reward as `env_reward`.
+    """
+    if reward_source == "env":
+        return lambda payload: with_env_reward(decode_trajectory(payload, obs_dim, act_dim))
+    return lambda payload: decode_experience(payload, obs_dim, act_dim)
+
+
+def encode_config(config_json: str) -> bytes:
+    return _pack("config", {"json": config_json})
+
+
+def decode_config(payload: bytes) -> str:
+    return _field(_unpack(payload, "config"), "json", str)

@@ -1,0 +1,126 @@
+"""The learner's service shell: trajectories and reward weights in; policy, flow, metrics out."""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections import Counter
+
+import torch
+
+from zenpref.common import wire
+from zenpref.common.bus import Bus, Every
+from zenpref.common.config import ExperimentConfig
+from zenpref.common.envs import probe_spec
+from zenpref.common.ingest import SequenceTracker
+from zenpref.common.weights import WeightsError
+from zenpref.common.zenoh_config import BusSettings
+from zenpref.learner.core import LearnerCore, LearnerError
+
+log = logging.getLogger("zenpref.learner")
+
+UPDATE_BURST = 50  # updates between looks at the bus, so weights and flow stay fresh
+
+
+def run_learner(cfg: ExperimentConfig, settings: BusSettings, threads: int = 1) -> None:
+    torch.set_num_threads(threads)
+    spec = probe_spec(cfg.env.task, cfg.env.metaworld_mode)
+    core = LearnerCore(spec, cfg.learner, cfg.schedule, cfg.reward, seed=cfg.seed + 2)
+    decode = wire.experience_decoder(cfg.learner.reward_source, spec.obs_dim, spec.act_dim)
+    total = cfg.schedule.total_env_steps
+    with Bus(settings, cfg.name, "learner", "learner") as bus:
+        inbox = bus.inbox(bus.keys.traj_all, decode)
+        reward_in = bus.latest(bus.keys.reward_weights, lambda p: wire.decode_weights(p, "reward"))
+        policy_out = bus.serve_latest(bus.keys.policy_weights)
+        flow_out = bus.serve_latest(bus.keys.flow)
+        # Actors joining from other machines fetch the experiment's config from here.
+        bus.serve_latest(bus.keys.config).put(wire.encode_config(cfg.to_json()))
+        tracker = SequenceTracker()
+        per_actor: Counter[str] = Counter()
+        labels, done = 0, False
+        flow_tick, heartbeat = Every(0.02), Every(2.0)
+        last_metrics: dict[str, float] = {}
+        rate_updates, rate_time = 0, time.monotonic()
+
+        def publish_policy() -> None:
+            arrays, version = core.policy_weights()
+            weights = wire.Weights(
+                "policy", version, arrays, env_steps=core.env_steps, labels=labels
+            )
+            policy_out.put(wire.encode_weights(weights))
+
+        def publish_flow() -> None:
+            flow = wire.Flow(
+                received=core.env_steps,
+                allowance=core.limiter.insert_allowance(core.updates),
+                updates=core.updates,
+                policy_version=core.policy_version,
+                reward_version=core.reward_version,
+                labels=labels,
+                done=done,
+                per_actor=dict(per_actor),
+            )
+            flow_out.put(wire.encode_flow(flow))
+
+        publish_flow()
+        log.info("learner up: %s, replay %d", spec.task, cfg.learner.replay_capacity)
+        while not bus.stop_requested:
+            for exp in inbox.drain(5000):
+                if not tracker.accept(exp.actor_id, exp.incarnation, exp.seq):
+                    bus.rejections.add("replay", f"{exp.actor_id} seq {exp.seq}")
+                    continue
+                try:
+                    core.observe(exp)
+                except LearnerError as err:
+                    bus.rejections.add("truth", str(err))
+                    continue
+                per_actor[exp.actor_id] += exp.length
+
+            weights = None if core.env_reward else reward_in.poll()
+            if weights is not None:
+                try:
+                    last_metrics |= core.set_reward_weights(weights.arrays, weights.version)
+                    labels = weights.labels
+                    log.info(
+                        "reward v%d (%d labels): relabelled %d rows",
+                        weights.version,
+                        labels,
+                        len(core.buffer),
+                    )
+                except WeightsError as err:
+                    bus.rejections.add("weights", f"reward v{weights.version}: {err}")
+
+            burst = min(core.updates_owed(), UPDATE_BURST)
+            for _ in range(burst):
+                last_metrics |= core.update()
+                if core.publish_due():
+                    publish_policy()
+
+            if not done and core.env_steps >= total and core.updates_owed() == 0:
+                done = True
+                publish_policy()
+                publish_flow()
+                log.info("learner done: %d env steps, %d updates", core.env_steps, core.updates)
+            if flow_tick():
+                publish_flow()
+            if heartbeat():
+                now = time.monotonic()
+                rate = (core.updates - rate_updates) / max(now - rate_time, 1e-9)
+                rate_updates, rate_time = core.updates, now
+                fields = {f"learner/{k.replace('/', '_')}": v for k, v in last_metrics.items()}
+                fields |= {
+                    "learner/updates": core.updates,
+                    "learner/updates_per_s": rate,
+                    "learner/buffer": len(core.buffer),
+                    "learner/phase": core.phase,
+                    "learner/done": done,
+                    "learner/seq_gaps": tracker.gaps,
+                    "learner/actors": len(per_actor),
+                    "policy_version": core.policy_version,
+                    "reward_version": core.reward_version,
+                }
+                fields |= {f"learner/steps_from/{a}": n for a, n in per_actor.items()}
+                bus.publish_metrics(core.env_steps, labels, fields)
+            if burst == 0:
+                inbox.wait(0.005)
+        log.info("learner stopping: %s", bus.stop_reason)

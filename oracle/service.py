@@ -1,0 +1,93 @@
+"""The oracle's service shell: ground truth from the trajectory stream, answers on request."""
+
+from __future__ import annotations
+
+import logging
+from collections import OrderedDict
+from collections.abc import Callable
+
+import zenoh
+
+from zenpref.common import wire
+from zenpref.common.bus import Bus, Every
+from zenpref.common.config import ExperimentConfig
+from zenpref.common.envs import probe_spec
+from zenpref.common.ingest import SequenceTracker
+from zenpref.common.types import Answer
+from zenpref.common.zenoh_config import BusSettings
+from zenpref.oracle.core import OracleCore
+
+log = logging.getLogger("zenpref.oracle")
+
+ANSWER_CACHE = 100_000  # answers kept so a repeated question gets the same answer
+
+
+def run_oracle(cfg: ExperimentConfig, settings: BusSettings) -> None:
+    spec = probe_spec(cfg.env.task, cfg.env.metaworld_mode)
+    core = OracleCore(cfg.oracle, spec.max_episode_steps, seed=cfg.seed + 4)
+    answered: OrderedDict[str, Answer] = OrderedDict()
+    with Bus(settings, cfg.name, "oracle", "oracle") as bus:
+        inbox = bus.inbox(
+            bus.keys.traj_all, lambda p: wire.decode_trajectory(p, spec.obs_dim, spec.act_dim)
+        )
+        queryable = bus.session.declare_queryable(bus.keys.oracle, zenoh.handlers.FifoChannel(256))
+        tracker = SequenceTracker()
+        heartbeat = Every(2.0)
+
+        def take_in() -> None:
+            for chunk in inbox.drain():
+                exp = chunk.experience
+                if not tracker.accept(exp.actor_id, exp.incarnation, exp.seq):
+                    bus.rejections.add("replay", f"{exp.actor_id} seq {exp.seq}")
+                    continue
+                try:
+                    core.observe(chunk)
+                except ValueError as err:
+                    bus.rejections.add("truth", str(err))
+
+        log.info("oracle up: %s teacher", cfg.oracle.teacher)
+        while not bus.stop_requested:
+            take_in()
+            query = queryable.try_recv()
+            if query is None:
+                inbox.wait(0.005)
+            else:
+                with query:
+                    answer_query(query, core, answered, bus, take_in)
+            if heartbeat():
+                bus.publish_metrics(
+                    0,
+                    0,
+                    {"oracle/answered": core.answered, "oracle/unknown_segments": core.unknown},
+                )
+        queryable.undeclare()
+        log.info("oracle stopping: %s", bus.stop_reason)
+
+
+def answer_query(
+    query: zenoh.Query,
+    core: OracleCore,
+    answered: OrderedDict,
+    bus: Bus,
+    take_in: Callable[[], None],
+) -> None:
+    payload = query.payload
+    try:
+        queries = wire.decode_queries(payload.to_bytes() if payload is not None else b"")
+    except wire.WireError as err:
+        bus.rejections.add(err.reason, f"oracle query: {err}")
+        query.reply_err(str(err).encode())
+        return
+    take_in()  # the segments asked about may still be on their way in
+    fresh = [q for q in queries if q.query_id not in answered]
+    new_answers, missing = core.answer(fresh) if fresh else ([], [])
+    for answer in new_answers:
+        answered[answer.query_id] = answer
+    while len(answered) > ANSWER_CACHE:
+        answered.popitem(last=False)
+    batch = wire.AnswerBatch(
+        answers=[answered[q.query_id] for q in queries if q.query_id in answered],
+        pending=[],
+        missing=[q.query_id for q in missing],
+    )
+    query.reply(bus.keys.oracle, wire.encode_answers(batch))

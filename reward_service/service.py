@@ -1,0 +1,132 @@
+"""The reward service's shell: trajectories in, queries to the oracle, reward weights out."""
+
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+
+import torch
+
+from zenpref.common import wire
+from zenpref.common.bus import Bus, Every
+from zenpref.common.config import ExperimentConfig
+from zenpref.common.envs import probe_spec
+from zenpref.common.ingest import SequenceTracker
+from zenpref.common.zenoh_config import BusSettings
+from zenpref.reward_service.bank import BankError
+from zenpref.reward_service.core import RewardCore
+from zenpref.reward_service.label_store import LabelStore
+
+log = logging.getLogger("zenpref.reward")
+
+ORACLE_POLL_S = 0.2
+MISSING_TIMEOUT_S = 30.0  # a segment the oracle never saw is given up on after this
+QUERIES_PER_REQUEST = 500
+
+
+class OracleClient:
+    """Asks the oracle about the open queries; idempotent, so asking again is always safe."""
+
+    def __init__(self, bus: Bus, timeout: float = 5.0) -> None:
+        self.bus, self.timeout = bus, timeout
+
+    def ask(self, queries: list[wire.Query]) -> list[wire.AnswerBatch]:
+        batches = []
+        for start in range(0, len(queries), QUERIES_PER_REQUEST):
+            part = queries[start : start + QUERIES_PER_REQUEST]
+            replies = self.bus.session.get(
+                self.bus.keys.oracle, payload=wire.encode_queries(part), timeout=self.timeout
+            )
+            for reply in replies:
+                if reply.ok is None:
+                    continue
+                try:
+                    batches.append(wire.decode_answers(reply.ok.payload.to_bytes()))
+                except wire.WireError as err:
+                    self.bus.rejections.add(err.reason, f"oracle reply: {err}")
+        return batches
+
+
+def run_reward(
+    cfg: ExperimentConfig, settings: BusSettings, run_dir: str | Path, threads: int = 1
+) -> None:
+    torch.set_num_threads(threads)
+    spec = probe_spec(cfg.env.task, cfg.env.metaworld_mode)
+    store = LabelStore(Path(run_dir) / "labels.sqlite")
+    core = RewardCore(spec, cfg.reward, cfg.schedule, store, seed=cfg.seed + 3)
+    with Bus(settings, cfg.name, "reward", "reward") as bus:
+        inbox = bus.inbox(
+            bus.keys.traj_all, lambda p: wire.decode_experience(p, spec.obs_dim, spec.act_dim)
+        )
+        weights_out = bus.serve_latest(bus.keys.reward_weights)
+        oracle = OracleClient(bus)
+        tracker = SequenceTracker()
+        env_steps = 0
+        missing_since: dict[str, float] = {}
+        poll, heartbeat = Every(ORACLE_POLL_S), Every(2.0)
+        log.info("reward service up: %s, %d labels stored", spec.task, core.labels)
+        while not bus.stop_requested:
+            for exp in inbox.drain(5000):
+                if not tracker.accept(exp.actor_id, exp.incarnation, exp.seq):
+                    bus.rejections.add("replay", f"{exp.actor_id} seq {exp.seq}")
+                    continue
+                try:
+                    core.observe(exp)
+                except BankError as err:
+                    bus.rejections.add("bank", str(err))
+                    continue
+                env_steps += exp.length
+
+            if not core.round_open and (count := core.queries_due(env_steps)):
+                core.make_queries(count)
+                missing_since.clear()
+                log.info(
+                    "round %d: %d queries at env step %d", core.schedule.rounds, count, env_steps
+                )
+            if core.round_open and poll():
+                now = time.monotonic()
+                for batch in oracle.ask([p.query for p in core.pending.values()]):
+                    for answer in batch.answers:
+                        core.record(answer)
+                    for query_id in batch.missing:
+                        if now - missing_since.setdefault(query_id, now) > MISSING_TIMEOUT_S:
+                            core.drop(query_id)
+                if not core.round_open:
+                    stats = core.finish_round()
+                    weights = wire.Weights(
+                        "reward",
+                        core.version,
+                        core.weights(),
+                        env_steps=env_steps,
+                        labels=core.labels,
+                    )
+                    weights_out.put(wire.encode_weights(weights))
+                    fields = stats.metrics() | {
+                        "reward/feedback_used": core.schedule.used,
+                        "reward/round": core.schedule.rounds,
+                        "reward_version": core.version,
+                    }
+                    bus.publish_metrics(env_steps, core.labels, fields)
+                    log.info(
+                        "reward v%d: %d labels, accuracy %.2f",
+                        core.version,
+                        core.labels,
+                        stats.accuracy,
+                    )
+            if heartbeat():
+                bus.publish_metrics(
+                    env_steps,
+                    core.labels,
+                    {
+                        "reward/feedback_used": core.schedule.used,
+                        "reward/pending_queries": len(core.pending),
+                        "reward/bank_episodes": len(core.bank),
+                        "reward/seq_gaps": tracker.gaps,
+                        "reward_version": core.version,
+                    },
+                )
+            if not core.round_open:
+                inbox.wait(0.01)
+        log.info("reward service stopping: %s", bus.stop_reason)
+    store.close()

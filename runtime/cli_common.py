@@ -1,0 +1,42 @@
+"""Helpers shared by the CLI modules: errors without tracebacks, bus options."""
+
+from __future__ import annotations
+
+from typing import NoReturn
+
+import typer
+
+from zenpref.common.zenoh_config import MODES, BusSettings
+
+SET_HELP = (
+    "Override a config field, SECTION.FIELD=VALUE (repeatable), e.g. reward.max_feedback=200."
+)
+CONNECT_HELP = "Zenoh endpoint to connect to, e.g. tcp/10.0.0.5:7447 (repeatable)."
+LISTEN_HELP = "Zenoh endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)."
+MODE_HELP = (
+    f"Zenoh mode: auto, {', '.join(MODES)}. auto: client when only --connect is given (a client"
+    " reaches every role through the router or peer it connects to), else peer."
+)
+ZCONF_HELP = "A Zenoh JSON5 config file applied first (TLS, credentials, access control)."
+
+
+def fail(message: str, code: int = 2) -> NoReturn:
+    typer.secho(f"zenpref: {message}", err=True, fg=typer.colors.RED)
+    raise typer.Exit(code)
+
+
+def bus_settings(
+    connect: list[str], listen: list[str], mode: str, zenoh_config: str | None
+) -> BusSettings:
+    if mode == "auto":
+        mode = "client" if connect and not listen else "peer"
+    if mode not in MODES:
+        fail(f"--mode must be one of {', '.join(MODES)}, got {mode!r}")
+    if mode == "client" and not connect:
+        fail("--mode client needs --connect ENDPOINT (a router or a listening peer)")
+    for endpoint in [*connect, *listen]:
+        if "/" not in endpoint:
+            fail(f"endpoint {endpoint!r} is not PROTOCOL/ADDRESS, e.g. tcp/127.0.0.1:7447")
+    return BusSettings(
+        mode=mode, connect=tuple(connect), listen=tuple(listen), config_file=zenoh_config
+    )

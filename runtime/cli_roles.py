@@ -1,0 +1,231 @@
+"""CLI commands that start one role (for multi-machine runs), a router, or show a run's status."""
+
+from __future__ import annotations
+
+import os
+import socket
+import time
+from pathlib import Path
+
+import typer
+import zenoh
+
+from zenpref.common import wire
+from zenpref.common.config import ConfigError, ExperimentConfig
+from zenpref.common.presets import load_config
+from zenpref.common.zenoh_config import BusSettings, zenoh_config
+from zenpref.runtime.cli_common import (
+    CONNECT_HELP,
+    LISTEN_HELP,
+    MODE_HELP,
+    ZCONF_HELP,
+    bus_settings,
+    fail,
+)
+from zenpref.runtime.roles import run_role, setup_logging
+from zenpref.runtime.topology import RoleSpec, thread_budget
+
+Connect = typer.Option([], "--connect", help=CONNECT_HELP)
+Listen = typer.Option([], "--listen", help=LISTEN_HELP)
+Mode = typer.Option("auto", help=MODE_HELP)
+ZConf = typer.Option(None, "--zenoh-config", help=ZCONF_HELP)
+RunName = typer.Option(
+    None, "--run", help="Run name to join (the config is fetched from its learner)."
+)
+ConfigFile = typer.Option(None, "--config", help="config.json of the run (instead of fetching it).")
+
+
+def fetch_config(settings: BusSettings, run: str, wait_s: float = 30.0) -> ExperimentConfig:
+    """The run's config, from the learner's queryable; retried while the learner comes up."""
+    import json
+
+    from zenpref.common.config import from_dict
+
+    keys = wire.Keys(run)
+    deadline = time.monotonic() + wait_s
+    with zenoh.open(zenoh_config(settings)) as session:
+        while time.monotonic() < deadline:
+            for reply in session.get(keys.config, timeout=2.0):
+                if reply.ok is not None:
+                    return from_dict(
+                        ExperimentConfig,
+                        json.loads(wire.decode_config(reply.ok.payload.to_bytes())),
+                    )
+            time.sleep(0.5)
+    fail(f"no learner of run {run!r} answered within {wait_s:.0f}s (check --connect and --run)")
+
+
+def resolve_config(
+    settings: BusSettings, run: str | None, config_file: Path | None
+) -> ExperimentConfig:
+    if config_file is not None:
+        try:
+            cfg = load_config(str(config_file))
+        except ConfigError as err:
+            fail(str(err))
+        if run is not None and run != cfg.name:
+            fail(f"--run {run!r} differs from the config's name {cfg.name!r}")
+        return cfg
+    if run is None:
+        fail("give --run NAME (to fetch the config from the bus) or --config FILE")
+    return fetch_config(settings, run)
+
+
+def _start(
+    role: str, instance: str, cfg: ExperimentConfig, settings: BusSettings, run_dir: str, **kw
+) -> None:
+    setup_logging(None)
+    spec = RoleSpec(role, instance, thread_budget(cfg, role), **kw)
+    typer.echo(f"zenpref {role} {instance}: run {cfg.name}, {cfg.method} on {cfg.env.task}")
+    run_role(spec, cfg, settings, run_dir)
+
+
+def learner(
+    run: str = RunName,
+    config: Path = ConfigFile,
+    connect: list[str] = Connect,
+    listen: list[str] = Listen,
+    mode: str = Mode,
+    zenoh_config_file: str = ZConf,
+) -> None:
+    """Start the learner of a run (it also serves the run's config to joining roles)."""
+    settings = bus_settings(connect, listen, mode, zenoh_config_file)
+    if config is None:
+        fail("the learner needs --config FILE: it is the one that serves the config to the others")
+    cfg = resolve_config(settings, run, config)
+    _start("learner", "learner", cfg, settings, ".")
+
+
+def reward(
+    run: str = RunName,
+    config: Path = ConfigFile,
+    run_dir: Path = typer.Option(Path("."), help="Where labels.sqlite lives."),
+    connect: list[str] = Connect,
+    listen: list[str] = Listen,
+    mode: str = Mode,
+    zenoh_config_file: str = ZConf,
+) -> None:
+    """Start the reward service of a run (labels go to RUN_DIR/labels.sqlite)."""
+    settings = bus_settings(connect, listen, mode, zenoh_config_file)
+    cfg = resolve_config(settings, run, config)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    _start("reward", "reward", cfg, settings, str(run_dir))
+
+
+def oracle(
+    run: str = RunName,
+    config: Path = ConfigFile,
+    backend: str = typer.Option("scripted", help="scripted"),
+    connect: list[str] = Connect,
+    listen: list[str] = Listen,
+    mode: str = Mode,
+    zenoh_config_file: str = ZConf,
+) -> None:
+    """Start the oracle of a run: answers preference queries (scripted teacher)."""
+    if backend != "scripted":
+        fail(f"unknown oracle backend {backend!r}; available: scripted")
+    settings = bus_settings(connect, listen, mode, zenoh_config_file)
+    _start("oracle", "oracle", resolve_config(settings, run, config), settings, ".")
+
+
+def actor(
+    run: str = RunName,
+    config: Path = ConfigFile,
+    actor_id: str = typer.Option(None, "--id", help="Unique actor id (default: HOST-PID)."),
+    envs: int = typer.Option(
+        None, min=1, help="Environments in this actor (default: the config's)."
+    ),
+    evaluate: bool = typer.Option(False, "--eval", help="Also run the evaluation episodes."),
+    connect: list[str] = Connect,
+    listen: list[str] = Listen,
+    mode: str = Mode,
+    zenoh_config_file: str = ZConf,
+) -> None:
+    """Start an actor; with --connect and --run it joins a running experiment from any machine."""
+    import dataclasses
+
+    settings = bus_settings(connect, listen, mode, zenoh_config_file)
+    cfg = resolve_config(settings, run, config)
+    if envs is not None:
+        cfg = dataclasses.replace(cfg, actor=dataclasses.replace(cfg.actor, envs=envs))
+    name = actor_id or f"{socket.gethostname()}-{os.getpid()}".replace(".", "-")
+    try:
+        wire.check_name(name, "actor id")
+    except ValueError as err:
+        fail(str(err))
+    _start("actor", name, cfg, settings, ".", evaluator=evaluate)
+
+
+def router(
+    listen: list[str] = typer.Option(["tcp/0.0.0.0:7447"], "--listen", help=LISTEN_HELP),
+    zenoh_config_file: str = ZConf,
+) -> None:
+    """A Zenoh router for multi-machine runs (zenohd is not on PyPI; this is a Python router)."""
+    settings = BusSettings(mode="router", listen=tuple(listen), config_file=zenoh_config_file)
+    with zenoh.open(zenoh_config(settings)) as session:
+        typer.echo(
+            f"zenpref router {session.zid()} listening on {', '.join(listen)} (Ctrl-C to stop)"
+        )
+        try:
+            while True:
+                time.sleep(3600)
+        except KeyboardInterrupt:
+            typer.echo("router stopping")
+
+
+def status(
+    run: str = typer.Option(..., "--run", help="Run name."),
+    connect: list[str] = Connect,
+    mode: str = Mode,
+    seconds: float = typer.Option(3.0, help="How long to listen for metrics."),
+    zenoh_config_file: str = ZConf,
+) -> None:
+    """The live roles of a run (liveliness), with their latest rates and versions."""
+    settings = bus_settings(connect, [], mode, zenoh_config_file)
+    keys = wire.Keys(run)
+    latest: dict[str, dict] = {}
+    with zenoh.open(zenoh_config(settings)) as session:
+        sub = session.declare_subscriber(keys.metrics_all, zenoh.handlers.FifoChannel(4096))
+        live = [
+            wire.parse_alive_key(str(r.ok.key_expr))
+            for r in session.liveliness().get(keys.alive_all, timeout=2.0)
+            if r.ok
+        ]
+        deadline = time.monotonic() + seconds
+        while time.monotonic() < deadline:
+            sample = sub.try_recv()
+            if sample is None:
+                time.sleep(0.05)
+                continue
+            try:
+                rec = wire.decode_metrics(sample.payload.to_bytes())
+            except wire.WireError:
+                continue
+            latest.setdefault(str(rec.get("instance", rec["role"])), {}).update(rec)
+    live = sorted(x for x in live if x is not None)
+    if not live:
+        fail(f"no live role of run {run!r} (check --connect and --run)", code=1)
+    typer.echo(f"run {run}: {len(live)} live role instance(s)")
+    for role, instance in live:
+        rec = latest.get(instance, {})
+        parts = [f"{role:8s} {instance:20s}", f"env steps {rec.get('env_steps', '-')}"]
+        for key in (
+            "actor/env_steps_per_s",
+            "learner/updates_per_s",
+            "policy_version",
+            "reward_version",
+            "labels",
+        ):
+            if key in rec and rec[key] is not None:
+                value = rec[key]
+                parts.append(
+                    f"{key.split('/')[-1]} {value:.1f}"
+                    if isinstance(value, float)
+                    else f"{key.split('/')[-1]} {value}"
+                )
+        typer.echo("  " + " | ".join(parts))
+
+
+def register(app: typer.Typer) -> None:
+    for command in (learner, reward, oracle, actor, router, status):
+        app.command(command.__name__)(command)

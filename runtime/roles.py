@@ -1,0 +1,59 @@
+"""Entry point of a role process: configure logging, rebuild the config, run the role."""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+from pathlib import Path
+
+from zenpref.common.config import ExperimentConfig, from_dict
+from zenpref.common.zenoh_config import BusSettings
+from zenpref.runtime.topology import RoleSpec
+
+
+def setup_logging(log_file: Path | None, level: int = logging.INFO) -> None:
+    handlers: list[logging.Handler] = [logging.StreamHandler(sys.stderr)]
+    if log_file is not None:
+        log_file.parent.mkdir(parents=True, exist_ok=True)
+        handlers = [logging.FileHandler(log_file)]
+    logging.basicConfig(
+        level=level,
+        handlers=handlers,
+        force=True,
+        format="%(asctime)s %(name)s %(levelname)s %(message)s",
+    )
+
+
+def run_role(spec: RoleSpec, cfg: ExperimentConfig, settings: BusSettings, run_dir: str) -> None:
+    if spec.role == "learner":
+        from zenpref.learner.service import run_learner
+
+        run_learner(cfg, settings, threads=spec.threads)
+    elif spec.role == "reward":
+        from zenpref.reward_service.service import run_reward
+
+        run_reward(cfg, settings, run_dir, threads=spec.threads)
+    elif spec.role == "oracle":
+        from zenpref.oracle.service import run_oracle
+
+        run_oracle(cfg, settings)
+    elif spec.role == "actor":
+        from zenpref.actors.service import run_actor
+
+        run_actor(cfg, settings, spec.instance, evaluator=spec.evaluator, threads=spec.threads)
+    else:
+        raise ValueError(f"unknown role {spec.role!r}")
+
+
+def role_process_main(
+    spec: RoleSpec, config_json: str, settings: BusSettings, run_dir: str
+) -> None:
+    """What a spawned role process runs (multiprocessing, `spawn` start method)."""
+    setup_logging(Path(run_dir) / "logs" / f"{spec.instance}.log")
+    cfg = from_dict(ExperimentConfig, json.loads(config_json))
+    try:
+        run_role(spec, cfg, settings, run_dir)
+    except Exception:
+        logging.getLogger("zenpref").exception("%s failed", spec.instance)
+        raise

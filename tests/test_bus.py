@@ -1,0 +1,96 @@
+"""The service shell on real Zenoh sessions: reliable inboxes, rejection, late joiners, control."""
+
+import os
+import time
+
+import numpy as np
+import zenoh
+
+from tests.helpers import chunk, experience
+from tests.zenoh_peers import listening_and_connected, wait_until
+from zenpref.common import wire
+from zenpref.common.bus import Bus
+from zenpref.common.zenoh_config import BusSettings
+
+
+def test_inbox_delivers_every_chunk_in_order_and_counts_malformed_ones():
+    (pub_bus, sub_bus), _ = listening_and_connected("inbox")
+    try:
+        inbox = sub_bus.inbox(sub_bus.keys.traj_all, lambda p: wire.decode_experience(p, 3, 2))
+        time.sleep(0.3)
+        out = pub_bus.publisher(pub_bus.keys.traj("actor-0"))
+        bad = [
+            os.urandom(64),
+            wire.encode_control("stop"),
+            b"",
+            wire.encode_trajectory(chunk(experience()))[:-5],
+        ]
+        for i in range(2000):
+            out.put(wire.encode_trajectory(chunk(experience(seq=i, length=4))))
+            if i % 500 == 0:
+                out.put(bad[i // 500])
+        got = []
+        assert wait_until(lambda: got.extend(inbox.drain()) or len(got) >= 2000, timeout=20)
+        assert [e.seq for e in got] == list(range(2000))
+        assert wait_until(lambda: sub_bus.rejections.total == 4)
+        assert sub_bus.rejections.fields()["wire/rejected"] == 4
+    finally:
+        sub_bus.close()
+        pub_bus.close()
+
+
+def test_a_late_joiner_gets_the_latest_weights_at_once():
+    (server_bus, _client), endpoint = listening_and_connected("late")
+    _client.close()
+    try:
+        server = server_bus.serve_latest(server_bus.keys.policy_weights)
+        for version in (1, 2, 3):
+            w = wire.Weights("policy", version, {"w": np.full(4, version, np.float32)})
+            server.put(wire.encode_weights(w))
+        late = Bus(BusSettings(connect=(endpoint,)), "late", "actor", "late-actor")
+        try:
+            latest = late.latest(
+                late.keys.policy_weights, lambda p: wire.decode_weights(p, "policy")
+            )
+            value = latest.poll() or (
+                wait_until(lambda: latest.fetch() is not None) and latest.poll()
+            )
+            assert value is not None and value.version == 3
+        finally:
+            late.close()
+    finally:
+        server_bus.close()
+
+
+def test_stop_reaches_every_role_and_liveliness_tracks_them():
+    (a, b, c), _ = listening_and_connected("ctl", roles=("launcher", "learner", "actor"))
+    try:
+        alive = a.session.liveliness().declare_subscriber(
+            a.keys.alive_all, zenoh.handlers.FifoChannel(64), history=True
+        )
+        seen = set()
+
+        def collect():
+            sample = alive.try_recv()
+            while sample is not None:
+                seen.add((wire.parse_alive_key(str(sample.key_expr)), str(sample.kind)))
+                sample = alive.try_recv()
+            return seen
+
+        assert wait_until(
+            lambda: (
+                {
+                    (("learner", "learner"), str(zenoh.SampleKind.PUT)),
+                    (("actor", "actor"), str(zenoh.SampleKind.PUT)),
+                }
+                <= collect()
+            )
+        )
+        a.send_stop("test over")
+        assert wait_until(lambda: b.stop_requested and c.stop_requested)
+        assert b.stop_reason == "test over"
+        c.close()
+        assert wait_until(lambda: (("actor", "actor"), str(zenoh.SampleKind.DELETE)) in collect())
+    finally:
+        b.close()
+        a.close()

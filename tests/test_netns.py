@@ -1,0 +1,90 @@
+"""Across machines, for real: a run in one network namespace, a remote actor in another.
+
+Two namespaces joined by a veth pair stand for two hosts. The run listens on its veth
+address; an actor started in the other namespace joins it by name (fetching the config from
+the learner) and its trajectories are used. Skipped only where `ip netns` is refused.
+"""
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+import uuid
+from pathlib import Path
+
+import pytest
+
+from zenpref.common.metrics import read_metrics
+
+pytestmark = pytest.mark.slow
+ZENPREF = str(Path(sys.executable).parent / "zenpref")
+
+
+def sh(*args, check=True):
+    return subprocess.run(args, capture_output=True, text=True, check=check, timeout=30)
+
+
+@pytest.fixture
+def two_hosts():
+    if os.geteuid() != 0 or shutil.which("ip") is None:
+        pytest.skip("needs root and iproute2 for network namespaces")
+    tag = uuid.uuid4().hex[:6]
+    ns_a, ns_b, veth_a, veth_b = f"zpa{tag}", f"zpb{tag}", f"va{tag}", f"vb{tag}"
+    probe = sh("ip", "netns", "add", ns_a, check=False)
+    if probe.returncode != 0:
+        pytest.skip(f"ip netns refused here: {probe.stderr.strip()}")
+    try:
+        sh("ip", "netns", "add", ns_b)
+        sh("ip", "link", "add", veth_a, "type", "veth", "peer", "name", veth_b)
+        sh("ip", "link", "set", veth_a, "netns", ns_a)
+        sh("ip", "link", "set", veth_b, "netns", ns_b)
+        for ns, dev, addr in ((ns_a, veth_a, "10.199.7.1/24"), (ns_b, veth_b, "10.199.7.2/24")):
+            sh("ip", "-n", ns, "addr", "add", addr, "dev", dev)
+            sh("ip", "-n", ns, "link", "set", dev, "up")
+            sh("ip", "-n", ns, "link", "set", "lo", "up")
+        yield ns_a, ns_b, "10.199.7.1"
+    finally:
+        for ns in (ns_a, ns_b):
+            sh("ip", "netns", "del", ns, check=False)
+
+
+def test_a_remote_actor_joins_a_running_experiment_by_name(two_hosts, tmp_path):
+    ns_a, ns_b, address = two_hosts
+    endpoint = f"tcp/{address}:7447"
+    run_dir = tmp_path / "run"
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    run_cmd = ["run", "--preset", "smoke", "--method", "pebble", "--steps", "10000"]
+    run_cmd += ["--name", "netns-test", "--listen", endpoint, "--run-dir", str(run_dir)]
+    run = subprocess.Popen(
+        ["ip", "netns", "exec", ns_a, ZENPREF, *run_cmd, "--timeout", "300"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env=env,
+    )
+    remote = None
+    try:
+        time.sleep(3)
+        actor_cmd = ["actor", "--connect", endpoint, "--run", "netns-test", "--id", "remote-1"]
+        remote = subprocess.Popen(
+            ["ip", "netns", "exec", ns_b, ZENPREF, *actor_cmd],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            env=env,
+        )
+        out, _ = run.communicate(timeout=360)
+        assert run.returncode == 0, out
+        remote_out, _ = remote.communicate(timeout=60)  # the run's stop reaches it too
+        assert remote.returncode == 0, remote_out
+    finally:
+        for proc in (run, remote):
+            if proc is not None and proc.poll() is None:
+                proc.kill()
+    records = read_metrics(run_dir / "metrics.jsonl")
+    learner = [r for r in records if r["role"] == "learner"]
+    assert learner[-1].get("learner/steps_from/remote-1", 0) > 0, json.dumps(learner[-1])
+    actors = {r.get("instance") for r in records if r["role"] == "actor"}
+    assert "remote-1" in actors

@@ -1,0 +1,65 @@
+"""The whole system as separate processes on loopback Zenoh, on the smoke preset."""
+
+import os
+import signal
+
+import pytest
+
+from tests.test_serial import random_policy_return
+from zenpref.common.metrics import read_metrics
+from zenpref.common.presets import resolve
+from zenpref.reward_service.label_store import LabelStore
+from zenpref.runtime.launcher import launch
+
+pytestmark = pytest.mark.slow
+
+
+def test_distributed_run_learns_with_every_role_and_actor_taking_part(tmp_path):
+    cfg = resolve("smoke", "ours", name="system-test")
+    result = launch(cfg, tmp_path / "run", actors=2, timeout_s=400)
+    assert result.finished, result.exit_codes
+    assert all(code == 0 for code in result.exit_codes.values()), result.exit_codes
+
+    records = read_metrics(tmp_path / "run" / "metrics.jsonl")
+    roles = {r["role"] for r in records}
+    assert {"learner", "reward", "oracle", "actor"} <= roles
+    reward = [r for r in records if r["role"] == "reward" and r.get("reward/accuracy") is not None]
+    assert len(reward) >= 2 and reward[-1]["reward_version"] >= 2  # >= 2 feedback rounds
+    learner = [r for r in records if r["role"] == "learner"]
+    assert learner[-1]["policy_version"] >= 2 and learner[-1]["learner/done"]
+    # Trajectories from every actor reached the learner.
+    assert (
+        learner[-1]["learner/steps_from/actor-0"] > 0
+        and learner[-1]["learner/steps_from/actor-1"] > 0
+    )
+    assert learner[-1]["env_steps"] >= cfg.schedule.total_env_steps
+    # Every record names its versions and counters; one eval per schedule point.
+    for rec in records:
+        assert {"time", "role", "env_steps", "labels"} <= set(rec)
+    evals = sorted(r["env_steps"] for r in records if r.get("eval/true_return") is not None)
+    every = cfg.schedule.eval_every
+    assert evals == list(range(every, cfg.schedule.total_env_steps + 1, every))
+
+    store = LabelStore(tmp_path / "run" / "labels.sqlite")
+    assert store.count() == (cfg.reward.max_feedback, 0)
+    store.close()
+    # Comparable learning: the same bar as the serial driver's learning test.
+    baseline = random_policy_return(cfg.env.task, 20, seed=99)
+    assert result.evals[-1]["eval/true_return"] > baseline + 500
+
+
+def test_an_actor_killed_mid_run_is_noticed_and_the_run_finishes(tmp_path):
+    cfg = resolve("smoke", "pebble", ["schedule.total_env_steps=4000"], name="kill-test")
+    killed = {}
+
+    def kill_actor_1(result, procs):
+        if not killed and result.env_steps >= 1500 and procs["actor-1"].is_alive():
+            os.kill(procs["actor-1"].pid, signal.SIGKILL)
+            killed["at"] = result.env_steps
+
+    result = launch(cfg, tmp_path / "run", actors=2, timeout_s=300, on_tick=kill_actor_1)
+    assert killed, "the run ended before actor-1 could be killed"
+    assert "actor-1" in result.left
+    assert result.exit_codes["actor-1"] == -signal.SIGKILL
+    assert result.finished and result.env_steps >= cfg.schedule.total_env_steps
+    assert all(code == 0 for name, code in result.exit_codes.items() if name != "actor-1")
