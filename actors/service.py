@@ -13,6 +13,7 @@ from zenpref.common import wire
 from zenpref.common.bus import Bus, Every
 from zenpref.common.config import ExperimentConfig
 from zenpref.common.flow import may_send
+from zenpref.common.metrics import eval_fields
 from zenpref.common.weights import WeightsError
 from zenpref.common.zenoh_config import BusSettings
 
@@ -55,6 +56,7 @@ def run_actor(
         sent = chunks_sent = 0
         waited = 0.0
         heartbeat = Every(2.0)
+        bus.ready()
         rate_steps, rate_time = 0, time.monotonic()
         log.info("actor %s up: %s, %d envs", actor_id, spec.task, cfg.actor.envs)
         while not bus.stop_requested:
@@ -76,15 +78,7 @@ def run_actor(
                 step_mark = pending_evals.pop(0)
                 result = core.evaluate(cfg.schedule.eval_episodes, step_mark)
                 bus.publish_metrics(
-                    step_mark,
-                    flow.labels,
-                    {
-                        "eval/true_return": result.true_return,
-                        "eval/success_rate": result.success_rate,
-                        "eval/episodes": result.episodes,
-                        "policy_version": result.policy_version,
-                        "reward_version": flow.reward_version,
-                    },
+                    step_mark, flow.labels, eval_fields(result, flow.reward_version)
                 )
                 continue
             lagging = cfg.actor.max_policy_lag > 0 and (

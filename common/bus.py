@@ -195,7 +195,7 @@ class Bus:
         self.rejections = Rejections()
         self.session = zenoh.open(zenoh_config(settings))
         self._closables: list[Any] = []
-        self._token = self.session.liveliness().declare_token(self.keys.alive(role, instance))
+        self._token: Any = None
         self._metrics_pub = self.session.declare_publisher(
             self.keys.metrics(role), congestion_control=zenoh.CongestionControl.BLOCK
         )
@@ -203,6 +203,25 @@ class Bus:
             self.keys.control, zenoh.handlers.FifoChannel(64)
         )
         self.stop_reason: str | None = None
+
+    def ready(self) -> None:
+        """Announce this instance (liveliness) once its subscriptions are declared.
+
+        Roles call this after declaring what they listen to, so that "alive" means "will
+        receive": the learner holds the actors back until the roles it needs are alive.
+        """
+        if self._token is None:
+            self._token = self.session.liveliness().declare_token(
+                self.keys.alive(self.role, self.instance)
+            )
+
+    def alive_roles(self) -> set[str]:
+        """The roles with at least one live instance on this run, right now."""
+        roles = set()
+        for reply in self.session.liveliness().get(self.keys.alive_all, timeout=1.0):
+            if reply.ok is not None and (parsed := wire.parse_alive_key(str(reply.ok.key_expr))):
+                roles.add(parsed[0])
+        return roles
 
     # --- declarations ------------------------------------------------------------------------
     def inbox(self, key: str, decode: Callable[[bytes], T], capacity: int = 20_000) -> Inbox[T]:
@@ -266,7 +285,8 @@ class Bus:
                 item.close() if hasattr(item, "close") else item.undeclare()
             except Exception as err:  # closing must go on for the rest
                 log.debug("closing %r: %s", item, err)
-        self._token.undeclare()
+        if self._token is not None:
+            self._token.undeclare()
         self.session.close()
 
     def __enter__(self) -> Bus:

@@ -90,6 +90,9 @@ class LearnerConfig:
     """Publish policy weights every this many updates."""
     max_steps_ahead: int = 1000
     """Flow control: how many env steps the actors may run ahead of the updates."""
+    feedback_barrier: bool = True
+    """Hold the actors at a due feedback round until its reward model is out, as the serial
+    loop does; False lets them run on under the old reward while the round trains."""
     relabel_chunk: int = 16384
     reward_source: str = "model"
     """model: the learned reward; env: the environment's reward (the sac-gt baseline only)."""

@@ -8,6 +8,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from zenpref.common.types import EvalResult
+
 
 def record(role: str, env_steps: int, labels: int, fields: dict[str, Any]) -> dict[str, Any]:
     """A metric record; non-finite floats become None so every line is valid JSON."""
@@ -22,6 +24,17 @@ def record(role: str, env_steps: int, labels: int, fields: dict[str, Any]) -> di
             value = None
         out[key] = value
     return out
+
+
+def eval_fields(result: EvalResult, reward_version: int) -> dict[str, Any]:
+    """The fields of an evaluation record, the same from the serial driver and an actor."""
+    return {
+        "eval/true_return": result.true_return,
+        "eval/success_rate": result.success_rate,
+        "eval/episodes": result.episodes,
+        "policy_version": result.policy_version,
+        "reward_version": reward_version,
+    }
 
 
 class MetricsFile:

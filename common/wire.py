@@ -97,6 +97,10 @@ class Keys:
     def config(self) -> str:
         return f"{self.root}/config"
 
+    @property
+    def feedback(self) -> str:
+        return f"{self.root}/feedback"
+
 
 def check_name(name: str, what: str) -> str:
     if not _NAME.match(name):
@@ -456,6 +460,32 @@ def decode_flow(payload: bytes) -> Flow:
         labels=_int(msg, "labels"),
         done=bool(_field(msg, "done", bool)),
         per_actor=per_actor,
+    )
+
+
+@dataclass(frozen=True)
+class FeedbackState:
+    """Where the reward service's feedback schedule stands (the learner's round barrier)."""
+
+    rounds: int
+    next_at: int  # env step at which the next round is due
+    exhausted: bool  # the query budget is spent: no more rounds
+    labels: int
+    needs_episodes: bool  # a round is due but no finished episode is long enough yet
+
+
+def encode_feedback(state: FeedbackState) -> bytes:
+    return _pack("feedback", {**state.__dict__})
+
+
+def decode_feedback(payload: bytes) -> FeedbackState:
+    msg = _unpack(payload, "feedback")
+    return FeedbackState(
+        rounds=_int(msg, "rounds"),
+        next_at=_int(msg, "next_at"),
+        exhausted=bool(_field(msg, "exhausted", bool)),
+        labels=_int(msg, "labels"),
+        needs_episodes=bool(_field(msg, "needs_episodes", bool)),
     )
 
 

@@ -22,6 +22,41 @@ log = logging.getLogger("zenpref.learner")
 UPDATE_BURST = 50  # updates between looks at the bus, so weights and flow stay fresh
 
 
+class Gate:
+    """What holds the actors back besides the limiter: roles not up yet, a due feedback round.
+
+    No env step is taken before the reward service and the oracle are alive (they would miss
+    trajectories), and with the feedback barrier on, none past a due round until the reward
+    service has finished it, so that the distributed run follows the serial loop's schedule.
+    """
+
+    def __init__(self, bus: Bus, cfg: ExperimentConfig) -> None:
+        self.bus = bus
+        self.required = {"reward", "oracle"} if cfg.uses_reward_model else set()
+        self.barrier = cfg.learner.feedback_barrier and cfg.uses_reward_model
+        self.ready = not self.required
+        self.feedback: wire.FeedbackState | None = None
+        self._feedback_in = bus.latest(bus.keys.feedback, wire.decode_feedback)
+        self._check = Every(0.5)
+
+    def poll(self) -> None:
+        if not self.ready and self._check():
+            missing = self.required - self.bus.alive_roles()
+            if not missing:
+                self.ready = True
+                self.feedback = self._feedback_in.fetch() or self.feedback
+                log.info("roles %s are up: actors may start", sorted(self.required))
+        self.feedback = self._feedback_in.poll() or self.feedback
+
+    def cap(self, allowance: int) -> int:
+        if not self.ready:
+            return 0
+        state = self.feedback
+        if self.barrier and state is not None and not state.exhausted and not state.needs_episodes:
+            return min(allowance, state.next_at)
+        return allowance
+
+
 def run_learner(cfg: ExperimentConfig, settings: BusSettings, threads: int = 1) -> None:
     torch.set_num_threads(threads)
     spec = probe_spec(cfg.env.task, cfg.env.metaworld_mode)
@@ -35,6 +70,7 @@ def run_learner(cfg: ExperimentConfig, settings: BusSettings, threads: int = 1) 
         flow_out = bus.serve_latest(bus.keys.flow)
         # Actors joining from other machines fetch the experiment's config from here.
         bus.serve_latest(bus.keys.config).put(wire.encode_config(cfg.to_json()))
+        gate = Gate(bus, cfg)
         tracker = SequenceTracker()
         per_actor: Counter[str] = Counter()
         labels, done = 0, False
@@ -52,7 +88,7 @@ def run_learner(cfg: ExperimentConfig, settings: BusSettings, threads: int = 1) 
         def publish_flow() -> None:
             flow = wire.Flow(
                 received=core.env_steps,
-                allowance=core.limiter.insert_allowance(core.updates),
+                allowance=gate.cap(core.limiter.insert_allowance(core.updates)),
                 updates=core.updates,
                 policy_version=core.policy_version,
                 reward_version=core.reward_version,
@@ -63,8 +99,10 @@ def run_learner(cfg: ExperimentConfig, settings: BusSettings, threads: int = 1) 
             flow_out.put(wire.encode_flow(flow))
 
         publish_flow()
+        bus.ready()
         log.info("learner up: %s, replay %d", spec.task, cfg.learner.replay_capacity)
         while not bus.stop_requested:
+            gate.poll()
             for exp in inbox.drain(5000):
                 if not tracker.accept(exp.actor_id, exp.incarnation, exp.seq):
                     bus.rejections.add("replay", f"{exp.actor_id} seq {exp.seq}")
@@ -110,6 +148,8 @@ def run_learner(cfg: ExperimentConfig, settings: BusSettings, threads: int = 1) 
                 fields = {f"learner/{k.replace('/', '_')}": v for k, v in last_metrics.items()}
                 fields |= {
                     "learner/updates": core.updates,
+                    "learner/policy_version": core.policy_version,
+                    "learner/reward_version": core.reward_version,
                     "learner/updates_per_s": rate,
                     "learner/buffer": len(core.buffer),
                     "learner/phase": core.phase,

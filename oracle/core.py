@@ -1,8 +1,9 @@
-"""The oracle's core: answers queries from its own ground truth with a scripted teacher."""
+"""The oracle's cores: the backend protocol, and the scripted teacher that answers from truth."""
 
 from __future__ import annotations
 
 import time
+from typing import Protocol
 
 import numpy as np
 
@@ -12,7 +13,25 @@ from zenpref.oracle.teacher import TeacherParams, label_pairs, teacher_params, t
 from zenpref.oracle.truth import TruthStore
 
 
+class OracleBackend(Protocol):
+    """Who answers preference queries: the scripted teacher, or (later) a person.
+
+    `answer` returns the answers it has now and the queries it cannot answer because it has
+    not seen their segments; a slow backend also lists `pending` queries it has accepted.
+    """
+
+    name: str
+
+    def observe(self, chunk: TrajectoryChunk) -> None: ...
+
+    def answer(self, queries: list[Query]) -> tuple[list[Answer], list[Query]]: ...
+
+    def pending(self) -> list[str]: ...
+
+
 class OracleCore:
+    """The scripted teacher as an oracle backend: labels at once from the true rewards."""
+
     def __init__(self, cfg: OracleConfig, episode_length: int, seed: int) -> None:
         self.params: TeacherParams = teacher_params(cfg)
         self.name = f"scripted:{cfg.teacher}"
@@ -24,6 +43,9 @@ class OracleCore:
 
     def observe(self, chunk: TrajectoryChunk) -> None:
         self.truth.add(chunk)
+
+    def pending(self) -> list[str]:
+        return []  # a script never keeps anyone waiting
 
     def answer(self, queries: list[Query]) -> tuple[list[Answer], list[Query]]:
         """Answers for the queries whose segments the oracle knows, and the ones it does not."""

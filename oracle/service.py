@@ -15,16 +15,22 @@ from zenpref.common.envs import probe_spec
 from zenpref.common.ingest import SequenceTracker
 from zenpref.common.types import Answer
 from zenpref.common.zenoh_config import BusSettings
-from zenpref.oracle.core import OracleCore
+from zenpref.oracle.core import OracleBackend, OracleCore
 
 log = logging.getLogger("zenpref.oracle")
 
 ANSWER_CACHE = 100_000  # answers kept so a repeated question gets the same answer
 
 
-def run_oracle(cfg: ExperimentConfig, settings: BusSettings) -> None:
+def make_backend(name: str, cfg: ExperimentConfig, episode_length: int) -> OracleBackend:
+    if name == "scripted":
+        return OracleCore(cfg.oracle, episode_length, seed=cfg.seed + 4)
+    raise ValueError(f"unknown oracle backend {name!r}; available: scripted")
+
+
+def run_oracle(cfg: ExperimentConfig, settings: BusSettings, backend: str = "scripted") -> None:
     spec = probe_spec(cfg.env.task, cfg.env.metaworld_mode)
-    core = OracleCore(cfg.oracle, spec.max_episode_steps, seed=cfg.seed + 4)
+    core = make_backend(backend, cfg, spec.max_episode_steps)
     answered: OrderedDict[str, Answer] = OrderedDict()
     with Bus(settings, cfg.name, "oracle", "oracle") as bus:
         inbox = bus.inbox(
@@ -33,6 +39,7 @@ def run_oracle(cfg: ExperimentConfig, settings: BusSettings) -> None:
         queryable = bus.session.declare_queryable(bus.keys.oracle, zenoh.handlers.FifoChannel(256))
         tracker = SequenceTracker()
         heartbeat = Every(2.0)
+        bus.ready()
 
         def take_in() -> None:
             for chunk in inbox.drain():
@@ -58,7 +65,11 @@ def run_oracle(cfg: ExperimentConfig, settings: BusSettings) -> None:
                 bus.publish_metrics(
                     0,
                     0,
-                    {"oracle/answered": core.answered, "oracle/unknown_segments": core.unknown},
+                    {
+                        "oracle/answered": len(answered),
+                        "oracle/pending": len(core.pending()),
+                        "oracle/backend": core.name,
+                    },
                 )
         queryable.undeclare()
         log.info("oracle stopping: %s", bus.stop_reason)
@@ -66,7 +77,7 @@ def run_oracle(cfg: ExperimentConfig, settings: BusSettings) -> None:
 
 def answer_query(
     query: zenoh.Query,
-    core: OracleCore,
+    core: OracleBackend,
     answered: OrderedDict,
     bus: Bus,
     take_in: Callable[[], None],
@@ -87,7 +98,7 @@ def answer_query(
         answered.popitem(last=False)
     batch = wire.AnswerBatch(
         answers=[answered[q.query_id] for q in queries if q.query_id in answered],
-        pending=[],
+        pending=[q.query_id for q in queries if q.query_id in set(core.pending())],
         missing=[q.query_id for q in missing],
     )
     query.reply(bus.keys.oracle, wire.encode_answers(batch))

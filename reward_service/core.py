@@ -78,6 +78,10 @@ class RewardCore:
         self.bank.add(exp)
 
     # --- a feedback round -----------------------------------------------------------------------
+    def needs_episodes(self, env_steps: int) -> bool:
+        """A round is due but no finished episode is long enough to cut segments from."""
+        return self.schedule.due(env_steps) > 0 and not self.bank.eligible(self.segment)
+
     def queries_due(self, env_steps: int) -> int:
         """How many queries to ask now (0: none due, budget spent, or no usable episode yet)."""
         if self.pending or not self.bank.eligible(self.segment):

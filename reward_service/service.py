@@ -60,11 +60,29 @@ def run_reward(
             bus.keys.traj_all, lambda p: wire.decode_experience(p, spec.obs_dim, spec.act_dim)
         )
         weights_out = bus.serve_latest(bus.keys.reward_weights)
+        feedback_out = bus.serve_latest(bus.keys.feedback)
         oracle = OracleClient(bus)
+        published: wire.FeedbackState | None = None
+
+        def publish_feedback(force: bool = False) -> None:
+            nonlocal published
+            state = wire.FeedbackState(
+                rounds=core.schedule.rounds,
+                next_at=core.schedule.next_at,
+                exhausted=core.schedule.exhausted,
+                labels=core.labels,
+                needs_episodes=core.needs_episodes(env_steps),
+            )
+            if force or state != published:
+                feedback_out.put(wire.encode_feedback(state))
+                published = state
+
         tracker = SequenceTracker()
         env_steps = 0
         missing_since: dict[str, float] = {}
         poll, heartbeat = Every(ORACLE_POLL_S), Every(2.0)
+        publish_feedback(force=True)
+        bus.ready()
         log.info("reward service up: %s, %d labels stored", spec.task, core.labels)
         while not bus.stop_requested:
             for exp in inbox.drain(5000):
@@ -102,7 +120,9 @@ def run_reward(
                         labels=core.labels,
                     )
                     weights_out.put(wire.encode_weights(weights))
+                    publish_feedback()
                     fields = stats.metrics() | {
+                        "reward/version": core.version,
                         "reward/feedback_used": core.schedule.used,
                         "reward/round": core.schedule.rounds,
                         "reward_version": core.version,
@@ -114,7 +134,9 @@ def run_reward(
                         core.labels,
                         stats.accuracy,
                     )
+            publish_feedback()
             if heartbeat():
+                publish_feedback(force=True)
                 bus.publish_metrics(
                     env_steps,
                     core.labels,
@@ -123,6 +145,7 @@ def run_reward(
                         "reward/pending_queries": len(core.pending),
                         "reward/bank_episodes": len(core.bank),
                         "reward/seq_gaps": tracker.gaps,
+                        "reward/version": core.version,
                         "reward_version": core.version,
                     },
                 )

@@ -125,7 +125,9 @@ def oracle(
     if backend != "scripted":
         fail(f"unknown oracle backend {backend!r}; available: scripted")
     settings = bus_settings(connect, listen, mode, zenoh_config_file)
-    _start("oracle", "oracle", resolve_config(settings, run, config), settings, ".")
+    _start(
+        "oracle", "oracle", resolve_config(settings, run, config), settings, ".", backend=backend
+    )
 
 
 def actor(

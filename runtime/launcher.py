@@ -81,6 +81,7 @@ def launch(
         alive = bus.session.liveliness().declare_subscriber(
             bus.keys.alive_all, zenoh.handlers.FifoChannel(1024), history=True
         )
+        bus.ready()
         for spec in topology(cfg, actors):
             procs[spec.instance] = _spawn(ctx, spec, config_json, child_settings, run_dir)
         say(f"run {cfg.name}: {len(procs)} role processes on {endpoint}; run directory {run_dir}")

@@ -37,7 +37,7 @@ def run_role(spec: RoleSpec, cfg: ExperimentConfig, settings: BusSettings, run_d
     elif spec.role == "oracle":
         from zenpref.oracle.service import run_oracle
 
-        run_oracle(cfg, settings)
+        run_oracle(cfg, settings, backend=spec.backend)
     elif spec.role == "actor":
         from zenpref.actors.service import run_actor
 

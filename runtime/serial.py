@@ -18,7 +18,7 @@ import torch
 
 from zenpref.actors.core import ActorCore
 from zenpref.common.config import ExperimentConfig
-from zenpref.common.metrics import MetricsFile, record
+from zenpref.common.metrics import MetricsFile, eval_fields, record
 from zenpref.common.types import EvalResult, with_env_reward
 from zenpref.learner.core import LearnerCore
 from zenpref.oracle.core import OracleCore
@@ -42,17 +42,13 @@ class SerialResult:
 LEARNER_LOG_EVERY = 1000
 
 
-def learner_fields(updates: int, policy_version: int, update_metrics: dict[str, float]) -> dict:
+def learner_fields(learner: LearnerCore, update_metrics: dict[str, float]) -> dict:
     fields = {f"learner/{name.replace('/', '_')}": value for name, value in update_metrics.items()}
-    return fields | {"learner/updates": updates, "learner/policy_version": policy_version}
-
-
-def eval_fields(result: EvalResult) -> dict[str, float]:
-    return {
-        "eval/true_return": result.true_return,
-        "eval/success_rate": result.success_rate,
-        "eval/episodes": result.episodes,
-        "eval/policy_version": result.policy_version,
+    return fields | {
+        "learner/updates": learner.updates,
+        "learner/policy_version": learner.policy_version,
+        "policy_version": learner.policy_version,
+        "reward_version": learner.reward_version,
     }
 
 
@@ -104,6 +100,7 @@ def run_serial(
                 stats = reward.finish_round()
                 fields = stats.metrics() | {
                     "reward/version": reward.version,
+                    "reward_version": reward.version,
                     "reward/feedback_used": reward.schedule.used,
                     "reward/round": reward.schedule.rounds,
                 }
@@ -119,14 +116,15 @@ def run_serial(
                 if learner.publish_due():
                     actor.set_policy(*learner.policy_weights())
                 if learner.updates % LEARNER_LOG_EVERY == 0:
-                    fields = learner_fields(learner.updates, learner.policy_version, update_metrics)
+                    fields = learner_fields(learner, update_metrics)
                     metrics.write(record("learner", steps, labels(), fields))
 
             if steps >= next_eval:
-                evaluation = actor.evaluate(cfg.schedule.eval_episodes, steps)
+                evaluation = actor.evaluate(cfg.schedule.eval_episodes, next_eval)
                 result.evals.append(evaluation)
-                metrics.write(record("actor", steps, labels(), eval_fields(evaluation)))
-                say(f"step {steps}: eval return {evaluation.true_return:.1f}")
+                fields = eval_fields(evaluation, learner.reward_version)
+                metrics.write(record("actor", next_eval, labels(), fields))
+                say(f"step {next_eval}: eval return {evaluation.true_return:.1f}")
                 next_eval += cfg.schedule.eval_every
     finally:
         metrics.close()

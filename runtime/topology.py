@@ -16,6 +16,7 @@ class RoleSpec:
     instance: str
     threads: int = 1
     evaluator: bool = False
+    backend: str = "scripted"  # the oracle's
 
 
 def thread_budget(cfg: ExperimentConfig, role: str, cpus: int | None = None) -> int:

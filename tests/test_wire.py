@@ -132,6 +132,10 @@ def test_flow_metrics_control_round_trip():
     assert wire.decode_metrics(wire.encode_metrics(rec)) == rec
     with pytest.raises(wire.WireError):
         wire.decode_metrics(wire.encode_metrics({"role": "x"}))
+    state = wire.FeedbackState(
+        rounds=3, next_at=4000, exhausted=False, labels=60, needs_episodes=True
+    )
+    assert wire.decode_feedback(wire.encode_feedback(state)) == state
     assert wire.decode_control(wire.encode_control("stop", "done")) == ("stop", "done")
     with pytest.raises(wire.WireError):
         wire.decode_control(wire.encode_control("format-disk"))

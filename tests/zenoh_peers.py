@@ -12,6 +12,8 @@ def listening_and_connected(run: str, roles=("a", "b")) -> tuple[list[Bus], str]
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     first = Bus(BusSettings(listen=(endpoint,)), run, roles[0], roles[0])
     rest = [Bus(BusSettings(connect=(endpoint,)), run, r, r) for r in roles[1:]]
+    for bus in (first, *rest):
+        bus.ready()
     time.sleep(0.5)  # let the links come up
     return [first, *rest], endpoint
 
