@@ -56,6 +56,44 @@ PRESETS: dict[str, dict[str, Any]] = {
             },
         }
     },
+    # What `zenpref run` runs with no arguments: the paper's method on a task that learns
+    # on a two-core laptop within minutes (Pendulum: SAC solves it in ~10k steps, its true
+    # reward is dense and smooth, so preferences recover it from a few hundred labels).
+    "pendulum": {
+        "base": {
+            "threads": 1,
+            "env": {"task": "gym:Pendulum-v1"},
+            "schedule": {
+                "total_env_steps": 20_000,
+                "seed_steps": 1000,
+                "unsup_steps": 1000,
+                "eval_every": 2000,
+                "eval_episodes": 10,
+            },
+            "learner": {
+                "sac": {
+                    "hidden": 256,
+                    "depth": 2,
+                    "actor_lr": 3e-4,
+                    "critic_lr": 3e-4,
+                    "alpha_lr": 3e-4,
+                    "batch_size": 256,
+                },
+                "replay_capacity": 100_000,
+            },
+            "reward": {
+                "hidden": 128,
+                "segment": 50,
+                "bank_episodes": 50,
+                "queries_per_round": 25,
+                "num_interact": 1000,
+                "max_feedback": 400,
+                "max_epochs": 20,
+                "ad_recent_episodes": 5,
+            },
+        },
+        "methods": {"sac-gt": {"schedule": {"seed_steps": 2000, "unsup_steps": 0}}},
+    },
     # Tiny networks and budgets on a cheap task: for tests and for trying the system out.
     "smoke": {
         "base": {
@@ -83,9 +121,11 @@ PRESETS: dict[str, dict[str, Any]] = {
                 "reset_updates": 20,
             },
             "reward": {
+                # 64 x 3 (not 32 x 2): with the smaller net 2 of 3 seeds had not learned
+                # in 12k steps; with this one 4 of 4 reached -230 or better (serial runs).
                 "members": 3,
-                "hidden": 32,
-                "depth": 2,
+                "hidden": 64,
+                "depth": 3,
                 "segment": 25,
                 "bank_episodes": 20,
                 "queries_per_round": 20,

@@ -74,6 +74,8 @@ class LearnerCore:
         return self.reward_version > 0
 
     def _label(self, obs: np.ndarray, action: np.ndarray) -> np.ndarray:
+        # Decoded messages are read-only views of the payload; torch wants writable memory.
+        obs, action = np.require(obs, requirements="W"), np.require(action, requirements="W")
         with torch.no_grad():
             return self.reward_model.mean_reward(
                 torch.from_numpy(obs), torch.from_numpy(action)

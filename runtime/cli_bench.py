@@ -37,5 +37,25 @@ def losses(
     print_rows(measure(preset, episodes, labels, epochs, seed, threads), json_out)
 
 
+@bench_app.command("e2e")
+def e2e(
+    preset: str = typer.Option("smoke", help=f"Preset: {', '.join(PRESETS)}."),
+    method: str = typer.Option("ours"),
+    seeds: int = typer.Option(3, min=1, help="Seeds 1..N, each run both ways."),
+    actors: int = typer.Option(1, min=1),
+    sets: list[str] = typer.Option([], "--set", help="Config overrides, SECTION.FIELD=VALUE."),
+    json_out: bool = typer.Option(False, "--json"),
+) -> None:
+    """Wall time and final return of the same budget, serial driver vs distributed run."""
+    from zenpref.bench.e2e import measure
+
+    result = measure(preset, method, tuple(range(1, seeds + 1)), actors, tuple(sets))
+    if json_out:
+        typer.echo(json.dumps(result, indent=2))
+        return
+    print_rows(result["runs"], False)
+    typer.echo(json.dumps(result["summary"], indent=2))
+
+
 def register(app: typer.Typer) -> None:
     app.add_typer(bench_app, name="bench")

@@ -55,6 +55,13 @@ def test_kcenter_over_top_disagreement_only_considers_the_top_half():
     assert select("kcenter", 1, probs, features, np.array([[0.0]])).tolist() == [2]
 
 
+def test_kcenter_over_top_entropy_only_considers_the_most_uncertain_half():
+    features = np.array([[0.0], [1.0], [100.0], [2.0]])
+    probs = np.array([[0.5, 0.55, 0.99, 0.45], [0.5, 0.5, 0.99, 0.5]])  # pair 2: confident
+    picked = select("kcenter_entropy", 2, probs, features, np.array([[0.0]]))
+    assert 2 not in picked.tolist() and len(set(picked.tolist())) == 2
+
+
 def test_uniform_takes_the_first_candidates_already_drawn_uniformly():
     assert select("uniform", 3, None, None, None).tolist() == [0, 1, 2]
 

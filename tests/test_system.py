@@ -2,6 +2,9 @@
 
 import os
 import signal
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 
@@ -12,6 +15,7 @@ from zenpref.reward_service.label_store import LabelStore
 from zenpref.runtime.launcher import launch
 
 pytestmark = pytest.mark.slow
+ZENPREF = str(Path(sys.executable).parent / "zenpref")
 
 
 def test_distributed_run_learns_with_every_role_and_actor_taking_part(tmp_path):
@@ -50,14 +54,34 @@ def test_distributed_run_learns_with_every_role_and_actor_taking_part(tmp_path):
 
 def test_an_actor_killed_mid_run_is_noticed_and_the_run_finishes(tmp_path):
     cfg = resolve("smoke", "pebble", ["schedule.total_env_steps=4000"], name="kill-test")
-    killed = {}
+    killed, status = {}, {}
 
     def kill_actor_1(result, procs):
-        if not killed and result.env_steps >= 1500 and procs["actor-1"].is_alive():
+        if not status and result.env_steps >= 500:
+            # `zenpref status` from outside, against the live run, while both actors are up.
+            cmd = [
+                ZENPREF,
+                "status",
+                "--connect",
+                result.endpoint,
+                "--run",
+                "kill-test",
+                "--seconds",
+                "2",
+            ]
+            status["proc"] = subprocess.Popen(
+                cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+            )
+        status_done = status and status["proc"].poll() is not None
+        if not killed and status_done and result.env_steps >= 1500 and procs["actor-1"].is_alive():
             os.kill(procs["actor-1"].pid, signal.SIGKILL)
             killed["at"] = result.env_steps
 
     result = launch(cfg, tmp_path / "run", actors=2, timeout_s=300, on_tick=kill_actor_1)
+    out, _ = status["proc"].communicate(timeout=60)
+    assert status["proc"].returncode == 0, out
+    for instance in ("learner", "reward", "oracle", "actor-0", "actor-1"):
+        assert instance in out
     assert killed, "the run ended before actor-1 could be killed"
     assert "actor-1" in result.left
     assert result.exit_codes["actor-1"] == -signal.SIGKILL

@@ -1,0 +1,57 @@
+"""The same experiment through the serial driver and as a distributed run: time and learning."""
+
+from __future__ import annotations
+
+import statistics
+import tempfile
+from pathlib import Path
+
+from zenpref.common.presets import resolve
+from zenpref.runtime.launcher import launch
+from zenpref.runtime.serial import run_serial
+
+
+def measure(
+    preset: str = "smoke",
+    method: str = "ours",
+    seeds: tuple[int, ...] = (1, 2, 3),
+    actors: int = 1,
+    overrides: tuple[str, ...] = (),
+) -> dict:
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="zenpref-e2e-") as tmp:
+        for seed in seeds:
+            cfg = resolve(preset, method, list(overrides), seed=seed, name=f"e2e-{seed}")
+            serial = run_serial(cfg, Path(tmp) / f"serial-{seed}")
+            dist = launch(cfg, Path(tmp) / f"dist-{seed}", actors=actors)
+            rows.append(
+                {
+                    "seed": seed,
+                    "serial_wall_s": round(serial.wall_s, 1),
+                    "serial_final_return": round(serial.evals[-1].true_return, 1),
+                    "distributed_wall_s": round(dist.wall_s, 1),
+                    "distributed_final_return": round(dist.evals[-1]["eval/true_return"], 1)
+                    if dist.evals
+                    else None,
+                    "distributed_finished": dist.finished,
+                    "labels_serial": serial.labels,
+                    "labels_distributed": dist.labels,
+                }
+            )
+    summary = {
+        "preset": preset,
+        "method": method,
+        "actors": actors,
+        "serial_wall_s_median": statistics.median(r["serial_wall_s"] for r in rows),
+        "distributed_wall_s_median": statistics.median(r["distributed_wall_s"] for r in rows),
+        "serial_final_return_mean": round(
+            statistics.mean(r["serial_final_return"] for r in rows), 1
+        ),
+        "distributed_final_return_mean": round(
+            statistics.mean(r["distributed_final_return"] or float("nan") for r in rows), 1
+        ),
+    }
+    summary["wall_ratio_distributed_over_serial"] = round(
+        summary["distributed_wall_s_median"] / summary["serial_wall_s_median"], 3
+    )
+    return {"runs": rows, "summary": summary}
