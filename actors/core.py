@@ -76,6 +76,8 @@ class ActorCore:
             (policy_cfg.log_std_min, policy_cfg.log_std_max),
         )
         self.policy.requires_grad_(False)
+        self.dtype = torch.bfloat16 if cfg.precision == "bf16" else torch.float32
+        self.policy.to(self.dtype)
         self.policy_version = 0
         self.record_physics = record_physics
         self.seq = 0
@@ -97,7 +99,7 @@ class ActorCore:
             return self.rng.uniform(-1.0, 1.0, size=(obs.shape[0], self.spec.act_dim)).astype(
                 np.float32
             )
-        return self.policy.act(torch.from_numpy(obs), deterministic=False).numpy()
+        return self.policy.act(torch.from_numpy(obs).to(self.dtype), deterministic=False).numpy()
 
     def step(self) -> list[TrajectoryChunk]:
         """Step every environment once; return the chunks that filled up or ended an episode."""
@@ -162,7 +164,8 @@ class ActorCore:
         for _ in range(episodes):
             obs, total, success = self.eval_env.reset(), 0.0, 0.0
             while True:
-                action = self.policy.act(torch.from_numpy(obs[None]), deterministic=True).numpy()[0]
+                obs_t = torch.from_numpy(obs[None]).to(self.dtype)
+                action = self.policy.act(obs_t, deterministic=True).numpy()[0]
                 result = self.eval_env.step(action)
                 total += result.reward
                 success = max(success, result.success)

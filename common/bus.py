@@ -8,6 +8,7 @@ ring of one (only the newest matters); queryables answer from stored bytes.
 from __future__ import annotations
 
 import logging
+import resource
 import threading
 import time
 from collections import Counter, deque
@@ -270,12 +271,10 @@ class Bus:
     def publish_metrics(
         self, env_steps: int, labels: int, fields: dict[str, Any]
     ) -> dict[str, Any]:
-        rec = record(
-            self.role,
-            env_steps,
-            labels,
-            {"instance": self.instance, **fields, **self.rejections.fields()},
-        )
+        # ru_maxrss is in KiB on Linux: the process's peak resident memory so far.
+        peak_mb = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
+        extra = {"instance": self.instance, **fields, **self.rejections.fields()}
+        rec = record(self.role, env_steps, labels, extra | {"proc/max_rss_mb": peak_mb})
         self._metrics_pub.put(wire.encode_metrics(rec))
         return rec
 

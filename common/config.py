@@ -57,6 +57,8 @@ class ActorConfig:
     """Transitions per published trajectory chunk (an episode end also closes a chunk)."""
     max_policy_lag: int = 0
     """Wait for newer weights when this many policy versions behind the learner (0: never)."""
+    precision: str = "fp32"
+    """Policy inference in fp32, or bf16 (AMX on CPU: about half the time for 16 envs)."""
 
 
 @dataclass(frozen=True)
@@ -97,6 +99,8 @@ class LearnerConfig:
     reward_source: str = "model"
     """model: the learned reward; env: the environment's reward (the sac-gt baseline only)."""
     device: str = "cpu"
+    precision: str = "fp32"
+    """fp32, or bf16: mixed precision (bf16 matmuls, fp32 weights, optimiser state and losses)."""
 
 
 @dataclass(frozen=True)
@@ -143,6 +147,8 @@ class RewardConfig:
     surf_crop_window: int = 5
     surf_unlabeled_capacity: int = 20_000
     device: str = "cpu"
+    precision: str = "fp32"
+    """fp32, or bf16: mixed precision for the ensemble's passes (fp32 weights and losses)."""
 
 
 @dataclass(frozen=True)
@@ -288,6 +294,13 @@ def validate(cfg: ExperimentConfig) -> ExperimentConfig:
         problems.append(f"method {cfg.method!r} not in {', '.join(METHODS)}")
     if cfg.reward.query_scheme not in QUERY_SCHEMES:
         problems.append(f"reward.query_scheme {cfg.reward.query_scheme!r} not in {QUERY_SCHEMES}")
+    for name, value in (
+        ("learner.precision", cfg.learner.precision),
+        ("reward.precision", cfg.reward.precision),
+        ("actor.precision", cfg.actor.precision),
+    ):
+        if value not in ("fp32", "bf16"):
+            problems.append(f"{name} must be fp32 or bf16, got {value!r}")
     if cfg.learner.reward_source not in ("model", "env"):
         problems.append("learner.reward_source must be model or env")
     if cfg.learner.reward_source == "env" and cfg.method != "sac-gt":

@@ -36,7 +36,8 @@ class SquashedGaussianActor(nn.Module):
 
     def distribution(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Mean and std of the pre-squash Gaussian."""
-        mu, log_std = self.trunk(obs).chunk(2, dim=-1)
+        # The distribution's arithmetic stays in fp32 even when the trunk runs in bf16.
+        mu, log_std = self.trunk(obs).float().chunk(2, dim=-1)
         log_std = torch.tanh(log_std)
         log_std = self.log_std_min + 0.5 * (self.log_std_max - self.log_std_min) * (log_std + 1)
         return mu, log_std.exp()

@@ -20,11 +20,8 @@ class BusSettings:
     """Off by default: zenpref roles find each other through explicit endpoints."""
     config_file: str | None = None
     """A Zenoh JSON5 config applied first (TLS, credentials, access control: see docs)."""
-
-    def with_connect(self, *endpoints: str) -> BusSettings:
-        return BusSettings(
-            self.mode, tuple(endpoints), self.listen, self.multicast_scouting, self.config_file
-        )
+    shared_memory: bool = False
+    """Zenoh's same-host shared-memory transport; off: it lost messages under load here."""
 
 
 def zenoh_config(settings: BusSettings) -> zenoh.Config:
@@ -33,6 +30,16 @@ def zenoh_config(settings: BusSettings) -> zenoh.Config:
     conf = zenoh.Config.from_file(settings.config_file) if settings.config_file else zenoh.Config()
     conf.insert_json5("mode", json.dumps(settings.mode))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(settings.multicast_scouting))
+    # Under BLOCK, Zenoh closes a link whose queue has not drained for this long (default 5 s)
+    # and the messages in it are lost. A learner relabelling a million rows or a reward
+    # service training a round can keep a consumer busy for longer than that; a minute.
+    block = "transport/link/tx/queue/congestion_control/block/wait_before_close"
+    conf.insert_json5(block, "60000000")  # microseconds
+    # Off unless asked for: with 8 or 16 actors flooding one learner, Zenoh's shared-memory
+    # optimisation lost chunks (229 and 1468 sequence gaps in `zenpref bench transport`)
+    # once a sender's 16 MB pool was held by the receiver's queue; over TCP on loopback,
+    # none were lost at about the same rate (docs/performance.md).
+    conf.insert_json5("transport/shared_memory/enabled", json.dumps(settings.shared_memory))
     if settings.connect:
         conf.insert_json5("connect/endpoints", json.dumps(list(settings.connect)))
     if settings.listen:

@@ -17,7 +17,7 @@ from zenpref.common.reward_model import RewardEnsemble
 from zenpref.common.types import REWARD_VERSION_ENV, REWARD_VERSION_NONE, Experience
 from zenpref.common.weights import load_arrays, module_arrays
 from zenpref.learner.replay import ReplayBuffer
-from zenpref.learner.sac import SACAgent, sac_update
+from zenpref.learner.sac import SACAgent, precision_context, sac_update
 from zenpref.learner.state_entropy import RunningMeanStd, knn_distance
 
 
@@ -38,10 +38,12 @@ class LearnerCore:
         self.device = torch.device(cfg.device)
         torch.manual_seed(seed)
         self.rng = np.random.default_rng(seed)
-        self.agent = SACAgent(spec.obs_dim, spec.act_dim, cfg.sac, self.device)
+        self.agent = SACAgent(spec.obs_dim, spec.act_dim, cfg.sac, self.device, cfg.precision)
         self.buffer = ReplayBuffer(cfg.replay_capacity, spec.obs_dim, spec.act_dim)
         self.env_reward = cfg.reward_source == "env"
-        self.reward_model = RewardEnsemble.from_config(spec.obs_dim, spec.act_dim, reward_cfg)
+        self.reward_model = RewardEnsemble.from_config(spec.obs_dim, spec.act_dim, reward_cfg).to(
+            self.device
+        )
         self.reward_model.requires_grad_(False)
         self.reward_version = REWARD_VERSION_ENV if self.env_reward else REWARD_VERSION_NONE
         self.entropy_stats = RunningMeanStd()
@@ -76,10 +78,11 @@ class LearnerCore:
     def _label(self, obs: np.ndarray, action: np.ndarray) -> np.ndarray:
         # Decoded messages are read-only views of the payload; torch wants writable memory.
         obs, action = np.require(obs, requirements="W"), np.require(action, requirements="W")
-        with torch.no_grad():
-            return self.reward_model.mean_reward(
-                torch.from_numpy(obs), torch.from_numpy(action)
-            ).numpy()
+        with torch.no_grad(), precision_context(self.cfg.precision, self.device):
+            rewards = self.reward_model.mean_reward(
+                torch.from_numpy(obs).to(self.device), torch.from_numpy(action).to(self.device)
+            )
+        return rewards.float().cpu().numpy()
 
     def set_reward_weights(self, arrays: dict[str, np.ndarray], version: int) -> dict[str, float]:
         """Load a new reward model and relabel the whole buffer with it.

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import math
 
@@ -13,6 +14,8 @@ from zenpref.common.nets import EnsembleMLP, orthogonal_init
 from zenpref.common.policy import SquashedGaussianActor
 from zenpref.learner.replay import TransitionBatch
 
+PRECISIONS = ("fp32", "bf16")
+
 
 def make_critic(obs_dim: int, act_dim: int, cfg: SACConfig) -> EnsembleMLP:
     """Two Q-networks over concat(obs, action), evaluated together: output `[2, B, 1]`."""
@@ -21,11 +24,33 @@ def make_critic(obs_dim: int, act_dim: int, cfg: SACConfig) -> EnsembleMLP:
     return critic
 
 
+def adam(params: list[torch.Tensor] | object, lr: float) -> torch.optim.Adam:
+    """Adam with the fused kernel (one kernel for all parameters instead of a dozen per tensor)."""
+    return torch.optim.Adam(params, lr=lr, fused=True)
+
+
+def precision_context(precision: str, device: torch.device) -> contextlib.AbstractContextManager:
+    """Mixed precision for the network passes: bf16 matmuls (AMX on CPU), fp32 weights and
+    optimiser state, fp32 losses. fp32 changes nothing."""
+    if precision == "bf16":
+        return torch.autocast(device.type, dtype=torch.bfloat16)
+    if precision != "fp32":
+        raise ValueError(f"precision {precision!r} not in {PRECISIONS}")
+    return contextlib.nullcontext()
+
+
 class SACAgent:
     """Networks, target network, temperature and optimisers of one SAC learner."""
 
-    def __init__(self, obs_dim: int, act_dim: int, cfg: SACConfig, device: torch.device) -> None:
-        self.cfg, self.device = cfg, device
+    def __init__(
+        self,
+        obs_dim: int,
+        act_dim: int,
+        cfg: SACConfig,
+        device: torch.device,
+        precision: str = "fp32",
+    ) -> None:
+        self.cfg, self.device, self.precision = cfg, device, precision
         self.obs_dim, self.act_dim = obs_dim, act_dim
         self.actor = SquashedGaussianActor(
             obs_dim, act_dim, cfg.hidden, cfg.depth, (cfg.log_std_min, cfg.log_std_max)
@@ -34,8 +59,8 @@ class SACAgent:
             math.log(cfg.init_temperature), device=device, requires_grad=True
         )
         self.target_entropy = -float(act_dim)
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.actor_lr)
-        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.alpha_lr)
+        self.actor_opt = adam(self.actor.parameters(), cfg.actor_lr)
+        self.alpha_opt = adam([self.log_alpha], cfg.alpha_lr)
         self.reset_critic()
 
     def reset_critic(self) -> None:
@@ -43,7 +68,7 @@ class SACAgent:
         self.critic = make_critic(self.obs_dim, self.act_dim, self.cfg).to(self.device)
         self.critic_target = copy.deepcopy(self.critic)
         self.critic_target.requires_grad_(False)
-        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=self.cfg.critic_lr)
+        self.critic_opt = adam(self.critic.parameters(), self.cfg.critic_lr)
 
     @property
     def alpha(self) -> torch.Tensor:
@@ -64,13 +89,15 @@ def sac_update(
     """One SAC gradient step on `batch` with `reward` `[B, 1]`; returns namespaced metrics."""
     cfg = agent.cfg
     alpha = agent.alpha.detach()
+    mixed = precision_context(agent.precision, agent.device)
 
     # Critic: soft Bellman target from the target critic, min over the two heads.
-    with torch.no_grad():
+    with torch.no_grad(), mixed:
         next_action, next_log_prob = agent.actor.sample(batch.next_obs)
-        target_q = agent.critic_target(_sa(batch.next_obs, next_action)).min(dim=0).values
-        target_q = reward + batch.not_done * cfg.discount * (target_q - alpha * next_log_prob)
-    q = agent.critic(_sa(batch.obs, batch.action))  # [2, B, 1]
+        target_q = agent.critic_target(_sa(batch.next_obs, next_action)).min(dim=0).values.float()
+    target_q = reward + batch.not_done * cfg.discount * (target_q - alpha * next_log_prob.float())
+    with mixed:
+        q = agent.critic(_sa(batch.obs, batch.action)).float()  # [2, B, 1]
     critic_loss = (q - target_q).pow(2).mean(dim=(1, 2)).sum()  # MSE per head, summed
     agent.critic_opt.zero_grad(set_to_none=True)
     critic_loss.backward()
@@ -83,10 +110,12 @@ def sac_update(
 
     # Actor and temperature, against the just-updated critic (frozen for this step).
     if update_actor and step % cfg.actor_update_every == 0:
-        action, log_prob = agent.actor.sample(batch.obs)
-        agent.critic.requires_grad_(False)
-        q_pi = agent.critic(_sa(batch.obs, action)).min(dim=0).values
-        agent.critic.requires_grad_(True)
+        with mixed:
+            action, log_prob = agent.actor.sample(batch.obs)
+            agent.critic.requires_grad_(False)
+            q_pi = agent.critic(_sa(batch.obs, action)).min(dim=0).values.float()
+            agent.critic.requires_grad_(True)
+        log_prob = log_prob.float()
         actor_loss = (alpha * log_prob - q_pi).mean()
         agent.actor_opt.zero_grad(set_to_none=True)
         actor_loss.backward()
@@ -111,5 +140,5 @@ def sac_update(
 
 @torch.no_grad()
 def soft_update(source: nn.Module, target: nn.Module, tau: float) -> None:
-    for s, t in zip(source.parameters(), target.parameters(), strict=True):
-        t.lerp_(s, tau)
+    """target <- target + tau (source - target), all parameters in one foreach call."""
+    torch._foreach_lerp_(list(target.parameters()), list(source.parameters()), tau)

@@ -43,7 +43,8 @@ class RewardCore:
         self.spec, self.cfg = spec, cfg
         self.rng = np.random.default_rng(seed)
         torch.manual_seed(seed)
-        self.model = RewardEnsemble.from_config(spec.obs_dim, spec.act_dim, cfg)
+        self.device = torch.device(cfg.device)
+        self.model = RewardEnsemble.from_config(spec.obs_dim, spec.act_dim, cfg).to(self.device)
         self.trainer = RewardTrainer(self.model, cfg, self.rng)
         self.bank = TrajectoryBank(cfg.bank_episodes, spec.obs_dim, spec.act_dim)
         self.store = store

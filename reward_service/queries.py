@@ -17,9 +17,10 @@ INFORMED = ("disagreement", "entropy", "kcenter", "kcenter_disagreement", "kcent
 @torch.no_grad()
 def member_probabilities(model: RewardEnsemble, sa0: np.ndarray, sa1: np.ndarray) -> np.ndarray:
     """P[second segment preferred] for every member: `[E, N]` (eq. 2 per member)."""
-    r0 = model(torch.from_numpy(sa0)).sum(-1)
-    r1 = model(torch.from_numpy(sa1)).sum(-1)
-    return torch.sigmoid(r1 - r0).numpy()
+    device = next(model.parameters()).device
+    r0 = model(torch.from_numpy(sa0).to(device)).sum(-1)
+    r1 = model(torch.from_numpy(sa1).to(device)).sum(-1)
+    return torch.sigmoid(r1 - r0).cpu().numpy()
 
 
 def disagreement(probs: np.ndarray) -> np.ndarray:

@@ -6,6 +6,7 @@ B-Pref; the ensemble runs as one batched module.
 
 from __future__ import annotations
 
+import contextlib
 import math
 from dataclasses import dataclass, field
 
@@ -50,37 +51,62 @@ class RoundStats:
 class RewardTrainer:
     def __init__(self, model: RewardEnsemble, cfg: RewardConfig, rng: np.random.Generator) -> None:
         self.model, self.cfg, self.rng = model, cfg, rng
-        self.opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+        self.device = next(model.parameters()).device
+        self.opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, fused=True)
         self.members = model.members
+
+    def _tensor(self, array: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(array).to(self.device, non_blocking=True)
+
+    def mixed(self) -> contextlib.AbstractContextManager:
+        """bf16 matmuls for the ensemble's pass when configured; losses stay fp32."""
+        if self.cfg.precision == "bf16":
+            return torch.autocast(self.device.type, dtype=torch.bfloat16)
+        return contextlib.nullcontext()
 
     # --- the objective -------------------------------------------------------------------
     def loss_terms(
         self, sa0: torch.Tensor, sa1: torch.Tensor, label: torch.Tensor, bank: TrajectoryBank
     ) -> tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor]:
-        """Each term of eq. 5, member-averaged, for per-member batches `[E, B, H, D]`."""
+        """Each term of eq. 5, member-averaged, for per-member batches `[E, B, H, D]`.
+
+        Every input of the step (both segments of each pair, the triplet anchors, the two
+        states of each action-distance pair) goes through the ensemble in one batched pass.
+        """
         cfg = self.cfg
-        r0, _ = self.model.per_member(sa0)
-        r1, _ = self.model.per_member(sa1)
+        members, batch, length, dim = sa0.shape
+        inputs = [sa0.reshape(members, -1, dim), sa1.reshape(members, -1, dim)]
+        if cfg.triplet_weight > 0:
+            # Anchors: unlabeled segments from the bank (assumption 1: the agent's own recent
+            # trajectories count as preferred); one per labelled pair, the same for all members.
+            _, anchors = bank.sample_segments(batch, length, self.rng)
+            inputs.append(self._tensor(anchors).reshape(1, -1, dim).expand(members, -1, -1))
+        if cfg.ad_weight > 0:
+            sa_i, sa_j, gap = bank.sample_state_pairs(
+                cfg.ad_batch, cfg.ad_recent_episodes, cfg.ad_max_gap, self.rng
+            )
+            pairs = self._tensor(np.concatenate([sa_i, sa_j]))
+            inputs.append(pairs.unsqueeze(0).expand(members, -1, -1))
+        with self.mixed():
+            rewards, features = self.model.per_member(torch.cat(inputs, dim=1))
+        segment_rows = batch * length
+        reward_rows = segment_rows * (3 if cfg.triplet_weight > 0 else 2)
+        segments = rewards[:, :reward_rows].float().reshape(members, -1, batch, length)
+        r0, r1 = segments[:, 0], segments[:, 1]
         terms = {"ce_loss": preference_loss(r0, r1, label)}
         if cfg.triplet_weight > 0:
-            terms["triplet_loss"] = self._triplet(r0, r1, label, bank, sa0.shape[1], sa0.shape[2])
+            terms["triplet_loss"] = self._triplet(segments[:, 2], r0, r1, label)
         if cfg.ad_weight > 0:
-            terms["ad_loss"] = self._action_distance(bank)
+            # (Splitting the features before the output layer, to skip the rewards of these
+            # rows, measured slower: its backward copies non-contiguous gradients.)
+            e_i, e_j = features[:, reward_rows:].float().split(cfg.ad_batch, dim=1)
+            target = self._tensor(gap / cfg.ad_gap_scale).expand(members, -1)
+            terms["ad_loss"] = action_distance_loss(e_i, e_j, target)
         return terms, r0, r1
 
     def _triplet(
-        self,
-        r0: torch.Tensor,
-        r1: torch.Tensor,
-        label: torch.Tensor,
-        bank: TrajectoryBank,
-        batch: int,
-        length: int,
+        self, ra: torch.Tensor, r0: torch.Tensor, r1: torch.Tensor, label: torch.Tensor
     ) -> torch.Tensor:
-        # Anchors: unlabeled segments from the bank (assumption 1: the agent's own recent
-        # trajectories count as preferred); one anchor per labelled pair, shared by members.
-        _, anchors = bank.sample_segments(batch, length, self.rng)
-        ra = self.model(torch.from_numpy(anchors))  # [E, B, H]
         strict = label != 0.5  # an "equal" pair has no preferred segment
         second = (label > 0.5).unsqueeze(-1)
         positive = torch.where(second, r1, r0)
@@ -94,16 +120,6 @@ class RewardTrainer:
             self.cfg.triplet_margin,
             squared_negative=self.cfg.triplet_squared_negative,
         )
-
-    def _action_distance(self, bank: TrajectoryBank) -> torch.Tensor:
-        cfg = self.cfg
-        sa_i, sa_j, gap = bank.sample_state_pairs(
-            cfg.ad_batch, cfg.ad_recent_episodes, cfg.ad_max_gap, self.rng
-        )
-        _, e_i = self.model.forward_with_embedding(torch.from_numpy(sa_i))
-        _, e_j = self.model.forward_with_embedding(torch.from_numpy(sa_j))
-        target = torch.from_numpy(gap / cfg.ad_gap_scale).expand(self.members, -1)
-        return action_distance_loss(e_i, e_j, target)
 
     def _step(self, terms: dict[str, torch.Tensor]) -> bool:
         cfg = self.cfg
@@ -146,9 +162,9 @@ class RewardTrainer:
             sums: dict[str, float] = {}
             correct = counted = 0.0
             for idx in self._member_batches(len(pairs)):
-                label = torch.from_numpy(pairs.label[idx])
+                label = self._tensor(pairs.label[idx])
                 terms, r0, r1 = self.loss_terms(
-                    torch.from_numpy(pairs.sa0[idx]), torch.from_numpy(pairs.sa1[idx]), label, bank
+                    self._tensor(pairs.sa0[idx]), self._tensor(pairs.sa1[idx]), label, bank
                 )
                 strict = float((label != 0.5).sum())
                 correct += float(preference_accuracy(r0.detach(), r1.detach(), label)) * strict
@@ -179,23 +195,30 @@ class RewardTrainer:
         correct = counted = 0.0
         for _ in range(iterations):
             idx = labelled.next()
-            label = torch.from_numpy(pairs.label[idx])
-            r0, _ = self.model.per_member(torch.from_numpy(pairs.sa0[idx]))
-            r1, _ = self.model.per_member(torch.from_numpy(pairs.sa1[idx]))
-            m0, m1 = crop_masks(tuple(idx.shape), stored, base, window, self.rng)
+            label = self._tensor(pairs.label[idx])
+            segments = [pairs.sa0[idx], pairs.sa1[idx]]
+            if unl is not None:
+                uidx = unl.next()
+                segments += [unlabeled.sa0[uidx], unlabeled.sa1[uidx]]
+            r0, r1, *unlabeled_rewards = self._segment_rewards(segments)
+            m0, m1 = (
+                m.to(self.device)
+                for m in crop_masks(tuple(idx.shape), stored, base, window, self.rng)
+            )
             terms = {"ce_loss": preference_loss(r0 * m0, r1 * m1, label)}
             strict = float((label != 0.5).sum())
             correct += float(preference_accuracy(r0.detach(), r1.detach(), label)) * strict
             counted += strict
             if unl is not None:
-                uidx = unl.next()
-                u0, _ = self.model.per_member(torch.from_numpy(unlabeled.sa0[uidx]))
-                u1, _ = self.model.per_member(torch.from_numpy(unlabeled.sa1[uidx]))
+                u0, u1 = unlabeled_rewards
                 central = slice(window, stored - window)
                 target, confident = pseudo_labels(
                     u0[..., central], u1[..., central], cfg.surf_threshold
                 )
-                um0, um1 = crop_masks(tuple(uidx.shape), stored, base, window, self.rng)
+                um0, um1 = (
+                    m.to(self.device)
+                    for m in crop_masks(tuple(uidx.shape), stored, base, window, self.rng)
+                )
                 logits = torch.stack([(u0 * um0).sum(-1), (u1 * um1).sum(-1)], -1)
                 log_p = torch.log_softmax(logits, -1)
                 ce = -(log_p[..., 1] * target + log_p[..., 0] * (1 - target))
@@ -212,6 +235,16 @@ class RewardTrainer:
         stats.losses = {name: total / max(iterations, 1) for name, total in sums.items()}
         stats.accuracy = correct / counted if counted else float("nan")
         return stats
+
+    def _segment_rewards(self, segments: list[np.ndarray]) -> list[torch.Tensor]:
+        """Per-member rewards `[E, B_k, H]` of several per-member segment batches, one pass."""
+        members, _, length, dim = segments[0].shape
+        flat = torch.cat([self._tensor(s).reshape(members, -1, dim) for s in segments], dim=1)
+        with self.mixed():
+            rewards, _ = self.model.per_member(flat)
+        rewards = rewards.float()
+        sizes = [s.shape[1] * length for s in segments]
+        return [r.reshape(members, -1, length) for r in torch.split(rewards, sizes, dim=1)]
 
 
 class _Cycle:

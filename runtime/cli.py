@@ -54,8 +54,19 @@ def run(
         None, help="Endpoint to listen on, e.g. tcp/0.0.0.0:7447, so that remote actors can join."
     ),
     timeout: float = typer.Option(None, help="Give up after this many seconds."),
+    device: str = typer.Option(None, help="cpu or cuda for the learner and the reward service."),
+    precision: str = typer.Option(
+        None, help="fp32 or bf16 for learner, reward service and actors."
+    ),
 ) -> None:
     """Run an experiment: one process per role on this machine, over loopback Zenoh."""
+    if device is not None:
+        sets = [*sets, f"learner.device={device}", f"reward.device={device}"]
+    if precision is not None:
+        sets = [
+            *sets,
+            *(f"{role}.precision={precision}" for role in ("learner", "reward", "actor")),
+        ]
     cfg = build_config(preset, method, seed, steps, sets, name)
     directory = run_dir or default_run_dir(cfg)
     how = "serial, one process" if serial else f"{actors} actor(s), one process per role"

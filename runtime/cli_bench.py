@@ -37,6 +37,129 @@ def losses(
     print_rows(measure(preset, episodes, labels, epochs, seed, threads), json_out)
 
 
+PresetOpt = typer.Option(
+    "quadruped-walk", "--preset", help=f"Network sizes and batch from: {', '.join(PRESETS)}."
+)
+JsonOpt = typer.Option(False, "--json", help="Print one JSON object.")
+PrecisionOpt = typer.Option("bf16", help="fp32 or bf16 (mixed precision).")
+ThreadsOpt = typer.Option(2, help="torch threads (the issue's targets are for two).")
+
+
+def _spec(preset: str) -> tuple:
+    from zenpref.common.envs import probe_spec
+    from zenpref.common.presets import resolve
+
+    cfg = resolve(preset, "ours")
+    spec = probe_spec(cfg.env.task, cfg.env.metaworld_mode)
+    return cfg, spec.obs_dim, spec.act_dim
+
+
+def _emit(result: dict, as_json: bool) -> None:
+    if as_json:
+        typer.echo(json.dumps(result))
+        return
+    for key, value in result.items():
+        if isinstance(value, list) and value and isinstance(value[0], dict):
+            typer.echo(f"{key}:")
+            print_rows(value, False)
+        else:
+            typer.echo(f"{key}: {value}")
+
+
+@bench_app.command("learner")
+def learner(
+    preset: str = PresetOpt,
+    precision: str = PrecisionOpt,
+    device: str = typer.Option("cpu", help="cpu or cuda."),
+    threads: int = ThreadsOpt,
+    repeats: int = typer.Option(5),
+    no_peer: bool = typer.Option(False, "--no-peer", help="Skip Stable-Baselines3."),
+    json_out: bool = JsonOpt,
+) -> None:
+    """SAC updates/s at the preset's sizes, against Stable-Baselines3's SAC train()."""
+    import torch
+
+    from zenpref.bench.learner import measure
+
+    torch.set_num_threads(threads)
+    cfg, obs_dim, act_dim = _spec(preset)
+    _emit(
+        measure(cfg, obs_dim, act_dim, precision, device, repeats=repeats, with_peer=not no_peer),
+        json_out,
+    )
+
+
+@bench_app.command("reward")
+def reward(
+    preset: str = PresetOpt,
+    precision: str = PrecisionOpt,
+    threads: int = ThreadsOpt,
+    relabel_rows: int = typer.Option(1_000_000, help="Rows of the buffer to relabel."),
+    json_out: bool = JsonOpt,
+) -> None:
+    """Ensemble training steps (CE only, all losses) and relabel rows/s vs a per-member loop."""
+    import torch
+
+    from zenpref.bench.reward import measure
+
+    torch.set_num_threads(threads)
+    cfg, obs_dim, act_dim = _spec(preset)
+    _emit(measure(cfg.reward, obs_dim, act_dim, precision, relabel_rows=relabel_rows), json_out)
+
+
+@bench_app.command("actor")
+def actor(
+    preset: str = PresetOpt,
+    envs: list[int] = typer.Option(
+        [1, 4, 16], "--envs", help="Environments per actor (repeatable)."
+    ),
+    steps: int = typer.Option(4000),
+    precision: str = typer.Option("fp32", help="Policy inference: fp32 or bf16."),
+    json_out: bool = JsonOpt,
+) -> None:
+    """One actor's env steps/s (policy, chunks, publishing) against bare random stepping."""
+    import dataclasses
+
+    from zenpref.bench.actor import measure
+
+    cfg, _, _ = _spec(preset)
+    cfg = dataclasses.replace(cfg, actor=dataclasses.replace(cfg.actor, precision=precision))
+    _emit(measure(cfg, tuple(envs), steps) | {"precision": precision}, json_out)
+
+
+@bench_app.command("transport")
+def transport(
+    preset: str = PresetOpt,
+    actors: list[int] = typer.Option(
+        [1, 2, 4, 8, 16], "--actors", help="Actor processes (repeatable)."
+    ),
+    seconds: float = typer.Option(5.0),
+    json_out: bool = JsonOpt,
+) -> None:
+    """Trajectory steps/s into the learner's buffer; weight-broadcast latency to 1 and 8."""
+    import torch
+
+    from zenpref.bench.transport import measure
+    from zenpref.common.policy import SquashedGaussianActor
+    from zenpref.common.weights import module_arrays
+
+    cfg, obs_dim, act_dim = _spec(preset)
+    policy = SquashedGaussianActor(obs_dim, act_dim, cfg.learner.sac.hidden, cfg.learner.sac.depth)
+    torch.set_num_threads(1)
+    _emit(measure(obs_dim, act_dim, module_arrays(policy), tuple(actors), seconds), json_out)
+
+
+@bench_app.command("scaling")
+def scaling(threads: int = ThreadsOpt, json_out: bool = JsonOpt) -> None:
+    """How cost grows: SAC with batch and width, relabel with replay size, rounds with labels."""
+    import torch
+
+    from zenpref.bench.scaling import measure
+
+    torch.set_num_threads(threads)
+    _emit(measure(), json_out)
+
+
 @bench_app.command("e2e")
 def e2e(
     preset: str = typer.Option("smoke", help=f"Preset: {', '.join(PRESETS)}."),

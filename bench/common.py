@@ -1,0 +1,53 @@
+"""Shared helpers for the benchmarks: timing with medians, and a description of the machine."""
+
+from __future__ import annotations
+
+import os
+import platform
+import statistics
+import time
+from collections.abc import Callable
+
+import torch
+
+
+def machine() -> dict:
+    cpu = platform.processor() or ""
+    try:
+        with open("/proc/cpuinfo") as handle:
+            cpu = next(
+                line.split(":", 1)[1].strip() for line in handle if line.startswith("model name")
+            )
+    except (OSError, StopIteration):
+        pass
+    return {
+        "cpu": cpu,
+        "cpus": os.cpu_count(),
+        "torch_threads": torch.get_num_threads(),
+        "torch": torch.__version__,
+        "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
+    }
+
+
+def median_ms(step: Callable[[], object], iterations: int, repeats: int, warmup: int = 2) -> float:
+    """Median over `repeats` of the mean milliseconds per call of `step` (`iterations` calls)."""
+    for _ in range(warmup):
+        step()
+    samples = []
+    for _ in range(repeats):
+        started = time.perf_counter()
+        for _ in range(iterations):
+            step()
+        samples.append((time.perf_counter() - started) / iterations * 1000)
+    return statistics.median(samples)
+
+
+def interleaved(
+    ours: Callable[[], object], peer: Callable[[], object], iterations: int, repeats: int
+) -> tuple[float, float]:
+    """Median ms per call of both, measured in alternation so drifts hit both alike."""
+    a, b = [], []
+    for _ in range(repeats):
+        a.append(median_ms(ours, iterations, 1, warmup=1))
+        b.append(median_ms(peer, iterations, 1, warmup=1))
+    return statistics.median(a), statistics.median(b)

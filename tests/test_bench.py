@@ -1,0 +1,51 @@
+"""The benchmarks run end to end at tiny sizes (their figures are for `zenpref bench`, not
+for assertions: nothing here checks a speed)."""
+
+import dataclasses
+
+import pytest
+
+from zenpref.bench import actor, learner, reward, transport
+from zenpref.common.policy import SquashedGaussianActor
+from zenpref.common.presets import resolve
+from zenpref.common.weights import module_arrays
+
+pytestmark = pytest.mark.slow
+TINY = resolve("smoke", "ours")
+
+
+def test_learner_bench_measures_ours_and_stable_baselines3():
+    out = learner.measure(TINY, 3, 1, precision="bf16", iterations=2, repeats=1)
+    assert out["ms_per_update"] > 0 and out["peer_ms_per_update"] > 0
+    ratio = out["peer_ms_per_update"] / out["ms_per_update"]
+    assert out["speedup_vs_peer"] == pytest.approx(ratio, rel=0.02)
+
+
+def test_reward_bench_measures_both_variants_and_relabelling():
+    cfg = dataclasses.replace(TINY.reward, segment=10, batch_pairs=8, ad_batch=8)
+    out = reward.measure(
+        cfg, 3, 1, precision="fp32", labels=32, relabel_rows=5000, iterations=1, repeats=1
+    )
+    keys = (
+        "ms_per_step_ce",
+        "ms_per_step_all_losses",
+        "relabel_rows_per_s",
+        "peer_relabel_rows_per_s",
+    )
+    for key in keys:
+        assert out[key] > 0, key
+
+
+def test_actor_bench_counts_every_chunk_at_a_real_receiver():
+    out = actor.measure(TINY, envs=(2,), steps=400, repeats=1)
+    run = out["runs"][0]
+    assert run["env_steps_per_s"] > 0 and run["peer_env_steps_per_s"] > 0
+    assert run["chunks_published"] > 0
+
+
+def test_transport_bench_ingests_without_gaps_and_times_weights():
+    policy = module_arrays(SquashedGaussianActor(3, 1, 16, 1))
+    ingest = transport.ingest_rate(2, 3, 1, seconds=1.0)
+    assert ingest["steps"] > 0 and ingest["seq_gaps"] == 0 and ingest["rejected"] == 0
+    weights = transport.broadcast_latency(2, policy, rounds=3)
+    assert weights["median_ms"] > 0
