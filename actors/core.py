@@ -96,9 +96,7 @@ class ActorCore:
 
     def _actions(self, obs: np.ndarray) -> np.ndarray:
         if self.policy_version == 0:
-            return self.rng.uniform(-1.0, 1.0, size=(obs.shape[0], self.spec.act_dim)).astype(
-                np.float32
-            )
+            return self.rng.uniform(-1.0, 1.0, size=(obs.shape[0], self.spec.act_dim)).astype(np.float32)
         return self.policy.act(torch.from_numpy(obs).to(self.dtype), deterministic=False).numpy()
 
     def step(self) -> list[TrajectoryChunk]:

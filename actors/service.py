@@ -77,9 +77,7 @@ def run_actor(
             ):
                 step_mark = pending_evals.pop(0)
                 result = core.evaluate(cfg.schedule.eval_episodes, step_mark)
-                bus.publish_metrics(
-                    step_mark, flow.labels, eval_fields(result, flow.reward_version)
-                )
+                bus.publish_metrics(step_mark, flow.labels, eval_fields(result, flow.reward_version))
                 continue
             lagging = cfg.actor.max_policy_lag > 0 and (
                 flow.policy_version - core.policy_version > cfg.actor.max_policy_lag
@@ -87,9 +85,7 @@ def run_actor(
             if (
                 flow.done
                 or lagging
-                or not may_send(
-                    flow.received, flow.allowance, sent, flow.per_actor.get(actor_id, 0)
-                )
+                or not may_send(flow.received, flow.allowance, sent, flow.per_actor.get(actor_id, 0))
             ):
                 time.sleep(0.002)
                 waited += 0.002

@@ -46,18 +46,14 @@ class BarePool:
             env.close()
 
 
-def _receiver(
-    endpoint: str, run: str, ready: mp.Event, expected: mp.Queue, counts: mp.Queue
-) -> None:
+def _receiver(endpoint: str, run: str, ready: mp.Event, expected: mp.Queue, counts: mp.Queue) -> None:
     """Counts trajectory chunks until told how many were sent, then reports (10 s grace)."""
     import zenoh
 
     from zenpref.common.zenoh_config import zenoh_config
 
     with zenoh.open(zenoh_config(BusSettings(listen=(endpoint,)))) as session:
-        sub = session.declare_subscriber(
-            wire.Keys(run).traj_all, zenoh.handlers.FifoChannel(10_000)
-        )
+        sub = session.declare_subscriber(wire.Keys(run).traj_all, zenoh.handlers.FifoChannel(10_000))
         ready.set()
         received, target, deadline = 0, None, None
         while target is None or (received < target and time.monotonic() < deadline):
@@ -84,9 +80,7 @@ def compare(cfg: ExperimentConfig, envs: int, steps: int, repeats: int) -> dict:
     core = ActorCore("bench", cfg.env, cfg.actor, cfg.learner.sac, seed=0)
     sac = cfg.learner.sac
     core.set_policy(
-        module_arrays(
-            SquashedGaussianActor(core.spec.obs_dim, core.spec.act_dim, sac.hidden, sac.depth)
-        ),
+        module_arrays(SquashedGaussianActor(core.spec.obs_dim, core.spec.act_dim, sac.hidden, sac.depth)),
         1,
     )
     bare = BarePool(cfg, envs)

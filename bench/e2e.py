@@ -44,9 +44,7 @@ def measure(
         "actors": actors,
         "serial_wall_s_median": statistics.median(r["serial_wall_s"] for r in rows),
         "distributed_wall_s_median": statistics.median(r["distributed_wall_s"] for r in rows),
-        "serial_final_return_mean": round(
-            statistics.mean(r["serial_final_return"] for r in rows), 1
-        ),
+        "serial_final_return_mean": round(statistics.mean(r["serial_final_return"] for r in rows), 1),
         "distributed_final_return_mean": round(
             statistics.mean(r["distributed_final_return"] or float("nan") for r in rows), 1
         ),

@@ -36,9 +36,7 @@ def random_experience(obs_dim: int, act_dim: int, steps: int, seed: int = 0) -> 
     )
 
 
-def ours(
-    cfg: ExperimentConfig, obs_dim: int, act_dim: int, precision: str, device: str
-) -> LearnerCore:
+def ours(cfg: ExperimentConfig, obs_dim: int, act_dim: int, precision: str, device: str) -> LearnerCore:
     import dataclasses
 
     learner_cfg = dataclasses.replace(

@@ -66,12 +66,8 @@ def measure(
                         "epoch": epoch + 1,
                         **{k: round(v, 4) for k, v in stats.losses.items()},
                         "weighted_ce": round(cfg.ce_weight * stats.losses["ce_loss"], 4),
-                        "weighted_triplet": round(
-                            cfg.triplet_weight * stats.losses["triplet_loss"], 4
-                        ),
-                        "weighted_ad": round(
-                            run_cfg.ad_weight * stats.losses.get("ad_loss", 0.0), 4
-                        ),
+                        "weighted_triplet": round(cfg.triplet_weight * stats.losses["triplet_loss"], 4),
+                        "weighted_ad": round(run_cfg.ad_weight * stats.losses.get("ad_loss", 0.0), 4),
                         "train_accuracy": round(stats.accuracy, 3),
                         "heldout_accuracy": round(heldout_accuracy(model, h0, h1, hy), 3),
                         "seconds": round(time.time() - started, 1),
@@ -81,9 +77,7 @@ def measure(
 
 
 @torch.no_grad()
-def heldout_accuracy(
-    model: RewardEnsemble, sa0: np.ndarray, sa1: np.ndarray, y: np.ndarray
-) -> float:
+def heldout_accuracy(model: RewardEnsemble, sa0: np.ndarray, sa1: np.ndarray, y: np.ndarray) -> float:
     r0 = model(torch.from_numpy(sa0)).mean(0).sum(-1)
     r1 = model(torch.from_numpy(sa1)).mean(0).sum(-1)
     strict = y != 0.5

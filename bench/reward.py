@@ -134,9 +134,7 @@ def training_step_ms(
     """ms per training step (one minibatch of every member), ours and the per-member loop."""
     sa0, sa1, y, bank, rng = data
     torch.manual_seed(0)
-    trainer = RewardTrainer(
-        RewardEnsemble.from_config(obs_dim, act_dim, cfg), cfg, np.random.default_rng(0)
-    )
+    trainer = RewardTrainer(RewardEnsemble.from_config(obs_dim, act_dim, cfg), cfg, np.random.default_rng(0))
     peer = PerMemberLoop(obs_dim, act_dim, dataclasses.replace(cfg, precision="fp32"))
 
     def ours_step() -> None:
@@ -161,13 +159,9 @@ def relabel(cfg: RewardConfig, obs_dim: int, act_dim: int, precision: str, rows:
     model.requires_grad_(False)
 
     def label(obs: np.ndarray, action: np.ndarray) -> np.ndarray:
-        ctx = (
-            torch.autocast("cpu", dtype=torch.bfloat16) if precision == "bf16" else torch.no_grad()
-        )
+        ctx = torch.autocast("cpu", dtype=torch.bfloat16) if precision == "bf16" else torch.no_grad()
         with torch.no_grad(), ctx:
-            return (
-                model(torch.from_numpy(np.concatenate([obs, action], -1))).float().mean(0).numpy()
-            )
+            return model(torch.from_numpy(np.concatenate([obs, action], -1))).float().mean(0).numpy()
 
     started = time.perf_counter()
     buf.relabel(label, version=1, chunk=16384)

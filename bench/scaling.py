@@ -19,9 +19,7 @@ from zenpref.reward_service.pairs import PairSet
 from zenpref.reward_service.training import RewardTrainer
 
 
-def sac_ms(
-    hidden: int, depth: int, batch: int, obs_dim: int, act_dim: int, precision: str
-) -> float:
+def sac_ms(hidden: int, depth: int, batch: int, obs_dim: int, act_dim: int, precision: str) -> float:
     cfg = dataclasses.replace(
         resolve("quadruped-walk", "ours").learner.sac, hidden=hidden, depth=depth, batch_size=batch
     )

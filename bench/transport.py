@@ -56,9 +56,7 @@ def _actor(
             seq += 1
 
 
-def ingest_rate(
-    actors: int, obs_dim: int, act_dim: int, chunk: int = 50, seconds: float = 5.0
-) -> dict:
+def ingest_rate(actors: int, obs_dim: int, act_dim: int, chunk: int = 50, seconds: float = 5.0) -> dict:
     """The learner's side is real: Inbox (decode + validate) into a ReplayBuffer."""
     from zenpref.common.bus import Bus
     from zenpref.common.ingest import SequenceTracker
@@ -72,9 +70,7 @@ def ingest_rate(
     with Bus(BusSettings(listen=(endpoint,)), run, "learner", "bench") as bus:
         inbox = bus.inbox(bus.keys.traj_all, lambda p: wire.decode_experience(p, obs_dim, act_dim))
         procs = [
-            ctx.Process(
-                target=_actor, args=(endpoint, run, f"a{i}", (obs_dim, act_dim, chunk), seconds, go)
-            )
+            ctx.Process(target=_actor, args=(endpoint, run, f"a{i}", (obs_dim, act_dim, chunk), seconds, go))
             for i in range(actors)
         ]
         for proc in procs:
@@ -130,9 +126,7 @@ def broadcast_latency(subscribers: int, arrays: dict[str, np.ndarray], rounds: i
     with zenoh.open(zenoh_config(BusSettings(listen=(endpoint,)))) as session:
         ready = session.declare_subscriber(f"{keys.root}/ready/*", zenoh.handlers.FifoChannel(64))
         acks = session.declare_subscriber(f"{keys.root}/ack/*", zenoh.handlers.FifoChannel(1024))
-        pub = session.declare_publisher(
-            keys.policy_weights, congestion_control=zenoh.CongestionControl.BLOCK
-        )
+        pub = session.declare_publisher(keys.policy_weights, congestion_control=zenoh.CongestionControl.BLOCK)
         procs = [
             ctx.Process(target=_weights_subscriber, args=(endpoint, run, i, rounds))
             for i in range(subscribers)

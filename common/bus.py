@@ -200,9 +200,7 @@ class Bus:
         self._metrics_pub = self.session.declare_publisher(
             self.keys.metrics(role), congestion_control=zenoh.CongestionControl.BLOCK
         )
-        self._control = self.session.declare_subscriber(
-            self.keys.control, zenoh.handlers.FifoChannel(64)
-        )
+        self._control = self.session.declare_subscriber(self.keys.control, zenoh.handlers.FifoChannel(64))
         self.stop_reason: str | None = None
 
     def ready(self) -> None:
@@ -212,9 +210,7 @@ class Bus:
         receive": the learner holds the actors back until the roles it needs are alive.
         """
         if self._token is None:
-            self._token = self.session.liveliness().declare_token(
-                self.keys.alive(self.role, self.instance)
-            )
+            self._token = self.session.liveliness().declare_token(self.keys.alive(self.role, self.instance))
 
     def alive_roles(self) -> set[str]:
         """The roles with at least one live instance on this run, right now."""
@@ -268,9 +264,7 @@ class Bus:
             congestion_control=zenoh.CongestionControl.BLOCK,
         )
 
-    def publish_metrics(
-        self, env_steps: int, labels: int, fields: dict[str, Any]
-    ) -> dict[str, Any]:
+    def publish_metrics(self, env_steps: int, labels: int, fields: dict[str, Any]) -> dict[str, Any]:
         # ru_maxrss is in KiB on Linux: the process's peak resident memory so far.
         peak_mb = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
         extra = {"instance": self.instance, **fields, **self.rejections.fields()}

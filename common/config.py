@@ -139,6 +139,9 @@ class RewardConfig:
     ad_gap_scale: float = 50.0
     """The regression target is (j - i) / ad_gap_scale (see docs/losses.md for why)."""
     ad_batch: int = 128
+    heldout_pairs: int = 100
+    """Pairs labelled once, at the first round, for evaluation only (held-out accuracy):
+    never trained on, never counted as feedback. 0 turns the measurement off."""
     surf: bool = False
     surf_threshold: float = 0.99
     surf_lambda: float = 1.0
@@ -210,9 +213,7 @@ def from_dict(cls: type, data: dict[str, Any], where: str = "") -> Any:
         typ = types[key]
         path = f"{where}.{key}" if where else key
         values[key] = (
-            from_dict(typ, value, path)
-            if dataclasses.is_dataclass(typ)
-            else _coerce(typ, value, path)
+            from_dict(typ, value, path) if dataclasses.is_dataclass(typ) else _coerce(typ, value, path)
         )
     return cls(**values)
 

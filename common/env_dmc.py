@@ -9,9 +9,7 @@ from zenpref.common.envs import EnvSpec, StepResult, rescale_action
 
 def flatten_observation(observation: dict) -> np.ndarray:
     """Concatenate the observation dict in its own key order; 0-d entries become one value."""
-    return np.concatenate(
-        [np.asarray(value, dtype=np.float32).reshape(-1) for value in observation.values()]
-    )
+    return np.concatenate([np.asarray(value, dtype=np.float32).reshape(-1) for value in observation.values()])
 
 
 class DmControlEnv:

@@ -66,9 +66,7 @@ class MetaWorldEnv:
 
     def physics_state(self) -> np.ndarray:
         data = self._env.data
-        return np.concatenate(
-            [data.qpos, data.qvel, data.mocap_pos.ravel(), data.mocap_quat.ravel()]
-        )
+        return np.concatenate([data.qpos, data.qvel, data.mocap_pos.ravel(), data.mocap_quat.ravel()])
 
     def close(self) -> None:
         self._env.close()

@@ -28,9 +28,7 @@ def orthogonal_init(module: nn.Module) -> None:
         nn.init.zeros_(module.bias)
 
 
-def mlp(
-    in_dim: int, hidden: int, depth: int, out_dim: int, activation: str = "relu"
-) -> nn.Sequential:
+def mlp(in_dim: int, hidden: int, depth: int, out_dim: int, activation: str = "relu") -> nn.Sequential:
     """`depth` hidden layers of width `hidden`, then a linear output."""
     layers: list[nn.Module] = []
     width = in_dim
@@ -121,9 +119,7 @@ class EnsembleMLP(nn.Module):
                 x = self.act(layer(x))
             return self.out_act(self.out(x)), x
         # unbind (not indexing): its backward stacks the members' gradients in one op.
-        weights = [
-            (layer.weight.unbind(0), layer.bias.unbind(0)) for layer in [*self.hidden, self.out]
-        ]
+        weights = [(layer.weight.unbind(0), layer.bias.unbind(0)) for layer in [*self.hidden, self.out]]
         outs, feats = [], []
         for m in range(self.members):
             h = x if x.dim() == 2 else x[m]

@@ -59,9 +59,7 @@ class RewardEnsemble(nn.Module):
     def per_member(self, sa: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Inputs that differ per member, `[E, ..., D]` -> rewards `[E, ...]` and features."""
         lead = sa.shape[1:-1]
-        reward, features = self.net.forward_with_embedding(
-            sa.reshape(self.members, -1, sa.shape[-1])
-        )
+        reward, features = self.net.forward_with_embedding(sa.reshape(self.members, -1, sa.shape[-1]))
         return reward.reshape(self.members, *lead), features.reshape(self.members, *lead, -1)
 
     @torch.no_grad()

@@ -83,6 +83,8 @@ class Query:
     second: SegmentRef
     judge_offset: int = 0
     judge_length: int = 0
+    # "heldout": an evaluation-only question (reward recovery); never trained on, never counted.
+    purpose: str = "train"
 
     def judged_window(self) -> tuple[int, int]:
         length = self.judge_length or self.first.length

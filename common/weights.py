@@ -13,10 +13,7 @@ class WeightsError(ValueError):
 
 def module_arrays(module: nn.Module) -> dict[str, np.ndarray]:
     """A module's parameters and buffers as float32 numpy arrays (copies)."""
-    return {
-        k: v.detach().cpu().numpy().astype(np.float32, copy=True)
-        for k, v in module.state_dict().items()
-    }
+    return {k: v.detach().cpu().numpy().astype(np.float32, copy=True) for k, v in module.state_dict().items()}
 
 
 def all_finite(arrays: dict[str, np.ndarray]) -> bool:
@@ -33,9 +30,7 @@ def load_arrays(module: nn.Module, arrays: dict[str, np.ndarray]) -> None:
         )
     for name, tensor in state.items():
         if tuple(arrays[name].shape) != tuple(tensor.shape):
-            raise WeightsError(
-                f"{name}: shape {arrays[name].shape}, network has {tuple(tensor.shape)}"
-            )
+            raise WeightsError(f"{name}: shape {arrays[name].shape}, network has {tuple(tensor.shape)}")
     if not all_finite(arrays):
         raise WeightsError("weights contain NaN or inf")
     module.load_state_dict({k: torch.tensor(np.asarray(v, np.float32)) for k, v in arrays.items()})

@@ -217,9 +217,7 @@ def encode_trajectory(chunk: TrajectoryChunk) -> bytes:
         "truth": {
             "reward": pack_array(chunk.true_reward.astype(np.float32)),
             "success": pack_array(chunk.success.astype(np.float32)),
-            "physics": None
-            if chunk.physics is None
-            else pack_array(chunk.physics.astype(np.float64)),
+            "physics": None if chunk.physics is None else pack_array(chunk.physics.astype(np.float64)),
         },
     }
     return _pack("traj", body)
@@ -311,9 +309,7 @@ def decode_weights(payload: bytes, kind: str) -> Weights:
         if not isinstance(name, str) or not _ID.match(name):
             raise WireError("schema", f"bad array name {str(name)[:40]!r}")
         dims = arrays_raw[name].get("shape") if isinstance(arrays_raw[name], dict) else None
-        arrays[name] = _array(
-            arrays_raw, name, "<f4", tuple(dims) if isinstance(dims, list) else (None,)
-        )
+        arrays[name] = _array(arrays_raw, name, "<f4", tuple(dims) if isinstance(dims, list) else (None,))
     meta = _field(msg, "meta", dict)
     return Weights(
         kind=kind,
@@ -349,6 +345,7 @@ def encode_queries(queries: list[Query]) -> bytes:
                 "second": _ref(q.second),
                 "judge_offset": q.judge_offset,
                 "judge_length": q.judge_length,
+                "purpose": q.purpose,
             }
             for q in queries
         ]
@@ -372,13 +369,19 @@ def decode_queries(payload: bytes) -> list[Query]:
             second=_unref(item.get("second")),
             judge_offset=_int(item, "judge_offset", 0, MAX_CHUNK_STEPS),
             judge_length=_int(item, "judge_length", 0, MAX_CHUNK_STEPS),
+            purpose=_field(item, "purpose", str),
         )
+        if q.purpose not in QUERY_PURPOSES:
+            raise WireError("range", f"query {q.query_id}: purpose {q.purpose[:20]!r}")
         if q.first.length != q.second.length:
             raise WireError("schema", f"query {q.query_id}: segments of different lengths")
         if q.judge_offset + (q.judge_length or q.first.length) > q.first.length:
             raise WireError("range", f"query {q.query_id}: judged window exceeds the segment")
         out.append(q)
     return out
+
+
+QUERY_PURPOSES = ("train", "heldout")
 
 
 @dataclass(frozen=True)
@@ -523,9 +526,7 @@ def decode_control(payload: bytes) -> tuple[str, str]:
     return command, _field(msg, "reason", str)
 
 
-def experience_decoder(
-    reward_source: str, obs_dim: int, act_dim: int
-) -> Callable[[bytes], Experience]:
+def experience_decoder(reward_source: str, obs_dim: int, act_dim: int) -> Callable[[bytes], Experience]:
     """How the learner decodes trajectories: without any truth, except for the sac-gt baseline.
 
     `reward_source="env"` is the one sanctioned exception: the upper baseline trains SAC on

@@ -41,9 +41,7 @@ class LearnerCore:
         self.agent = SACAgent(spec.obs_dim, spec.act_dim, cfg.sac, self.device, cfg.precision)
         self.buffer = ReplayBuffer(cfg.replay_capacity, spec.obs_dim, spec.act_dim)
         self.env_reward = cfg.reward_source == "env"
-        self.reward_model = RewardEnsemble.from_config(spec.obs_dim, spec.act_dim, reward_cfg).to(
-            self.device
-        )
+        self.reward_model = RewardEnsemble.from_config(spec.obs_dim, spec.act_dim, reward_cfg).to(self.device)
         self.reward_model.requires_grad_(False)
         self.reward_version = REWARD_VERSION_ENV if self.env_reward else REWARD_VERSION_NONE
         self.entropy_stats = RunningMeanStd()
@@ -128,10 +126,8 @@ class LearnerCore:
     def _gradient_step(self, step: int) -> dict[str, float]:
         idx = self.buffer.sample_indices(self.cfg.sac.batch_size, self.rng)
         batch = self.buffer.batch(idx, self.device)
-        if self.phase == "unsupervised":
-            reward = self._state_entropy_reward(batch.obs)
-        else:
-            reward = batch.reward
+        # Before the first reward model, PEBBLE's pre-training reward: kNN state entropy.
+        reward = self._state_entropy_reward(batch.obs) if self.phase == "unsupervised" else batch.reward
         return sac_update(self.agent, batch, reward, step)
 
     def _state_entropy_reward(self, obs: torch.Tensor) -> torch.Tensor:
@@ -143,9 +139,7 @@ class LearnerCore:
 
     # --- weights ----------------------------------------------------------------------------
     def publish_due(self) -> bool:
-        return self.updates > 0 and (
-            self.policy_version == 0 or self.updates % self.cfg.publish_every == 0
-        )
+        return self.updates > 0 and (self.policy_version == 0 or self.updates % self.cfg.publish_every == 0)
 
     def policy_weights(self) -> tuple[dict[str, np.ndarray], int]:
         """The actor's weights under a new policy version."""

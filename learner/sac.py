@@ -55,9 +55,7 @@ class SACAgent:
         self.actor = SquashedGaussianActor(
             obs_dim, act_dim, cfg.hidden, cfg.depth, (cfg.log_std_min, cfg.log_std_max)
         ).to(device)
-        self.log_alpha = torch.tensor(
-            math.log(cfg.init_temperature), device=device, requires_grad=True
-        )
+        self.log_alpha = torch.tensor(math.log(cfg.init_temperature), device=device, requires_grad=True)
         self.target_entropy = -float(act_dim)
         self.actor_opt = adam(self.actor.parameters(), cfg.actor_lr)
         self.alpha_opt = adam([self.log_alpha], cfg.alpha_lr)

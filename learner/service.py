@@ -80,9 +80,7 @@ def run_learner(cfg: ExperimentConfig, settings: BusSettings, threads: int = 1) 
 
         def publish_policy() -> None:
             arrays, version = core.policy_weights()
-            weights = wire.Weights(
-                "policy", version, arrays, env_steps=core.env_steps, labels=labels
-            )
+            weights = wire.Weights("policy", version, arrays, env_steps=core.env_steps, labels=labels)
             policy_out.put(wire.encode_weights(weights))
 
         def publish_flow() -> None:

@@ -6,9 +6,7 @@ import torch
 
 
 @torch.no_grad()
-def knn_distance(
-    batch: torch.Tensor, pool: torch.Tensor, k: int, chunk: int = 8192
-) -> torch.Tensor:
+def knn_distance(batch: torch.Tensor, pool: torch.Tensor, k: int, chunk: int = 8192) -> torch.Tensor:
     """Distance from each row of `batch` to its k-th nearest row of `pool`, itself excluded.
 
     The batch is drawn from the pool, so each row meets itself at distance 0; the (k+1)-th
@@ -49,11 +47,7 @@ class RunningMeanStd:
         delta = batch_mean - self.mean
         total = self.count + batch_count
         self.mean = self.mean + delta * batch_count / total
-        m2 = (
-            self.var * self.count
-            + batch_var * batch_count
-            + delta**2 * self.count * batch_count / total
-        )
+        m2 = self.var * self.count + batch_var * batch_count + delta**2 * self.count * batch_count / total
         self.var = m2 / total
         self.count = total
 

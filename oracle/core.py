@@ -8,8 +8,16 @@ from typing import Protocol
 import numpy as np
 
 from zenpref.common.config import OracleConfig
+from zenpref.common.recovery import predicted_returns, return_correlation
+from zenpref.common.reward_model import RewardEnsemble
 from zenpref.common.types import Answer, Query, TrajectoryChunk
-from zenpref.oracle.teacher import TeacherParams, label_pairs, teacher_params, thresholds
+from zenpref.oracle.teacher import (
+    TEACHER_PRESETS,
+    TeacherParams,
+    label_pairs,
+    teacher_params,
+    thresholds,
+)
 from zenpref.oracle.truth import TruthStore
 
 
@@ -28,6 +36,10 @@ class OracleBackend(Protocol):
 
     def pending(self) -> list[str]: ...
 
+    def recovery(self, model: RewardEnsemble, segment: int) -> dict[str, float]:
+        """Reward-recovery metrics against the truth it holds ({} if it holds none)."""
+        ...
+
 
 class OracleCore:
     """The scripted teacher as an oracle backend: labels at once from the true rewards."""
@@ -38,6 +50,9 @@ class OracleCore:
         self.truth = TruthStore(cfg.truth_episodes)
         self.episode_length = episode_length
         self.rng = np.random.default_rng(seed)
+        # Its own stream, so that measuring recovery never changes the labels a run gets.
+        self.recovery_rng = np.random.default_rng(seed + 1)
+        self.heldout_rng = np.random.default_rng(seed + 2)
         self.answered = 0
         self.unknown = 0
 
@@ -47,8 +62,44 @@ class OracleCore:
     def pending(self) -> list[str]:
         return []  # a script never keeps anyone waiting
 
+    def recovery(self, model: RewardEnsemble, segment: int, count: int = 256) -> dict[str, float]:
+        """Pearson and Spearman correlation of predicted and true returns of `count` random
+        segments of the most recent finished episodes (unlabeled data: the agent's own)."""
+        episodes = [ep for ep in self.truth.recent if len(ep.rewards) >= segment]
+        if not episodes:
+            return {}
+        segments, truth = [], []
+        for _ in range(count):
+            ep = episodes[int(self.recovery_rng.integers(len(episodes)))]
+            start = int(self.recovery_rng.integers(len(ep.rewards) - segment + 1))
+            segments.append(ep.sa[start : start + segment])
+            truth.append(float(ep.rewards[start : start + segment].sum()))
+        pearson, spearman = return_correlation(
+            predicted_returns(model, np.stack(segments)), np.asarray(truth)
+        )
+        return {
+            "recovery/pearson": pearson,
+            "recovery/spearman": spearman,
+            "recovery/segments": count,
+        }
+
     def answer(self, queries: list[Query]) -> tuple[list[Answer], list[Query]]:
-        """Answers for the queries whose segments the oracle knows, and the ones it does not."""
+        """Answers for the queries whose segments the oracle knows, and the ones it does not.
+
+        Held-out (evaluation) queries get the perfectly rational label of the true reward,
+        whatever the teacher, so that held-out accuracy measures recovery of the true reward.
+        """
+        train = [q for q in queries if q.purpose != "heldout"]
+        heldout = [q for q in queries if q.purpose == "heldout"]
+        answers, missing = self._answer(train, self.params, self.rng, self.name)
+        rational, unseen = self._answer(
+            heldout, TEACHER_PRESETS["oracle"], self.heldout_rng, "scripted:heldout"
+        )
+        return answers + rational, missing + unseen
+
+    def _answer(
+        self, queries: list[Query], params: TeacherParams, rng: np.random.Generator, name: str
+    ) -> tuple[list[Answer], list[Query]]:
         known, missing, r0, r1 = [], [], [], []
         for query in queries:
             a = self.truth.segment_rewards(query.first)
@@ -65,11 +116,11 @@ class OracleCore:
             return [], missing
         judged = hi - lo
         mean_return = self.truth.mean_recent_return() or 0.0
-        skip, equal = thresholds(self.params, mean_return, judged, self.episode_length)
-        labels = label_pairs(np.stack(r0), np.stack(r1), self.params, skip, equal, self.rng)
+        skip, equal = thresholds(params, mean_return, judged, self.episode_length)
+        labels = label_pairs(np.stack(r0), np.stack(r1), params, skip, equal, rng)
         now = time.time()
         answers = [
-            Answer(q.query_id, None if np.isnan(y) else float(y), self.name, now)
+            Answer(q.query_id, None if np.isnan(y) else float(y), name, now)
             for q, y in zip(known, labels, strict=True)
         ]
         self.answered += len(answers)

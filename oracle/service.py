@@ -13,7 +13,9 @@ from zenpref.common.bus import Bus, Every
 from zenpref.common.config import ExperimentConfig
 from zenpref.common.envs import probe_spec
 from zenpref.common.ingest import SequenceTracker
+from zenpref.common.reward_model import RewardEnsemble
 from zenpref.common.types import Answer
+from zenpref.common.weights import WeightsError, load_arrays
 from zenpref.common.zenoh_config import BusSettings
 from zenpref.oracle.core import OracleBackend, OracleCore
 
@@ -33,10 +35,12 @@ def run_oracle(cfg: ExperimentConfig, settings: BusSettings, backend: str = "scr
     core = make_backend(backend, cfg, spec.max_episode_steps)
     answered: OrderedDict[str, Answer] = OrderedDict()
     with Bus(settings, cfg.name, "oracle", "oracle") as bus:
-        inbox = bus.inbox(
-            bus.keys.traj_all, lambda p: wire.decode_trajectory(p, spec.obs_dim, spec.act_dim)
-        )
+        inbox = bus.inbox(bus.keys.traj_all, lambda p: wire.decode_trajectory(p, spec.obs_dim, spec.act_dim))
         queryable = bus.session.declare_queryable(bus.keys.oracle, zenoh.handlers.FifoChannel(256))
+        # Reward recovery needs the truth, so it is measured here: each new reward model is
+        # scored against the true returns of recent segments.
+        reward_in = bus.latest(bus.keys.reward_weights, lambda p: wire.decode_weights(p, "reward"))
+        model = RewardEnsemble.from_config(spec.obs_dim, spec.act_dim, cfg.reward)
         tracker = SequenceTracker()
         heartbeat = Every(2.0)
         bus.ready()
@@ -61,6 +65,16 @@ def run_oracle(cfg: ExperimentConfig, settings: BusSettings, backend: str = "scr
             else:
                 with query:
                     answer_query(query, core, answered, bus, take_in)
+            weights = reward_in.poll()
+            if weights is not None:
+                try:
+                    load_arrays(model, weights.arrays)
+                except WeightsError as err:
+                    bus.rejections.add("weights", f"reward v{weights.version}: {err}")
+                else:
+                    take_in()
+                    fields = core.recovery(model, cfg.reward.segment) | {"reward_version": weights.version}
+                    bus.publish_metrics(weights.env_steps, weights.labels, fields)
             if heartbeat():
                 bus.publish_metrics(
                     0,

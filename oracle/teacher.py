@@ -86,9 +86,7 @@ def label_pairs(
     skipped = np.zeros(len(sum0), bool)
     if params.eps_skip > 0:
         skipped = np.maximum(sum0, sum1) <= skip_threshold
-    equal = (
-        np.abs(sum0 - sum1) < equal_threshold if params.eps_equal > 0 else np.zeros_like(skipped)
-    )
+    equal = np.abs(sum0 - sum1) < equal_threshold if params.eps_equal > 0 else np.zeros_like(skipped)
     g0, g1 = myopic_returns(r0, params.gamma), myopic_returns(r1, params.gamma)
     if params.beta > 0:
         logits = params.beta * np.stack([g0, g1], -1)

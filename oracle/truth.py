@@ -21,14 +21,25 @@ class EpisodeTruth:
         return np.concatenate(self.rewards) if self.rewards else np.zeros(0, np.float32)
 
 
-class TruthStore:
-    """Keeps the last `capacity` episodes' ground truth, keyed by episode id."""
+@dataclass
+class RecentEpisode:
+    """A finished episode's state-action pairs with their true rewards (for recovery metrics)."""
 
-    def __init__(self, capacity: int, returns_window: int = 10) -> None:
+    sa: np.ndarray  # [T, obs_dim + act_dim]
+    rewards: np.ndarray  # [T]
+
+
+class TruthStore:
+    """Keeps the last `capacity` episodes' ground truth, keyed by episode id, and the last
+    `recent` finished episodes whole (state-action pairs too) for reward-recovery metrics."""
+
+    def __init__(self, capacity: int, returns_window: int = 10, recent: int = 20) -> None:
         self.capacity = capacity
         self._episodes: OrderedDict[str, EpisodeTruth] = OrderedDict()
         self._cache: dict[str, np.ndarray] = {}
         self.recent_returns: deque[float] = deque(maxlen=returns_window)
+        self.recent: deque[RecentEpisode] = deque(maxlen=recent)
+        self._open_sa: OrderedDict[str, list[np.ndarray]] = OrderedDict()
 
     def add(self, chunk: TrajectoryChunk) -> None:
         exp = chunk.experience
@@ -39,17 +50,22 @@ class TruthStore:
                 old, _ = self._episodes.popitem(last=False)
                 self._cache.pop(old, None)
         if exp.step_index != episode.length:
-            raise ValueError(
-                f"truth for {exp.episode_id} jumps from {episode.length} to {exp.step_index}"
-            )
+            raise ValueError(f"truth for {exp.episode_id} jumps from {episode.length} to {exp.step_index}")
         episode.rewards.append(np.asarray(chunk.true_reward, np.float32))
         if chunk.physics is not None:
             episode.physics.append(np.asarray(chunk.physics))
         episode.length += exp.length
         self._cache.pop(exp.episode_id, None)
+        self._open_sa.setdefault(exp.episode_id, []).append(np.concatenate([exp.obs, exp.action], 1))
+        while len(self._open_sa) > self.capacity:  # episodes whose actor vanished mid-way
+            self._open_sa.popitem(last=False)
         if exp.ends_episode:
             episode.finished = True
-            self.recent_returns.append(float(episode.reward_array().sum()))
+            rewards = episode.reward_array()
+            self.recent_returns.append(float(rewards.sum()))
+            sa = np.concatenate(self._open_sa.pop(exp.episode_id))
+            if len(sa) == len(rewards):
+                self.recent.append(RecentEpisode(sa.astype(np.float32), rewards))
 
     def segment_rewards(self, ref: SegmentRef) -> np.ndarray | None:
         """True rewards of a segment, or None if the oracle has not (or no longer) seen it."""

@@ -39,9 +39,7 @@ class TrajectoryBank:
         """Add a chunk; returns the episode it finished, if any."""
         expected = self._open_len.get(exp.episode_id, 0)
         if exp.step_index != expected:
-            raise BankError(
-                f"chunk of {exp.episode_id} starts at step {exp.step_index}, expected {expected}"
-            )
+            raise BankError(f"chunk of {exp.episode_id} starts at step {exp.step_index}, expected {expected}")
         sa = np.concatenate([exp.obs, exp.action], axis=1).astype(np.float32, copy=False)
         self._open.setdefault(exp.episode_id, []).append(sa)
         self._open_len[exp.episode_id] = expected + exp.length

@@ -13,6 +13,7 @@ import torch
 
 from zenpref.common.config import RewardConfig, ScheduleConfig
 from zenpref.common.envs import EnvSpec
+from zenpref.common.recovery import preference_agreement
 from zenpref.common.reward_model import RewardEnsemble
 from zenpref.common.types import Answer, Experience, Query
 from zenpref.common.weights import module_arrays
@@ -62,6 +63,11 @@ class RewardCore:
         self.version = 0
         self.labels = 0
         self.round_answered = 0
+        # Held-out pairs: evaluation only (reward recovery); drawn with their own RNG so that
+        # having them changes nothing about the training queries.
+        self.heldout = PairSet(self.segment, dim)
+        self.heldout_rng = np.random.default_rng(seed + 100)
+        self._heldout_asked = False
         self._reload_labels()
 
     def _reload_labels(self) -> None:
@@ -71,6 +77,10 @@ class RewardCore:
         self.labels = len(stored.label)
         self.schedule.used = stored.queries
         self.schedule.rounds = self.store.rounds()
+        heldout = self.store.load("heldout")
+        if len(heldout.label):
+            self.heldout.add(heldout.sa0, heldout.sa1, heldout.label)
+        self._heldout_asked = heldout.queries > 0
 
     # --- data ---------------------------------------------------------------------------------
     def observe(self, exp: Experience) -> None:
@@ -120,7 +130,29 @@ class RewardCore:
             queries.append(query)
         if cfg.surf:
             self._draw_unlabeled(count * cfg.surf_unlabeled_ratio)
+        if not self._heldout_asked and cfg.heldout_pairs > 0:
+            queries += self._heldout_queries(cfg.heldout_pairs, window)
         self.round_answered = 0
+        return queries
+
+    def _heldout_queries(self, count: int, window: int) -> list[Query]:
+        """Once per run: uniform pairs from the bank, answered for evaluation only."""
+        self._heldout_asked = True
+        refs0, sa0 = self.bank.sample_segments(count, self.segment, self.heldout_rng)
+        refs1, sa1 = self.bank.sample_segments(count, self.segment, self.heldout_rng)
+        queries = []
+        for i in range(count):
+            query = Query(
+                f"h-{i}",
+                self.schedule.rounds,
+                refs0[i],
+                refs1[i],
+                window,
+                self.cfg.segment,
+                "heldout",
+            )
+            self.pending[query.query_id] = PendingQuery(query, sa0[i], sa1[i])
+            queries.append(query)
         return queries
 
     def _draw_unlabeled(self, count: int) -> None:
@@ -133,13 +165,16 @@ class RewardCore:
         pending = self.pending.pop(answer.query_id, None)
         if pending is None:
             return False
-        if not self.store.add(pending.query, answer, pending.first_sa, pending.second_sa):
+        purpose = pending.query.purpose
+        if not self.store.add(pending.query, answer, pending.first_sa, pending.second_sa, purpose):
             return False
+        if purpose == "heldout":
+            if answer.label is not None:
+                self.heldout.add(pending.first_sa[None], pending.second_sa[None], np.array([answer.label]))
+            return True
         self.round_answered += 1
         if answer.label is not None:
-            self.pairs.add(
-                pending.first_sa[None], pending.second_sa[None], np.array([answer.label])
-            )
+            self.pairs.add(pending.first_sa[None], pending.second_sa[None], np.array([answer.label]))
             self.labels += 1
         return True
 
@@ -157,6 +192,10 @@ class RewardCore:
         self.schedule.round_done(self.round_answered)
         stats = self.trainer.train(self.pairs, self.bank, self.unlabeled)
         self.version += 1
+        if len(self.heldout):
+            stats.heldout_accuracy = preference_agreement(
+                self.model, self.heldout.sa0, self.heldout.sa1, self.heldout.label
+            )
         return stats
 
     # --- weights --------------------------------------------------------------------------------

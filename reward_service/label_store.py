@@ -100,21 +100,15 @@ class LabelStore:
 
     def rounds(self, purpose: str = "train") -> int:
         """Rounds that stored answers: the highest round number plus one."""
-        row = self._db.execute(
-            "SELECT MAX(round) FROM labels WHERE purpose = ?", (purpose,)
-        ).fetchone()
+        row = self._db.execute("SELECT MAX(round) FROM labels WHERE purpose = ?", (purpose,)).fetchone()
         return 0 if row[0] is None else int(row[0]) + 1
 
     def has(self, query_id: str) -> bool:
-        return (
-            self._db.execute("SELECT 1 FROM labels WHERE query_id = ?", (query_id,)).fetchone()
-            is not None
-        )
+        return self._db.execute("SELECT 1 FROM labels WHERE query_id = ?", (query_id,)).fetchone() is not None
 
     def load(self, purpose: str = "train") -> StoredLabels:
         rows = self._db.execute(
-            "SELECT length, dim, label, first_sa, second_sa FROM labels "
-            "WHERE purpose = ? ORDER BY rowid",
+            "SELECT length, dim, label, first_sa, second_sa FROM labels WHERE purpose = ? ORDER BY rowid",
             (purpose,),
         ).fetchall()
         kept = [r for r in rows if r[2] is not None]

@@ -43,9 +43,7 @@ def triplet_loss(
     return F.relu(d_pos - d_neg + margin).mean()
 
 
-def action_distance_loss(
-    emb_i: torch.Tensor, emb_j: torch.Tensor, gap: torch.Tensor
-) -> torch.Tensor:
+def action_distance_loss(emb_i: torch.Tensor, emb_j: torch.Tensor, gap: torch.Tensor) -> torch.Tensor:
     """Action-distance loss (eq. 4): mean of (||e_i - e_j||^2 - gap)^2.
 
     emb_i, emb_j: `[B, D]` penultimate-layer embeddings of states i < j of one recent

@@ -48,17 +48,13 @@ class OracleClient:
         return batches
 
 
-def run_reward(
-    cfg: ExperimentConfig, settings: BusSettings, run_dir: str | Path, threads: int = 1
-) -> None:
+def run_reward(cfg: ExperimentConfig, settings: BusSettings, run_dir: str | Path, threads: int = 1) -> None:
     torch.set_num_threads(threads)
     spec = probe_spec(cfg.env.task, cfg.env.metaworld_mode)
     store = LabelStore(Path(run_dir) / "labels.sqlite")
     core = RewardCore(spec, cfg.reward, cfg.schedule, store, seed=cfg.seed + 3)
     with Bus(settings, cfg.name, "reward", "reward") as bus:
-        inbox = bus.inbox(
-            bus.keys.traj_all, lambda p: wire.decode_experience(p, spec.obs_dim, spec.act_dim)
-        )
+        inbox = bus.inbox(bus.keys.traj_all, lambda p: wire.decode_experience(p, spec.obs_dim, spec.act_dim))
         weights_out = bus.serve_latest(bus.keys.reward_weights)
         feedback_out = bus.serve_latest(bus.keys.feedback)
         oracle = OracleClient(bus)
@@ -99,9 +95,7 @@ def run_reward(
             if not core.round_open and (count := core.queries_due(env_steps)):
                 core.make_queries(count)
                 missing_since.clear()
-                log.info(
-                    "round %d: %d queries at env step %d", core.schedule.rounds, count, env_steps
-                )
+                log.info("round %d: %d queries at env step %d", core.schedule.rounds, count, env_steps)
             if core.round_open and poll():
                 now = time.monotonic()
                 for batch in oracle.ask([p.query for p in core.pending.values()]):

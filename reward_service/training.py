@@ -34,9 +34,11 @@ class RoundStats:
     accuracy: float = float("nan")
     labels: int = 0
     losses: dict[str, float] = field(default_factory=dict)
+    heldout_accuracy: float = float("nan")
 
     def metrics(self) -> dict[str, float]:
         out = {f"reward/{name}": value for name, value in self.losses.items()}
+        out["reward/heldout_accuracy"] = self.heldout_accuracy
         out.update(
             {
                 "reward/accuracy": self.accuracy,
@@ -140,9 +142,7 @@ class RewardTrainer:
         return True
 
     # --- a round ---------------------------------------------------------------------------
-    def train(
-        self, pairs: PairSet, bank: TrajectoryBank, unlabeled: PairSet | None = None
-    ) -> RoundStats:
+    def train(self, pairs: PairSet, bank: TrajectoryBank, unlabeled: PairSet | None = None) -> RoundStats:
         if len(pairs) == 0:
             return RoundStats()
         if self.cfg.surf:
@@ -201,10 +201,7 @@ class RewardTrainer:
                 uidx = unl.next()
                 segments += [unlabeled.sa0[uidx], unlabeled.sa1[uidx]]
             r0, r1, *unlabeled_rewards = self._segment_rewards(segments)
-            m0, m1 = (
-                m.to(self.device)
-                for m in crop_masks(tuple(idx.shape), stored, base, window, self.rng)
-            )
+            m0, m1 = (m.to(self.device) for m in crop_masks(tuple(idx.shape), stored, base, window, self.rng))
             terms = {"ce_loss": preference_loss(r0 * m0, r1 * m1, label)}
             strict = float((label != 0.5).sum())
             correct += float(preference_accuracy(r0.detach(), r1.detach(), label)) * strict
@@ -212,12 +209,9 @@ class RewardTrainer:
             if unl is not None:
                 u0, u1 = unlabeled_rewards
                 central = slice(window, stored - window)
-                target, confident = pseudo_labels(
-                    u0[..., central], u1[..., central], cfg.surf_threshold
-                )
+                target, confident = pseudo_labels(u0[..., central], u1[..., central], cfg.surf_threshold)
                 um0, um1 = (
-                    m.to(self.device)
-                    for m in crop_masks(tuple(uidx.shape), stored, base, window, self.rng)
+                    m.to(self.device) for m in crop_masks(tuple(uidx.shape), stored, base, window, self.rng)
                 )
                 logits = torch.stack([(u0 * um0).sum(-1), (u1 * um1).sum(-1)], -1)
                 log_p = torch.log_softmax(logits, -1)

@@ -55,9 +55,7 @@ def run(
     ),
     timeout: float = typer.Option(None, help="Give up after this many seconds."),
     device: str = typer.Option(None, help="cpu or cuda for the learner and the reward service."),
-    precision: str = typer.Option(
-        None, help="fp32 or bf16 for learner, reward service and actors."
-    ),
+    precision: str = typer.Option(None, help="fp32 or bf16 for learner, reward service and actors."),
 ) -> None:
     """Run an experiment: one process per role on this machine, over loopback Zenoh."""
     if device is not None:
@@ -101,9 +99,7 @@ def run(
     if figure is not None:
         typer.echo(f"learning curve: {figure}")
     if not finished:
-        typer.echo(
-            f"the run did not finish; the role logs are in {Path(directory) / 'logs'}", err=True
-        )
+        typer.echo(f"the run did not finish; the role logs are in {Path(directory) / 'logs'}", err=True)
         raise typer.Exit(1)
 
 

@@ -110,9 +110,7 @@ def reward(
 @bench_app.command("actor")
 def actor(
     preset: str = PresetOpt,
-    envs: list[int] = typer.Option(
-        [1, 4, 16], "--envs", help="Environments per actor (repeatable)."
-    ),
+    envs: list[int] = typer.Option([1, 4, 16], "--envs", help="Environments per actor (repeatable)."),
     steps: int = typer.Option(4000),
     precision: str = typer.Option("fp32", help="Policy inference: fp32 or bf16."),
     json_out: bool = JsonOpt,
@@ -130,9 +128,7 @@ def actor(
 @bench_app.command("transport")
 def transport(
     preset: str = PresetOpt,
-    actors: list[int] = typer.Option(
-        [1, 2, 4, 8, 16], "--actors", help="Actor processes (repeatable)."
-    ),
+    actors: list[int] = typer.Option([1, 2, 4, 8, 16], "--actors", help="Actor processes (repeatable)."),
     seconds: float = typer.Option(5.0),
     json_out: bool = JsonOpt,
 ) -> None:
@@ -158,6 +154,19 @@ def scaling(threads: int = ThreadsOpt, json_out: bool = JsonOpt) -> None:
 
     torch.set_num_threads(threads)
     _emit(measure(), json_out)
+
+
+@bench_app.command("precision")
+def precision_(
+    preset: str = typer.Option("pendulum", help=f"Preset: {', '.join(PRESETS)}."),
+    method: str = typer.Option("ours"),
+    seeds: int = typer.Option(3, min=1),
+    json_out: bool = JsonOpt,
+) -> None:
+    """Learning curves with fp32 and with bf16 on the same preset and seeds (serial runs)."""
+    from zenpref.bench.precision import measure
+
+    _emit(measure(preset, method, seeds), json_out)
 
 
 @bench_app.command("e2e")

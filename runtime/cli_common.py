@@ -8,9 +8,7 @@ import typer
 
 from zenpref.common.zenoh_config import MODES, BusSettings
 
-SET_HELP = (
-    "Override a config field, SECTION.FIELD=VALUE (repeatable), e.g. reward.max_feedback=200."
-)
+SET_HELP = "Override a config field, SECTION.FIELD=VALUE (repeatable), e.g. reward.max_feedback=200."
 CONNECT_HELP = "Zenoh endpoint to connect to, e.g. tcp/10.0.0.5:7447 (repeatable)."
 LISTEN_HELP = "Zenoh endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)."
 MODE_HELP = (
@@ -25,9 +23,7 @@ def fail(message: str, code: int = 2) -> NoReturn:
     raise typer.Exit(code)
 
 
-def bus_settings(
-    connect: list[str], listen: list[str], mode: str, zenoh_config: str | None
-) -> BusSettings:
+def bus_settings(connect: list[str], listen: list[str], mode: str, zenoh_config: str | None) -> BusSettings:
     if mode == "auto":
         mode = "client" if connect and not listen else "peer"
     if mode not in MODES:
@@ -37,6 +33,4 @@ def bus_settings(
     for endpoint in [*connect, *listen]:
         if "/" not in endpoint:
             fail(f"endpoint {endpoint!r} is not PROTOCOL/ADDRESS, e.g. tcp/127.0.0.1:7447")
-    return BusSettings(
-        mode=mode, connect=tuple(connect), listen=tuple(listen), config_file=zenoh_config
-    )
+    return BusSettings(mode=mode, connect=tuple(connect), listen=tuple(listen), config_file=zenoh_config)

@@ -29,9 +29,7 @@ Connect = typer.Option([], "--connect", help=CONNECT_HELP)
 Listen = typer.Option([], "--listen", help=LISTEN_HELP)
 Mode = typer.Option("auto", help=MODE_HELP)
 ZConf = typer.Option(None, "--zenoh-config", help=ZCONF_HELP)
-RunName = typer.Option(
-    None, "--run", help="Run name to join (the config is fetched from its learner)."
-)
+RunName = typer.Option(None, "--run", help="Run name to join (the config is fetched from its learner).")
 ConfigFile = typer.Option(None, "--config", help="config.json of the run (instead of fetching it).")
 
 
@@ -55,9 +53,7 @@ def fetch_config(settings: BusSettings, run: str, wait_s: float = 30.0) -> Exper
     fail(f"no learner of run {run!r} answered within {wait_s:.0f}s (check --connect and --run)")
 
 
-def resolve_config(
-    settings: BusSettings, run: str | None, config_file: Path | None
-) -> ExperimentConfig:
+def resolve_config(settings: BusSettings, run: str | None, config_file: Path | None) -> ExperimentConfig:
     if config_file is not None:
         try:
             cfg = load_config(str(config_file))
@@ -125,18 +121,14 @@ def oracle(
     if backend != "scripted":
         fail(f"unknown oracle backend {backend!r}; available: scripted")
     settings = bus_settings(connect, listen, mode, zenoh_config_file)
-    _start(
-        "oracle", "oracle", resolve_config(settings, run, config), settings, ".", backend=backend
-    )
+    _start("oracle", "oracle", resolve_config(settings, run, config), settings, ".", backend=backend)
 
 
 def actor(
     run: str = RunName,
     config: Path = ConfigFile,
     actor_id: str = typer.Option(None, "--id", help="Unique actor id (default: HOST-PID)."),
-    envs: int = typer.Option(
-        None, min=1, help="Environments in this actor (default: the config's)."
-    ),
+    envs: int = typer.Option(None, min=1, help="Environments in this actor (default: the config's)."),
     evaluate: bool = typer.Option(False, "--eval", help="Also run the evaluation episodes."),
     connect: list[str] = Connect,
     listen: list[str] = Listen,
@@ -165,9 +157,7 @@ def router(
     """A Zenoh router for multi-machine runs (zenohd is not on PyPI; this is a Python router)."""
     settings = BusSettings(mode="router", listen=tuple(listen), config_file=zenoh_config_file)
     with zenoh.open(zenoh_config(settings)) as session:
-        typer.echo(
-            f"zenpref router {session.zid()} listening on {', '.join(listen)} (Ctrl-C to stop)"
-        )
+        typer.echo(f"zenpref router {session.zid()} listening on {', '.join(listen)} (Ctrl-C to stop)")
         try:
             while True:
                 time.sleep(3600)

@@ -13,9 +13,7 @@ from zenpref.common.metrics import read_metrics  # noqa: E402
 
 
 def plot_learning_curve(run_dir: Path, title: str) -> Path | None:
-    records = [
-        r for r in read_metrics(run_dir / "metrics.jsonl") if r.get("eval/true_return") is not None
-    ]
+    records = [r for r in read_metrics(run_dir / "metrics.jsonl") if r.get("eval/true_return") is not None]
     if not records:
         return None
     records.sort(key=lambda r: r["env_steps"])

@@ -74,9 +74,7 @@ def launch(
     recorder = Recorder(run_dir)
     procs: dict[str, mp.Process] = {}
     # The launcher is a router, so that roles on other hosts reach every local role through it.
-    with Bus(
-        BusSettings(mode="router", listen=(endpoint,)), cfg.name, "launcher", "launcher"
-    ) as bus:
+    with Bus(BusSettings(mode="router", listen=(endpoint,)), cfg.name, "launcher", "launcher") as bus:
         metrics = bus.inbox(bus.keys.metrics_all, wire.decode_metrics)
         alive = bus.session.liveliness().declare_subscriber(
             bus.keys.alive_all, zenoh.handlers.FifoChannel(1024), history=True
@@ -96,9 +94,7 @@ def launch(
                 if on_tick is not None:
                     on_tick(result, procs)
                 evaluator_alive = procs["actor-0"].is_alive() if "actor-0" in procs else False
-                final_in = final_step is None or any(
-                    e["env_steps"] >= final_step for e in recorder.evals
-                )
+                final_in = final_step is None or any(e["env_steps"] >= final_step for e in recorder.evals)
                 if recorder.value("learner", "learner/done") and (final_in or not evaluator_alive):
                     result.finished = True
                     break
@@ -108,9 +104,7 @@ def launch(
                     if p.exitcode not in (None, 0) and n in ("learner", "reward", "oracle")
                 ]
                 if crashed:
-                    say(
-                        f"role(s) {', '.join(crashed)} exited with an error; see {run_dir / 'logs'}"
-                    )
+                    say(f"role(s) {', '.join(crashed)} exited with an error; see {run_dir / 'logs'}")
                     break
                 if timeout_s is not None and time.monotonic() - started > timeout_s:
                     say(f"timed out after {timeout_s:.0f}s")

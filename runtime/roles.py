@@ -46,9 +46,7 @@ def run_role(spec: RoleSpec, cfg: ExperimentConfig, settings: BusSettings, run_d
         raise ValueError(f"unknown role {spec.role!r}")
 
 
-def role_process_main(
-    spec: RoleSpec, config_json: str, settings: BusSettings, run_dir: str
-) -> None:
+def role_process_main(spec: RoleSpec, config_json: str, settings: BusSettings, run_dir: str) -> None:
     """What a spawned role process runs (multiprocessing, `spawn` start method)."""
     setup_logging(Path(run_dir) / "logs" / f"{spec.instance}.log")
     cfg = from_dict(ExperimentConfig, json.loads(config_json))

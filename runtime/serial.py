@@ -104,6 +104,7 @@ def run_serial(
                     "reward/feedback_used": reward.schedule.used,
                     "reward/round": reward.schedule.rounds,
                 }
+                fields |= oracle.recovery(reward.model, cfg.reward.segment)
                 fields |= learner.set_reward_weights(reward.weights(), reward.version)
                 metrics.write(record("reward", steps, labels(), fields))
                 say(

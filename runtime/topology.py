@@ -46,7 +46,6 @@ def topology(cfg: ExperimentConfig, actors: int) -> list[RoleSpec]:
         roles.append(RoleSpec("reward", "reward", thread_budget(cfg, "reward")))
         roles.append(RoleSpec("oracle", "oracle", 1))
     roles += [
-        RoleSpec("actor", f"actor-{i}", thread_budget(cfg, "actor"), evaluator=i == 0)
-        for i in range(actors)
+        RoleSpec("actor", f"actor-{i}", thread_budget(cfg, "actor"), evaluator=i == 0) for i in range(actors)
     ]
     return roles

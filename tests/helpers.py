@@ -40,9 +40,7 @@ def experience(
 
 
 def chunk(exp: Experience, rewards: np.ndarray | None = None) -> TrajectoryChunk:
-    rewards = (
-        np.zeros(exp.length, np.float32) if rewards is None else np.asarray(rewards, np.float32)
-    )
+    rewards = np.zeros(exp.length, np.float32) if rewards is None else np.asarray(rewards, np.float32)
     return TrajectoryChunk(exp, rewards, np.zeros(exp.length, np.float32))
 
 

@@ -23,9 +23,7 @@ def test_learner_bench_measures_ours_and_stable_baselines3():
 
 def test_reward_bench_measures_both_variants_and_relabelling():
     cfg = dataclasses.replace(TINY.reward, segment=10, batch_pairs=8, ad_batch=8)
-    out = reward.measure(
-        cfg, 3, 1, precision="fp32", labels=32, relabel_rows=5000, iterations=1, repeats=1
-    )
+    out = reward.measure(cfg, 3, 1, precision="fp32", labels=32, relabel_rows=5000, iterations=1, repeats=1)
     keys = (
         "ms_per_step_ce",
         "ms_per_step_all_losses",

@@ -49,12 +49,8 @@ def test_a_late_joiner_gets_the_latest_weights_at_once():
             server.put(wire.encode_weights(w))
         late = Bus(BusSettings(connect=(endpoint,)), "late", "actor", "late-actor")
         try:
-            latest = late.latest(
-                late.keys.policy_weights, lambda p: wire.decode_weights(p, "policy")
-            )
-            value = latest.poll() or (
-                wait_until(lambda: latest.fetch() is not None) and latest.poll()
-            )
+            latest = late.latest(late.keys.policy_weights, lambda p: wire.decode_weights(p, "policy"))
+            value = latest.poll() or (wait_until(lambda: latest.fetch() is not None) and latest.poll())
             assert value is not None and value.version == 3
         finally:
             late.close()

@@ -59,9 +59,7 @@ def test_slurm_script_zenpref_lines_parse():
     for line in text.splitlines():
         if '"$ZENPREF"' in line:
             words = shlex.split(line.split('"$ZENPREF"', 1)[1].split("&")[0])
-            lines.append(
-                [w.replace("$RUN_DIR", "runs/x").replace("$ROUTER", "tcp/h:7447") for w in words]
-            )
+            lines.append([w.replace("$RUN_DIR", "runs/x").replace("$ROUTER", "tcp/h:7447") for w in words])
     roles = {words[0] if words[0] != "$role" else "learner" for words in lines}
     assert {"router", "learner", "reward", "actor"} <= roles
     for words in lines:

@@ -27,9 +27,7 @@ def test_preference_loss_equal_label_is_soft_target():
     assert preference_loss(r, r.clone(), torch.tensor([0.5])).item() == pytest.approx(math.log(2))
     # 0.5 target on unequal sums: -(0.5 log p + 0.5 log(1-p)) with p = sigmoid(1).
     p = 1 / (1 + math.exp(-1))
-    value = preference_loss(
-        torch.tensor([[0.0]]), torch.tensor([[1.0]]), torch.tensor([0.5])
-    ).item()
+    value = preference_loss(torch.tensor([[0.0]]), torch.tensor([[1.0]]), torch.tensor([0.5])).item()
     assert value == pytest.approx(-(0.5 * math.log(p) + 0.5 * math.log(1 - p)))
 
 
@@ -63,9 +61,7 @@ def test_losses_average_over_leading_member_axis():
     r0, r1 = torch.randn(3, 5, 7), torch.randn(3, 5, 7)
     label = torch.randint(0, 2, (3, 5)).float()
     per_member = torch.stack([preference_loss(r0[m], r1[m], label[m]) for m in range(3)])
-    assert preference_loss(r0, r1, label).item() == pytest.approx(
-        per_member.mean().item(), rel=1e-6
-    )
+    assert preference_loss(r0, r1, label).item() == pytest.approx(per_member.mean().item(), rel=1e-6)
 
 
 def _grads(model):

@@ -10,9 +10,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def run_python(code, cwd):
-    return subprocess.run(
-        [sys.executable, "-c", code], cwd=cwd, capture_output=True, text=True, timeout=120
-    )
+    return subprocess.run([sys.executable, "-c", code], cwd=cwd, capture_output=True, text=True, timeout=120)
 
 
 def test_every_code_folder_is_mapped_under_zenpref():
@@ -24,10 +22,7 @@ def test_every_code_folder_is_mapped_under_zenpref():
     # Sub-folders that are packages must be listed too, or a non-editable install drops them.
     for init in ROOT.glob("*/*/__init__.py"):
         if init.parts[-3] in mapping.values():
-            assert (
-                f"zenpref.{init.parts[-3]}.{init.parts[-2]}"
-                in meta["tool"]["setuptools"]["packages"]
-            )
+            assert f"zenpref.{init.parts[-3]}.{init.parts[-2]}" in meta["tool"]["setuptools"]["packages"]
 
 
 def test_editable_install_sees_new_files_and_edits(tmp_path):

@@ -8,9 +8,7 @@ from zenpref.learner.replay import ReplayBuffer
 def test_rows_record_policy_and_reward_versions_and_bootstrap_through_truncation():
     buf = ReplayBuffer(100, 3, 2)
     buf.add(experience(length=5, policy_version=4, end=True), None, REWARD_VERSION_NONE)
-    buf.add(
-        experience("a/0/1", length=5, policy_version=7, end=True, terminated=True), np.ones(5), 3
-    )
+    buf.add(experience("a/0/1", length=5, policy_version=7, end=True, terminated=True), np.ones(5), 3)
     assert len(buf) == 10
     assert buf.policy_version[:10].tolist() == [4] * 5 + [7] * 5
     assert buf.reward_version[:10].tolist() == [REWARD_VERSION_NONE] * 5 + [3] * 5

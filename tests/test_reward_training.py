@@ -76,9 +76,7 @@ def test_training_stops_early_once_accuracy_passes_the_threshold():
     torch.manual_seed(0)
     rng = np.random.default_rng(1)
     bank, pairs = bank_and_pairs(100, rng)
-    cfg = dataclasses.replace(
-        CFG, triplet_weight=0.0, ad_weight=0.0, max_epochs=500, early_stop_accuracy=0.9
-    )
+    cfg = dataclasses.replace(CFG, triplet_weight=0.0, ad_weight=0.0, max_epochs=500, early_stop_accuracy=0.9)
     stats = RewardTrainer(RewardEnsemble(OBS, ACT, 3, 32, 2), cfg, rng).train(pairs, bank)
     assert stats.accuracy > 0.9 and stats.epochs < 500
 

@@ -66,23 +66,17 @@ def test_sac_update_moves_actor_critic_and_temperature_and_soft_updates_target()
     b = batch()
     metrics = sac_update(agent, b, b.reward, step=0)
     assert all(not torch.equal(a, p) for a, p in zip(actor0, agent.actor.parameters(), strict=True))
-    assert all(
-        not torch.equal(a, p) for a, p in zip(critic0, agent.critic.parameters(), strict=True)
-    )
+    assert all(not torch.equal(a, p) for a, p in zip(critic0, agent.critic.parameters(), strict=True))
     assert agent.alpha.item() != alpha0
     # step 0 is a multiple of the target period: target = lerp(target, critic, tau).
-    for t0, t, c in zip(
-        target0, agent.critic_target.parameters(), agent.critic.parameters(), strict=True
-    ):
+    for t0, t, c in zip(target0, agent.critic_target.parameters(), agent.critic.parameters(), strict=True):
         assert torch.allclose(t, t0 + cfg.critic_tau * (c - t0), atol=1e-6)
     assert {"losses/critic_loss", "losses/actor_loss", "values/alpha"} <= set(metrics)
     assert math.isfinite(metrics["losses/critic_loss"])
     # Odd step: no target update.
     before = [p.clone() for p in agent.critic_target.parameters()]
     sac_update(agent, b, b.reward, step=1)
-    assert all(
-        torch.equal(a, p) for a, p in zip(before, agent.critic_target.parameters(), strict=True)
-    )
+    assert all(torch.equal(a, p) for a, p in zip(before, agent.critic_target.parameters(), strict=True))
 
 
 def test_critic_regresses_onto_reward_with_no_bootstrap():
@@ -104,6 +98,4 @@ def test_reset_critic_keeps_the_actor_and_temperature():
     critic = [p.clone() for p in agent.critic.parameters()]
     agent.reset_critic()
     assert all(torch.equal(a, p) for a, p in zip(actor, agent.actor.parameters(), strict=True))
-    assert not all(
-        torch.equal(a, p) for a, p in zip(critic, agent.critic.parameters(), strict=True)
-    )
+    assert not all(torch.equal(a, p) for a, p in zip(critic, agent.critic.parameters(), strict=True))

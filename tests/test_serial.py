@@ -35,10 +35,7 @@ def test_same_seed_gives_the_same_run(tmp_path):
     assert a.labels == b.labels > 0 and a.reward_version == b.reward_version >= 2
 
     def timeless(run_dir):
-        return [
-            {k: v for k, v in r.items() if k != "time"}
-            for r in read_metrics(run_dir / "metrics.jsonl")
-        ]
+        return [{k: v for k, v in r.items() if k != "time"} for r in read_metrics(run_dir / "metrics.jsonl")]
 
     assert timeless(a.run_dir) == timeless(b.run_dir)
 

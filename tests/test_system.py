@@ -32,10 +32,7 @@ def test_distributed_run_learns_with_every_role_and_actor_taking_part(tmp_path):
     learner = [r for r in records if r["role"] == "learner"]
     assert learner[-1]["policy_version"] >= 2 and learner[-1]["learner/done"]
     # Trajectories from every actor reached the learner.
-    assert (
-        learner[-1]["learner/steps_from/actor-0"] > 0
-        and learner[-1]["learner/steps_from/actor-1"] > 0
-    )
+    assert learner[-1]["learner/steps_from/actor-0"] > 0 and learner[-1]["learner/steps_from/actor-1"] > 0
     assert learner[-1]["env_steps"] >= cfg.schedule.total_env_steps
     # Every record names its versions and counters; one eval per schedule point.
     for rec in records:

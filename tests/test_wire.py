@@ -93,11 +93,7 @@ def test_weights_round_trip_and_reject_nan():
     arrays = {"net.w": np.ones((2, 3), np.float32), "net.b": np.zeros(3, np.float32)}
     w = wire.Weights("policy", 7, arrays, env_steps=100, labels=3)
     back = wire.decode_weights(wire.encode_weights(w), "policy")
-    assert (
-        back.version == 7
-        and back.labels == 3
-        and np.array_equal(back.arrays["net.w"], arrays["net.w"])
-    )
+    assert back.version == 7 and back.labels == 3 and np.array_equal(back.arrays["net.w"], arrays["net.w"])
     with pytest.raises(wire.WireError) as err:
         wire.decode_weights(wire.encode_weights(w), "reward")
     assert err.value.reason == "type"
@@ -132,9 +128,7 @@ def test_flow_metrics_control_round_trip():
     assert wire.decode_metrics(wire.encode_metrics(rec)) == rec
     with pytest.raises(wire.WireError):
         wire.decode_metrics(wire.encode_metrics({"role": "x"}))
-    state = wire.FeedbackState(
-        rounds=3, next_at=4000, exhausted=False, labels=60, needs_episodes=True
-    )
+    state = wire.FeedbackState(rounds=3, next_at=4000, exhausted=False, labels=60, needs_episodes=True)
     assert wire.decode_feedback(wire.encode_feedback(state)) == state
     assert wire.decode_control(wire.encode_control("stop", "done")) == ("stop", "done")
     with pytest.raises(wire.WireError):

@@ -1,0 +1,50 @@
+"""Does bf16 change learning? The same preset and seeds through the serial driver, fp32 vs bf16
+(learner, reward ensemble and actors), two runs at a time."""
+
+from __future__ import annotations
+
+import statistics
+import tempfile
+from concurrent.futures import ProcessPoolExecutor
+
+from zenpref.common.presets import resolve
+from zenpref.runtime.serial import run_serial
+
+
+def _one(job: tuple[str, str, int, str]) -> dict:
+    preset, method, seed, precision = job
+    sets = [f"{role}.precision={precision}" for role in ("learner", "reward", "actor")]
+    cfg = resolve(preset, method, sets, seed=seed)
+    with tempfile.TemporaryDirectory(prefix="zenpref-precision-") as tmp:
+        result = run_serial(cfg, f"{tmp}/run")
+    return {
+        "seed": seed,
+        "precision": precision,
+        "env_steps": [e.env_steps for e in result.evals],
+        "returns": [round(e.true_return, 1) for e in result.evals],
+        "wall_s": round(result.wall_s, 1),
+    }
+
+
+def measure(preset: str = "pendulum", method: str = "ours", seeds: int = 3, parallel: int = 2) -> dict:
+    jobs = [(preset, method, seed, p) for seed in range(1, seeds + 1) for p in ("fp32", "bf16")]
+    with ProcessPoolExecutor(parallel) as pool:
+        runs = list(pool.map(_one, jobs))
+    summary = {}
+    for precision in ("fp32", "bf16"):
+        mine = [r for r in runs if r["precision"] == precision]
+        summary[precision] = {
+            "final_return_mean": round(statistics.mean(r["returns"][-1] for r in mine), 1),
+            "mean_return_second_half": round(
+                statistics.mean(statistics.mean(r["returns"][len(r["returns"]) // 2 :]) for r in mine),
+                1,
+            ),
+            "wall_s_mean": round(statistics.mean(r["wall_s"] for r in mine), 1),
+        }
+    return {
+        "bench": "precision",
+        "preset": preset,
+        "method": method,
+        "runs": runs,
+        "summary": summary,
+    }

@@ -1,0 +1,95 @@
+"""`zenpref sweep`: an experiment grid (methods x seeds), each cell a full distributed run with
+its own run directory and Zenoh key space, K at a time, resumable.
+
+A cell is done when its directory holds `result.json` (written after the run finished); on a
+second call done cells are skipped and unfinished ones are cleared and run again.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+# B-Pref's seeds; `--seeds N` takes the first N.
+BPREF_SEEDS = (12345, 23451, 34512, 45123, 51234, 67890, 78906, 89067, 90678, 6789)
+
+
+@dataclass(frozen=True)
+class Cell:
+    preset: str
+    method: str
+    seed: int
+
+    @property
+    def name(self) -> str:
+        return f"{self.preset}-{self.method}-s{self.seed}"
+
+
+def grid(preset: str, methods: list[str], seeds: int) -> list[Cell]:
+    if not 1 <= seeds <= len(BPREF_SEEDS):
+        raise ValueError(f"--seeds must be 1..{len(BPREF_SEEDS)}")
+    return [Cell(preset, m, s) for s in BPREF_SEEDS[:seeds] for m in methods]
+
+
+def done(run_dir: Path) -> bool:
+    return (run_dir / "result.json").exists()
+
+
+def command(cell: Cell, run_dir: Path, overrides: list[str], actors: int, tag: str) -> list[str]:
+    zenpref = str(Path(sys.executable).parent / "zenpref")
+    cmd = [zenpref, "run", "--preset", cell.preset, "--method", cell.method]
+    cmd += ["--seed", str(cell.seed), "--name", f"{cell.name}-{tag}"]
+    cmd += ["--run-dir", str(run_dir), "--actors", str(actors)]
+    for override in overrides:
+        cmd += ["--set", override]
+    return cmd
+
+
+def sweep(
+    preset: str,
+    methods: list[str],
+    seeds: int,
+    out: Path,
+    parallel: int = 1,
+    overrides: list[str] | None = None,
+    actors: int = 1,
+    say: Callable[[str], None] = print,
+) -> list[Path]:
+    """Run every cell not done yet; returns the run directories of the whole grid."""
+    overrides = overrides or []
+    out.mkdir(parents=True, exist_ok=True)
+    cells = grid(preset, methods, seeds)
+    todo = [c for c in cells if not done(out / c.name)]
+    finished = len(cells) - len(todo)
+    say(f"sweep {out}: {len(cells)} cells, {finished} done, {len(todo)} to run, {parallel} at a time")
+    tag = time.strftime("%H%M%S")  # a fresh Zenoh key space for every invocation
+    running: list[tuple[Cell, subprocess.Popen, float]] = []
+    while todo or running:
+        while todo and len(running) < parallel:
+            cell = todo.pop(0)
+            shutil.rmtree(out / cell.name, ignore_errors=True)  # a half-done cell starts over
+            log = (out / f"{cell.name}.log").open("w")
+            cmd = command(cell, out / cell.name, overrides, actors, tag)
+            proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
+            running.append((cell, proc, time.monotonic()))
+        for item in list(running):
+            cell, proc, started = item
+            if proc.poll() is None:
+                continue
+            running.remove(item)
+            wall = time.monotonic() - started
+            if proc.returncode == 0:
+                summary = {"preset": cell.preset, "method": cell.method, "seed": cell.seed}
+                summary["wall_s"] = round(wall, 1)
+                (out / cell.name / "result.json").write_text(json.dumps(summary))
+                say(f"  done {cell.name} in {wall:.0f}s")
+            else:
+                say(f"  FAILED {cell.name} (exit {proc.returncode}); see {out / cell.name}.log")
+        time.sleep(0.5)
+    return [out / c.name for c in cells]
