@@ -101,6 +101,8 @@ class RewardCore:
 
     def make_queries(self, count: int) -> list[Query]:
         """Choose `count` pairs: uniformly in the first round, by the configured scheme after."""
+        if count <= 0:
+            return []
         cfg = self.cfg
         # The first round has no trained model to be informed by: always uniform.
         scheme = "uniform" if self.version == 0 else cfg.query_scheme

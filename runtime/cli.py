@@ -10,7 +10,7 @@ import typer
 
 from zenpref.common.config import METHODS, ConfigError, ExperimentConfig
 from zenpref.common.presets import PRESETS, resolve
-from zenpref.runtime import cli_bench, cli_roles
+from zenpref.runtime import cli_bench, cli_results, cli_roles
 from zenpref.runtime.cli_common import SET_HELP, fail
 
 app = typer.Typer(
@@ -127,6 +127,7 @@ def presets() -> None:
 
 
 cli_roles.register(app)
+cli_results.register(app)
 cli_bench.register(app)
 
 

@@ -169,6 +169,19 @@ def precision_(
     _emit(measure(preset, method, seeds), json_out)
 
 
+@bench_app.command("recovery")
+def recovery(
+    seeds: int = typer.Option(5, min=1),
+    labels: list[int] = typer.Option([25, 50, 100, 200, 400], "--labels", help="Label counts (repeatable)."),
+    per_level: int = typer.Option(6, help="Episodes per noise level in each bank."),
+    json_out: bool = JsonOpt,
+) -> None:
+    """Reward recovery offline: accuracy and return correlation per loss variant and label count."""
+    from zenpref.bench.recovery import measure
+
+    _emit(measure(label_counts=tuple(labels), seeds=seeds, per_level=per_level, say=typer.echo), json_out)
+
+
 @bench_app.command("e2e")
 def e2e(
     preset: str = typer.Option("smoke", help=f"Preset: {', '.join(PRESETS)}."),

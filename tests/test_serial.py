@@ -2,29 +2,12 @@
 
 import json
 
-import numpy as np
 import pytest
 
-from zenpref.common.envs import make_env
+from zenpref.common.baselines import random_policy_return
 from zenpref.common.metrics import read_metrics
 from zenpref.common.presets import resolve
 from zenpref.runtime.serial import run_serial
-
-
-def random_policy_return(task, episodes, seed):
-    env = make_env(task, seed)
-    rng = np.random.default_rng(seed)
-    returns = []
-    for _ in range(episodes):
-        env.reset()
-        total = 0.0
-        while True:
-            r = env.step(rng.uniform(-1, 1, env.spec.act_dim))
-            total += r.reward
-            if r.terminated or r.truncated:
-                break
-        returns.append(total)
-    return float(np.mean(returns))
 
 
 def test_same_seed_gives_the_same_run(tmp_path):
@@ -58,7 +41,7 @@ def test_smoke_preset_learns_from_scripted_preferences(tmp_path):
     """
     cfg = resolve("smoke", "ours")
     result = run_serial(cfg, tmp_path / "run")
-    baseline = random_policy_return(cfg.env.task, 20, seed=99)
+    baseline = random_policy_return(cfg.env.task, episodes=20, seed=99)
     final = result.evals[-1].true_return
     assert result.labels == cfg.reward.max_feedback
     assert result.reward_version == cfg.reward.max_feedback // cfg.reward.queries_per_round

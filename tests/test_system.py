@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.test_serial import random_policy_return
+from zenpref.common.baselines import random_policy_return
 from zenpref.common.metrics import read_metrics
 from zenpref.common.presets import resolve
 from zenpref.reward_service.label_store import LabelStore
@@ -45,7 +45,7 @@ def test_distributed_run_learns_with_every_role_and_actor_taking_part(tmp_path):
     assert store.count() == (cfg.reward.max_feedback, 0)
     store.close()
     # Comparable learning: the same bar as the serial driver's learning test.
-    baseline = random_policy_return(cfg.env.task, 20, seed=99)
+    baseline = random_policy_return(cfg.env.task, episodes=20, seed=99)
     assert result.evals[-1]["eval/true_return"] > baseline + 500
 
 

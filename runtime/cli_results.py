@@ -1,0 +1,80 @@
+"""CLI commands for experiment grids and their results: sweep, plot, report."""
+
+from __future__ import annotations
+
+import shlex
+import sys
+from pathlib import Path
+
+import typer
+
+from zenpref.common.config import METHODS
+from zenpref.common.presets import PRESETS
+from zenpref.runtime.cli_common import SET_HELP, fail
+
+
+def sweep(
+    preset: str = typer.Option(..., help=f"Preset: {', '.join(PRESETS)}."),
+    methods: str = typer.Option(",".join(METHODS), help="Comma-separated methods."),
+    seeds: int = typer.Option(5, min=1, max=10, help="The first N of B-Pref's ten seeds."),
+    parallel: int = typer.Option(1, min=1, help="Runs at a time."),
+    out: Path = typer.Option(None, help="Grid directory (default runs/grid-PRESET)."),
+    actors: int = typer.Option(1, min=1),
+    sets: list[str] = typer.Option([], "--set", help=SET_HELP),
+) -> None:
+    """Run a methods x seeds grid; each cell a full distributed run. Re-run to resume."""
+    from zenpref.runtime.sweep import sweep as run_sweep
+
+    chosen = [m.strip() for m in methods.split(",") if m.strip()]
+    unknown = sorted(set(chosen) - set(METHODS))
+    if unknown or preset not in PRESETS:
+        fail(f"unknown method(s) {unknown} or preset {preset!r}")
+    directory = out or Path("runs") / f"grid-{preset}"
+    dirs = run_sweep(preset, chosen, seeds, directory, parallel, list(sets), actors, say=typer.echo)
+    typer.echo(f"grid done: {len(dirs)} runs in {directory}")
+    typer.echo(f"next: zenpref plot {directory}/*/ && zenpref report {directory}/*/")
+
+
+def _runs(run_dirs: list[Path]):  # noqa: ANN202
+    from zenpref.runtime.analysis import load_runs
+
+    runs = load_runs(run_dirs)
+    if not runs:
+        fail("no run directory with evaluations among those given")
+    if len({r.task for r in runs}) > 1:
+        fail("the runs are of different tasks; plot or report one task at a time")
+    return runs
+
+
+def plot(
+    run_dirs: list[Path] = typer.Argument(..., help="Run directories (e.g. runs/grid-smoke/*/)."),
+    out: Path = typer.Option(None, help="Where the figures go (default: the runs' parent)."),
+) -> None:
+    """The paper's figures: return (and success) vs env steps and vs labels, 95 % bands."""
+    from zenpref.runtime.plots import plot as draw
+
+    runs = _runs(run_dirs)
+    for path in draw(runs, out or run_dirs[0].resolve().parent / "figures"):
+        typer.echo(f"wrote {path} (and .svg)")
+
+
+def report(
+    run_dirs: list[Path] = typer.Argument(..., help="Run directories."),
+    out: Path = typer.Option(None, help="Write the Markdown here instead of printing it."),
+    fraction: float = typer.Option(0.9, help="Fraction of sac-gt's normalised return for 'labels to reach'."),
+) -> None:
+    """A Markdown results table and a check of the paper's ordering."""
+    from zenpref.runtime.report import report as write
+
+    command = "zenpref " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    text = write(_runs(run_dirs), command, fraction)
+    if out is None:
+        typer.echo(text)
+    else:
+        out.write_text(text)
+        typer.echo(f"wrote {out}")
+
+
+def register(app: typer.Typer) -> None:
+    for command in (sweep, plot, report):
+        app.command(command.__name__)(command)
