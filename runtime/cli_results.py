@@ -21,9 +21,13 @@ def sweep(
     out: Path = typer.Option(None, help="Grid directory (default runs/grid-PRESET)."),
     actors: int = typer.Option(1, min=1),
     sets: list[str] = typer.Option([], "--set", help=SET_HELP),
+    device: str = typer.Option(None, help="cpu or cuda for every run's learner and reward service."),
 ) -> None:
     """Run a methods x seeds grid; each cell a full distributed run. Re-run to resume."""
     from zenpref.runtime.sweep import sweep as run_sweep
+
+    if device is not None:
+        sets = [*sets, f"learner.device={device}", f"reward.device={device}"]
 
     chosen = [m.strip() for m in methods.split(",") if m.strip()]
     unknown = sorted(set(chosen) - set(METHODS))
@@ -78,3 +82,36 @@ def report(
 def register(app: typer.Typer) -> None:
     for command in (sweep, plot, report):
         app.command(command.__name__)(command)
+    app.add_typer(reproduce_app, name="reproduce")
+
+
+reproduce_app = typer.Typer(no_args_is_help=True, help="One command from nothing to a results page.")
+
+
+@reproduce_app.command("cpu")
+def reproduce_cpu(
+    seeds: int = typer.Option(10, min=1, max=10),
+    parallel: int = typer.Option(2, min=1),
+    recovery_seeds: int = typer.Option(5, min=1),
+    out: Path = typer.Option(Path("docs/results/cpu.md")),
+    grid: Path = typer.Option(Path("runs/grid-cpu"), help="Where the runs go (resumable)."),
+) -> None:
+    """All six methods x seeds on the smoke preset, figures, report, recovery bench -> cpu.md."""
+    from zenpref.runtime.reproduce import cpu
+
+    out.parent.mkdir(parents=True, exist_ok=True)
+    typer.echo(f"wrote {cpu(out, grid, seeds, parallel, recovery_seeds, say=typer.echo)}")
+
+
+@reproduce_app.command("gpu")
+def reproduce_gpu(
+    seeds: int = typer.Option(3, min=1, max=10),
+    parallel: int = typer.Option(6, min=1, help="Runs sharing the GPU at once."),
+    out: Path = typer.Option(Path("docs/results/gpu.md")),
+    grid: Path = typer.Option(Path("runs/grid-gpu")),
+) -> None:
+    """pebble and ours on quadruped-walk (paper sizes, 40k steps), sized for ten H100 minutes."""
+    from zenpref.runtime.reproduce import gpu
+
+    out.parent.mkdir(parents=True, exist_ok=True)
+    typer.echo(f"wrote {gpu(out, grid, seeds, parallel, say=typer.echo)}")
