@@ -5,12 +5,14 @@ from __future__ import annotations
 import logging
 import time
 import zlib
+from pathlib import Path
 
 import torch
 
 from zenpref.actors.core import ActorCore
 from zenpref.common import wire
 from zenpref.common.bus import Bus, Every
+from zenpref.common.checkpoint import Checkpointer
 from zenpref.common.config import ExperimentConfig
 from zenpref.common.flow import may_send
 from zenpref.common.metrics import eval_fields
@@ -18,6 +20,9 @@ from zenpref.common.weights import WeightsError
 from zenpref.common.zenoh_config import BusSettings
 
 log = logging.getLogger("zenpref.actor")
+
+
+LOST_AFTER_S = 5.0  # sent steps the learner has not counted after this long are presumed lost
 
 
 def actor_seed(seed: int, actor_id: str) -> int:
@@ -36,6 +41,7 @@ def run_actor(
     actor_id: str,
     evaluator: bool = False,
     threads: int = 1,
+    run_dir: str | Path | None = None,
 ) -> None:
     torch.set_num_threads(threads)
     core = ActorCore(
@@ -48,6 +54,20 @@ def run_actor(
     )
     spec = core.spec
     pending_evals = eval_steps(cfg) if evaluator else []
+    checkpoints = Checkpointer(run_dir, actor_id, cfg.to_json())
+    if (saved := checkpoints.load()) is not None:
+        # The counters go on; the episodes in progress are not kept (a restarted actor starts
+        # fresh ones, under a new incarnation, so no sequence number is reused).
+        core.env_steps, core.episodes_done = saved["env_steps"], saved["episodes_done"]
+        pending_evals = [s for s in pending_evals if s not in set(saved["evals_done"])]
+        log.info("actor %s resumed: %d env steps, %d episodes", actor_id, core.env_steps, core.episodes_done)
+    evals_done = sorted(set(eval_steps(cfg)) - set(pending_evals)) if evaluator else []
+
+    def checkpoint() -> None:
+        checkpoints.save(
+            {"env_steps": core.env_steps, "episodes_done": core.episodes_done, "evals_done": evals_done}
+        )
+
     with Bus(settings, cfg.name, "actor", actor_id) as bus:
         out = bus.publisher(bus.keys.traj(actor_id))
         policy = bus.latest(bus.keys.policy_weights, lambda p: wire.decode_weights(p, "policy"))
@@ -55,7 +75,9 @@ def run_actor(
         flow: wire.Flow | None = None
         sent = chunks_sent = 0
         waited = 0.0
-        heartbeat = Every(2.0)
+        heartbeat, checkpoint_due = Every(2.0), Every(cfg.reliability.checkpoint_every_s)
+        learner_incarnation = None
+        last_received, last_progress, lost_steps = -1, time.monotonic(), 0
         bus.ready()
         rate_steps, rate_time = 0, time.monotonic()
         log.info("actor %s up: %s, %d envs", actor_id, spec.task, cfg.actor.envs)
@@ -70,6 +92,20 @@ def run_actor(
             if flow is None:  # the learner is not up yet
                 time.sleep(0.01)
                 continue
+            received_from_me = flow.per_actor.get(actor_id, 0)
+            now = time.monotonic()
+            if flow.learner_incarnation != learner_incarnation:
+                # A (re)started learner: what it never took in is not in flight any more.
+                learner_incarnation = flow.learner_incarnation
+                sent = received_from_me
+            if received_from_me != last_received:
+                last_received, last_progress = received_from_me, now
+            elif sent > received_from_me and now - last_progress > LOST_AFTER_S:
+                # Chunks sent into a cut link are gone (the learner counts them as a sequence
+                # gap); counting them in flight for ever would hold this actor back for good.
+                log.warning("%d env steps sent but never received: presumed lost", sent - received_from_me)
+                lost_steps += sent - received_from_me
+                sent = received_from_me
             if (
                 pending_evals
                 and flow.received >= pending_evals[0]
@@ -78,6 +114,8 @@ def run_actor(
                 step_mark = pending_evals.pop(0)
                 result = core.evaluate(cfg.schedule.eval_episodes, step_mark)
                 bus.publish_metrics(step_mark, flow.labels, eval_fields(result, flow.reward_version))
+                evals_done.append(step_mark)
+                checkpoint()
                 continue
             lagging = cfg.actor.max_policy_lag > 0 and (
                 flow.policy_version - core.policy_version > cfg.actor.max_policy_lag
@@ -94,6 +132,8 @@ def run_actor(
                 out.put(wire.encode_trajectory(chunk))
                 sent += chunk.experience.length
                 chunks_sent += 1
+            if checkpoints.path is not None and checkpoint_due():
+                checkpoint()
             if heartbeat():
                 now = time.monotonic()
                 rate = (core.env_steps - rate_steps) / max(now - rate_time, 1e-9)
@@ -107,9 +147,12 @@ def run_actor(
                         "actor/chunks_sent": chunks_sent,
                         "actor/episodes": core.episodes_done,
                         "actor/waiting_s": waited,
+                        "actor/lost_steps": lost_steps,
                         "policy_version": core.policy_version,
                         "reward_version": flow.reward_version,
                     },
                 )
+        if checkpoints.path is not None:
+            checkpoint()
         log.info("actor %s stopping: %s", actor_id, bus.stop_reason)
     core.close()

@@ -37,7 +37,10 @@ class Rejections:
         with self._lock:
             self.by_reason[reason] += 1
             self.last_detail = detail[:200]
-        log.warning("rejected a message: %s", detail[:200])
+            count = self.by_reason[reason]
+        # Hostile input must not fill the disk: the first few of each reason, then every 1000th.
+        if count <= 20 or count % 1000 == 0:
+            log.warning("rejected a message (%s #%d): %s", reason, count, detail[:200])
 
     @property
     def total(self) -> int:
@@ -131,8 +134,19 @@ class Latest(Generic[T]):
         self.key, self._session = key, session
         self._decode, self._rejections = decode, rejections
         self._sub = session.declare_subscriber(key, zenoh.handlers.RingChannel(1))
+        # A second, counting-only subscription: values the ring overwrote before anyone looked
+        # are `superseded` (never decoded, never used), so every arrival is accounted for.
+        self.arrived = self.looked_at = 0
+        self._counter = session.declare_subscriber(key, self._count)
         self._fetched: T | None = None
         self.fetch()
+
+    def _count(self, _sample: zenoh.Sample) -> None:
+        self.arrived += 1
+
+    @property
+    def superseded(self) -> int:
+        return max(0, self.arrived - self.looked_at)
 
     def fetch(self, timeout: float = 1.0) -> T | None:
         """Ask the publisher's queryable for the current value (late joiners start here)."""
@@ -155,12 +169,14 @@ class Latest(Generic[T]):
         value, self._fetched = self._fetched, None
         sample = self._sub.try_recv()
         while sample is not None:
+            self.looked_at += 1
             newer = self._accept(sample.payload.to_bytes(), str(sample.key_expr))
             value = newer if newer is not None else value
             sample = self._sub.try_recv()
         return value
 
     def close(self) -> None:
+        self._counter.undeclare()
         self._sub.undeclare()
 
 
@@ -200,8 +216,11 @@ class Bus:
         self._metrics_pub = self.session.declare_publisher(
             self.keys.metrics(role), congestion_control=zenoh.CongestionControl.BLOCK
         )
-        self._control = self.session.declare_subscriber(self.keys.control, zenoh.handlers.FifoChannel(64))
         self.stop_reason: str | None = None
+        self._latest: list[Latest] = []
+        # Decoded on arrival (it is tiny): a queue here could fill up in a role that is not
+        # polling (or under a flood of junk) and stall the session's receive path.
+        self._control = self.session.declare_subscriber(self.keys.control, self._on_control)
 
     def ready(self) -> None:
         """Announce this instance (liveliness) once its subscriptions are declared.
@@ -229,6 +248,7 @@ class Bus:
     def latest(self, key: str, decode: Callable[[bytes], T]) -> Latest[T]:
         value = Latest(self.session, key, decode, self.rejections)
         self._closables.append(value)
+        self._latest.append(value)
         return value
 
     def serve_latest(self, key: str) -> LatestServer:
@@ -243,18 +263,23 @@ class Bus:
         return pub
 
     # --- control and metrics ------------------------------------------------------------------
+    def _on_control(self, sample: zenoh.Sample) -> None:
+        payload = sample.payload
+        if len(payload) > wire.MAX_CONTROL_BYTES:
+            self.rejections.add("size", f"control: {len(payload)} bytes")
+            return
+        try:
+            command, reason = wire.decode_control(payload.to_bytes())
+        except wire.WireError as err:
+            self.rejections.add(err.reason, f"control: {err}")
+        except Exception as err:  # never let junk raise inside a Zenoh callback
+            self.rejections.add("decode", f"control: {type(err).__name__}: {err}")
+        else:
+            if command == "stop":
+                self.stop_reason = reason or "stop"
+
     @property
     def stop_requested(self) -> bool:
-        sample = self._control.try_recv()
-        while sample is not None:
-            try:
-                command, reason = wire.decode_control(sample.payload.to_bytes())
-            except wire.WireError as err:
-                self.rejections.add(err.reason, f"control: {err}")
-            else:
-                if command == "stop":
-                    self.stop_reason = reason or "stop"
-            sample = self._control.try_recv()
         return self.stop_reason is not None
 
     def send_stop(self, reason: str) -> None:
@@ -267,7 +292,13 @@ class Bus:
     def publish_metrics(self, env_steps: int, labels: int, fields: dict[str, Any]) -> dict[str, Any]:
         # ru_maxrss is in KiB on Linux: the process's peak resident memory so far.
         peak_mb = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
-        extra = {"instance": self.instance, **fields, **self.rejections.fields()}
+        superseded = sum(latest.superseded for latest in self._latest)
+        extra = {
+            "instance": self.instance,
+            **fields,
+            **self.rejections.fields(),
+            "wire/superseded": superseded,
+        }
         rec = record(self.role, env_steps, labels, extra | {"proc/max_rss_mb": peak_mb})
         self._metrics_pub.put(wire.encode_metrics(rec))
         return rec
@@ -280,6 +311,7 @@ class Bus:
                 log.debug("closing %r: %s", item, err)
         if self._token is not None:
             self._token.undeclare()
+        self._control.undeclare()
         self.session.close()
 
     def __enter__(self) -> Bus:

@@ -168,6 +168,20 @@ class OracleConfig:
 
 
 @dataclass(frozen=True)
+class ReliabilityConfig:
+    """Checkpoints and supervision (docs/reliability.md)."""
+
+    checkpoint_every_steps: int = 10_000
+    """The learner checkpoints every this many env steps: at most this much is redone on resume."""
+    checkpoint_every_s: float = 30.0
+    """Oracle and actors checkpoint this often; the reward service after every feedback round."""
+    max_restarts: int = 5
+    """The launcher restarts a dead role this many times, then gives up on it."""
+    restart_backoff_s: float = 1.0
+    """Wait before the first restart of a role, doubled for each further one (at most 30 s)."""
+
+
+@dataclass(frozen=True)
 class ExperimentConfig:
     name: str = "zenpref"
     preset: str = "quadruped-walk"
@@ -181,6 +195,7 @@ class ExperimentConfig:
     learner: LearnerConfig = field(default_factory=LearnerConfig)
     reward: RewardConfig = field(default_factory=RewardConfig)
     oracle: OracleConfig = field(default_factory=OracleConfig)
+    reliability: ReliabilityConfig = field(default_factory=ReliabilityConfig)
 
     @property
     def uses_reward_model(self) -> bool:

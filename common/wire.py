@@ -30,6 +30,7 @@ SCHEMA_VERSION = 1
 MAX_PAYLOAD_BYTES = 512 * 1024 * 1024
 MAX_CHUNK_STEPS = 100_000
 MAX_QUERIES = 100_000
+MAX_CONTROL_BYTES = 64 * 1024
 _NAME = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 _ID = re.compile(r"^[A-Za-z0-9_.:/-]{1,200}$")
 
@@ -443,6 +444,7 @@ class Flow:
     labels: int  # labels behind the reward version the learner uses
     done: bool
     per_actor: dict[str, int]  # env steps received from each actor
+    learner_incarnation: int = 0  # a new value: the learner restarted (from its checkpoint)
 
 
 def encode_flow(flow: Flow) -> bytes:
@@ -463,6 +465,7 @@ def decode_flow(payload: bytes) -> Flow:
         labels=_int(msg, "labels"),
         done=bool(_field(msg, "done", bool)),
         per_actor=per_actor,
+        learner_incarnation=_int(msg, "learner_incarnation"),
     )
 
 

@@ -15,7 +15,7 @@ from zenpref.common.envs import EnvSpec
 from zenpref.common.flow import SamplesPerInsertLimiter
 from zenpref.common.reward_model import RewardEnsemble
 from zenpref.common.types import REWARD_VERSION_ENV, REWARD_VERSION_NONE, Experience
-from zenpref.common.weights import load_arrays, module_arrays
+from zenpref.common.weights import all_finite, load_arrays, module_arrays
 from zenpref.learner.replay import ReplayBuffer
 from zenpref.learner.sac import SACAgent, precision_context, sac_update
 from zenpref.learner.state_entropy import RunningMeanStd, knn_distance
@@ -55,6 +55,7 @@ class LearnerCore:
         self.updates = 0
         self.policy_version = 0
         self.relabelled_rows = 0
+        self.nonfinite_policies = 0
 
     # --- data -------------------------------------------------------------------------------
     def observe(self, exp: Experience) -> None:
@@ -141,7 +142,45 @@ class LearnerCore:
     def publish_due(self) -> bool:
         return self.updates > 0 and (self.policy_version == 0 or self.updates % self.cfg.publish_every == 0)
 
-    def policy_weights(self) -> tuple[dict[str, np.ndarray], int]:
-        """The actor's weights under a new policy version."""
+    def policy_weights(self) -> tuple[dict[str, np.ndarray], int] | None:
+        """The actor's weights under a new policy version; None (and no new version) if any
+        weight is NaN or inf: such a policy is never published."""
+        arrays = module_arrays(self.agent.actor)
+        if not all_finite(arrays):
+            self.nonfinite_policies += 1
+            return None
         self.policy_version += 1
-        return module_arrays(self.agent.actor), self.policy_version
+        return arrays, self.policy_version
+
+    # --- checkpoints ------------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        """Everything a restarted learner needs to go on where this one stood: networks,
+        optimisers, temperature, the reward model, counters, RNGs and the whole replay buffer
+        (docs/reliability.md: a checkpoint costs about the buffer's size on disk)."""
+        return {
+            "agent": self.agent.state_dict(),
+            "reward_model": self.reward_model.state_dict(),
+            "reward_version": self.reward_version,
+            "buffer": self.buffer.state_dict(),
+            "entropy_stats": vars(self.entropy_stats).copy(),
+            "counters": {
+                "env_steps": self.env_steps,
+                "updates": self.updates,
+                "policy_version": self.policy_version,
+                "relabelled_rows": self.relabelled_rows,
+                "nonfinite_policies": self.nonfinite_policies,
+            },
+            "rng": self.rng.bit_generator.state,
+            "torch_rng": torch.get_rng_state(),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.agent.load_state_dict(state["agent"])
+        self.reward_model.load_state_dict(state["reward_model"])
+        self.reward_version = int(state["reward_version"])
+        self.buffer.load_state_dict(state["buffer"])
+        vars(self.entropy_stats).update(state["entropy_stats"])
+        for key, value in state["counters"].items():
+            setattr(self, key, int(value))
+        self.rng.bit_generator.state = state["rng"]
+        torch.set_rng_state(state["torch_rng"])

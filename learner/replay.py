@@ -76,3 +76,20 @@ class ReplayBuffer:
 
     def observations(self) -> np.ndarray:
         return self.obs[: len(self)]
+
+    # --- checkpoints: the filled rows only, so a young buffer checkpoints small ---------------
+    _ARRAYS = ("obs", "next_obs", "action", "reward", "not_done", "policy_version", "reward_version")
+
+    def state_dict(self) -> dict:
+        n = len(self)
+        return {"index": self.index, "full": self.full} | {
+            k: getattr(self, k)[:n].copy() for k in self._ARRAYS
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        n = len(state["obs"])
+        if n > self.capacity or state["obs"].shape[1:] != self.obs.shape[1:]:
+            raise ValueError(f"checkpointed buffer ({state['obs'].shape}) does not fit {self.obs.shape}")
+        for key in self._ARRAYS:
+            getattr(self, key)[:n] = state[key]
+        self.index, self.full = int(state["index"]), bool(state["full"])

@@ -57,6 +57,7 @@ class SACAgent:
         ).to(device)
         self.log_alpha = torch.tensor(math.log(cfg.init_temperature), device=device, requires_grad=True)
         self.target_entropy = -float(act_dim)
+        self.skipped_nonfinite = 0  # gradient steps refused because a loss was NaN or inf
         self.actor_opt = adam(self.actor.parameters(), cfg.actor_lr)
         self.alpha_opt = adam([self.log_alpha], cfg.alpha_lr)
         self.reset_critic()
@@ -71,6 +72,21 @@ class SACAgent:
     @property
     def alpha(self) -> torch.Tensor:
         return self.log_alpha.exp()
+
+    _PARTS = ("actor", "critic", "critic_target", "actor_opt", "critic_opt", "alpha_opt")
+
+    def state_dict(self) -> dict:
+        return {k: getattr(self, k).state_dict() for k in self._PARTS} | {
+            "log_alpha": self.log_alpha.detach().cpu(),
+            "skipped_nonfinite": self.skipped_nonfinite,
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        for key in self._PARTS:
+            getattr(self, key).load_state_dict(state[key])
+        with torch.no_grad():
+            self.log_alpha.copy_(state["log_alpha"].to(self.device))
+        self.skipped_nonfinite = int(state["skipped_nonfinite"])
 
 
 def _sa(obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
@@ -97,6 +113,10 @@ def sac_update(
     with mixed:
         q = agent.critic(_sa(batch.obs, batch.action)).float()  # [2, B, 1]
     critic_loss = (q - target_q).pow(2).mean(dim=(1, 2)).sum()  # MSE per head, summed
+    if not torch.isfinite(critic_loss):
+        # A NaN reward or a diverged critic: skip the whole step rather than poison the weights.
+        agent.skipped_nonfinite += 1
+        return {"learner/skipped_nonfinite": float(agent.skipped_nonfinite)}
     agent.critic_opt.zero_grad(set_to_none=True)
     critic_loss.backward()
     agent.critic_opt.step()
@@ -115,6 +135,9 @@ def sac_update(
             agent.critic.requires_grad_(True)
         log_prob = log_prob.float()
         actor_loss = (alpha * log_prob - q_pi).mean()
+        if not torch.isfinite(actor_loss):
+            agent.skipped_nonfinite += 1
+            return metrics | {"learner/skipped_nonfinite": float(agent.skipped_nonfinite)}
         agent.actor_opt.zero_grad(set_to_none=True)
         actor_loss.backward()
         agent.actor_opt.step()

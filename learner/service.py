@@ -5,11 +5,13 @@ from __future__ import annotations
 import logging
 import time
 from collections import Counter
+from pathlib import Path
 
 import torch
 
 from zenpref.common import wire
 from zenpref.common.bus import Bus, Every
+from zenpref.common.checkpoint import Checkpointer
 from zenpref.common.config import ExperimentConfig
 from zenpref.common.envs import probe_spec
 from zenpref.common.ingest import SequenceTracker
@@ -57,10 +59,14 @@ class Gate:
         return allowance
 
 
-def run_learner(cfg: ExperimentConfig, settings: BusSettings, threads: int = 1) -> None:
+def run_learner(
+    cfg: ExperimentConfig, settings: BusSettings, threads: int = 1, run_dir: str | Path | None = None
+) -> None:
     torch.set_num_threads(threads)
     spec = probe_spec(cfg.env.task, cfg.env.metaworld_mode)
     core = LearnerCore(spec, cfg.learner, cfg.schedule, cfg.reward, seed=cfg.seed + 2)
+    checkpoints = Checkpointer(run_dir, "learner", cfg.to_json())
+    saved = checkpoints.load()
     decode = wire.experience_decoder(cfg.learner.reward_source, spec.obs_dim, spec.act_dim)
     total = cfg.schedule.total_env_steps
     with Bus(settings, cfg.name, "learner", "learner") as bus:
@@ -74,12 +80,37 @@ def run_learner(cfg: ExperimentConfig, settings: BusSettings, threads: int = 1) 
         tracker = SequenceTracker()
         per_actor: Counter[str] = Counter()
         labels, done = 0, False
+        incarnation = time.time_ns()
+        if saved is not None:
+            core.load_state_dict(saved["core"])
+            labels, done = saved["labels"], saved["done"]
+            per_actor.update(saved["per_actor"])
+            vars(tracker).update(saved["tracker"])
+            log.info(
+                "resumed from %s: %d env steps, %d updates", checkpoints.path, core.env_steps, core.updates
+            )
+        every = cfg.reliability.checkpoint_every_steps
+        next_checkpoint = (core.env_steps // every + 1) * every
+
+        def checkpoint() -> None:
+            state = {
+                "core": core.state_dict(),
+                "labels": labels,
+                "done": done,
+                "per_actor": dict(per_actor),
+                "tracker": {k: (dict(v) if isinstance(v, dict) else v) for k, v in vars(tracker).items()},
+            }
+            checkpoints.save(state)
+
         flow_tick, heartbeat = Every(0.02), Every(2.0)
         last_metrics: dict[str, float] = {}
         rate_updates, rate_time = 0, time.monotonic()
 
         def publish_policy() -> None:
-            arrays, version = core.policy_weights()
+            if (out := core.policy_weights()) is None:
+                log.warning("policy weights hold NaN or inf: not published")
+                return
+            arrays, version = out
             weights = wire.Weights("policy", version, arrays, env_steps=core.env_steps, labels=labels)
             policy_out.put(wire.encode_weights(weights))
 
@@ -93,9 +124,12 @@ def run_learner(cfg: ExperimentConfig, settings: BusSettings, threads: int = 1) 
                 labels=labels,
                 done=done,
                 per_actor=dict(per_actor),
+                learner_incarnation=incarnation,
             )
             flow_out.put(wire.encode_flow(flow))
 
+        if saved is not None and core.policy_version > 0:
+            publish_policy()  # late joiners and restarted actors get the resumed policy at once
         publish_flow()
         bus.ready()
         log.info("learner up: %s, replay %d", spec.task, cfg.learner.replay_capacity)
@@ -137,6 +171,9 @@ def run_learner(cfg: ExperimentConfig, settings: BusSettings, threads: int = 1) 
                 publish_policy()
                 publish_flow()
                 log.info("learner done: %d env steps, %d updates", core.env_steps, core.updates)
+            if checkpoints.path is not None and core.env_steps >= next_checkpoint:
+                checkpoint()
+                next_checkpoint = (core.env_steps // every + 1) * every
             if flow_tick():
                 publish_flow()
             if heartbeat():
@@ -153,6 +190,9 @@ def run_learner(cfg: ExperimentConfig, settings: BusSettings, threads: int = 1) 
                     "learner/phase": core.phase,
                     "learner/done": done,
                     "learner/seq_gaps": tracker.gaps,
+                    "learner/skipped_nonfinite": core.agent.skipped_nonfinite,
+                    "learner/nonfinite_policies": core.nonfinite_policies,
+                    **checkpoints.fields("learner"),
                     "learner/actors": len(per_actor),
                     "policy_version": core.policy_version,
                     "reward_version": core.reward_version,
@@ -161,4 +201,6 @@ def run_learner(cfg: ExperimentConfig, settings: BusSettings, threads: int = 1) 
                 bus.publish_metrics(core.env_steps, labels, fields)
             if burst == 0:
                 inbox.wait(0.005)
+        if checkpoints.path is not None:
+            checkpoint()
         log.info("learner stopping: %s", bus.stop_reason)

@@ -40,6 +40,12 @@ class OracleBackend(Protocol):
         """Reward-recovery metrics against the truth it holds ({} if it holds none)."""
         ...
 
+    def state_dict(self) -> dict:
+        """What a restarted oracle needs to answer as this one would (checkpoints)."""
+        ...
+
+    def load_state_dict(self, state: dict) -> None: ...
+
 
 class OracleCore:
     """The scripted teacher as an oracle backend: labels at once from the true rewards."""
@@ -58,6 +64,15 @@ class OracleCore:
 
     def observe(self, chunk: TrajectoryChunk) -> None:
         self.truth.add(chunk)
+
+    _STATE = ("truth", "rng", "recovery_rng", "heldout_rng", "answered", "unknown")
+
+    def state_dict(self) -> dict:
+        return {k: getattr(self, k) for k in self._STATE}
+
+    def load_state_dict(self, state: dict) -> None:
+        for key in self._STATE:
+            setattr(self, key, state[key])
 
     def pending(self) -> list[str]:
         return []  # a script never keeps anyone waiting

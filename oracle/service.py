@@ -5,11 +5,13 @@ from __future__ import annotations
 import logging
 from collections import OrderedDict
 from collections.abc import Callable
+from pathlib import Path
 
 import zenoh
 
 from zenpref.common import wire
 from zenpref.common.bus import Bus, Every
+from zenpref.common.checkpoint import Checkpointer
 from zenpref.common.config import ExperimentConfig
 from zenpref.common.envs import probe_spec
 from zenpref.common.ingest import SequenceTracker
@@ -30,10 +32,28 @@ def make_backend(name: str, cfg: ExperimentConfig, episode_length: int) -> Oracl
     raise ValueError(f"unknown oracle backend {name!r}; available: scripted")
 
 
-def run_oracle(cfg: ExperimentConfig, settings: BusSettings, backend: str = "scripted") -> None:
+def run_oracle(
+    cfg: ExperimentConfig,
+    settings: BusSettings,
+    backend: str = "scripted",
+    run_dir: str | Path | None = None,
+) -> None:
     spec = probe_spec(cfg.env.task, cfg.env.metaworld_mode)
     core = make_backend(backend, cfg, spec.max_episode_steps)
     answered: OrderedDict[str, Answer] = OrderedDict()
+    tracker = SequenceTracker()
+    checkpoints = Checkpointer(run_dir, "oracle", cfg.to_json())
+    if (saved := checkpoints.load()) is not None:
+        # The truth it had seen and the answers it gave: asked again, it answers the same.
+        core.load_state_dict(saved["core"])
+        answered.update(saved["answered"])
+        vars(tracker).update(saved["tracker"])
+        log.info("oracle resumed from %s: %d answers", checkpoints.path, len(answered))
+
+    def checkpoint() -> None:
+        tracker_state = {k: (dict(v) if isinstance(v, dict) else v) for k, v in vars(tracker).items()}
+        checkpoints.save({"core": core.state_dict(), "answered": answered, "tracker": tracker_state})
+
     with Bus(settings, cfg.name, "oracle", "oracle") as bus:
         inbox = bus.inbox(bus.keys.traj_all, lambda p: wire.decode_trajectory(p, spec.obs_dim, spec.act_dim))
         queryable = bus.session.declare_queryable(bus.keys.oracle, zenoh.handlers.FifoChannel(256))
@@ -41,8 +61,7 @@ def run_oracle(cfg: ExperimentConfig, settings: BusSettings, backend: str = "scr
         # scored against the true returns of recent segments.
         reward_in = bus.latest(bus.keys.reward_weights, lambda p: wire.decode_weights(p, "reward"))
         model = RewardEnsemble.from_config(spec.obs_dim, spec.act_dim, cfg.reward)
-        tracker = SequenceTracker()
-        heartbeat = Every(2.0)
+        heartbeat, checkpoint_due = Every(2.0), Every(cfg.reliability.checkpoint_every_s)
         bus.ready()
 
         def take_in() -> None:
@@ -75,6 +94,8 @@ def run_oracle(cfg: ExperimentConfig, settings: BusSettings, backend: str = "scr
                     take_in()
                     fields = core.recovery(model, cfg.reward.segment) | {"reward_version": weights.version}
                     bus.publish_metrics(weights.env_steps, weights.labels, fields)
+            if checkpoints.path is not None and checkpoint_due():
+                checkpoint()
             if heartbeat():
                 bus.publish_metrics(
                     0,
@@ -83,9 +104,12 @@ def run_oracle(cfg: ExperimentConfig, settings: BusSettings, backend: str = "scr
                         "oracle/answered": len(answered),
                         "oracle/pending": len(core.pending()),
                         "oracle/backend": core.name,
+                        **checkpoints.fields("oracle"),
                     },
                 )
         queryable.undeclare()
+        if checkpoints.path is not None:
+            checkpoint()
         log.info("oracle stopping: %s", bus.stop_reason)
 
 

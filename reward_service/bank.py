@@ -58,14 +58,19 @@ class TrajectoryBank:
     def __len__(self) -> int:
         return len(self.finished)
 
-    def eligible(self, length: int) -> list[Episode]:
-        return [ep for ep in self.finished if ep.sa.shape[0] >= length]
+    def eligible(self, length: int, exclude: frozenset[str] | set[str] = frozenset()) -> list[Episode]:
+        return [ep for ep in self.finished if ep.sa.shape[0] >= length and ep.episode_id not in exclude]
 
     def sample_segments(
-        self, count: int, length: int, rng: np.random.Generator
+        self,
+        count: int,
+        length: int,
+        rng: np.random.Generator,
+        exclude: frozenset[str] | set[str] = frozenset(),
     ) -> tuple[list[SegmentRef], np.ndarray]:
-        """`count` segments: a uniform finished episode, then a uniform start inside it."""
-        episodes = self.eligible(length)
+        """`count` segments: a uniform finished episode (none of `exclude`), then a uniform
+        start inside it."""
+        episodes = self.eligible(length, exclude)
         if not episodes:
             raise BankError(f"no finished episode of at least {length} steps in the bank")
         which = rng.integers(len(episodes), size=count)

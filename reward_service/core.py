@@ -6,6 +6,7 @@ A round is `make_queries` -> (the oracle answers) -> `record` each answer -> `fi
 
 from __future__ import annotations
 
+import uuid
 from dataclasses import dataclass
 
 import numpy as np
@@ -68,6 +69,9 @@ class RewardCore:
         self.heldout = PairSet(self.segment, dim)
         self.heldout_rng = np.random.default_rng(seed + 100)
         self._heldout_asked = False
+        self.nonce = uuid.uuid4().hex[:8]
+        self.unanswerable: set[str] = set()  # episodes the oracle said it cannot label
+        self._serial = 0
         self._reload_labels()
 
     def _reload_labels(self) -> None:
@@ -91,24 +95,47 @@ class RewardCore:
     # --- a feedback round -----------------------------------------------------------------------
     def needs_episodes(self, env_steps: int) -> bool:
         """A round is due but no finished episode is long enough to cut segments from."""
-        return self.schedule.due(env_steps) > 0 and not self.bank.eligible(self.segment)
+        return self.schedule.due(env_steps) > 0 and not self.bank.eligible(self.segment, self.unanswerable)
 
     def queries_due(self, env_steps: int) -> int:
         """How many queries to ask now (0: none due, budget spent, or no usable episode yet)."""
-        if self.pending or not self.bank.eligible(self.segment):
+        if self.pending or not self.bank.eligible(self.segment, self.unanswerable):
             return 0
         return self.schedule.due(env_steps)
 
     def make_queries(self, count: int) -> list[Query]:
-        """Choose `count` pairs: uniformly in the first round, by the configured scheme after."""
+        """Open a round of `count` pairs: uniform in the first round, by the configured scheme after."""
         if count <= 0:
             return []
+        self.round_answered = 0
+        queries = self._draw(count)
+        if self.cfg.surf:
+            self._draw_unlabeled(count * self.cfg.surf_unlabeled_ratio)
+        if not self._heldout_asked and self.cfg.heldout_pairs > 0:
+            queries += self._heldout_queries(self.cfg.heldout_pairs, self._window)
+        return queries
+
+    def top_up(self, count: int) -> list[Query]:
+        """More pairs for the open round, in place of queries the oracle could not answer."""
+        return self._draw(count) if count > 0 and self.bank.eligible(self.segment, self.unanswerable) else []
+
+    @property
+    def _window(self) -> int:
+        return self.cfg.surf_crop_window if self.cfg.surf else 0
+
+    def _query_id(self, prefix: str) -> str:
+        # Unique across restarts (the nonce): an oracle that cached the answer to a dead
+        # incarnation's query must never hand it out for another pair under the same id.
+        self._serial += 1
+        return f"{prefix}-{self.nonce}-{self._serial}"
+
+    def _draw(self, count: int) -> list[Query]:
         cfg = self.cfg
         # The first round has no trained model to be informed by: always uniform.
         scheme = "uniform" if self.version == 0 else cfg.query_scheme
         draw = count if scheme == "uniform" else count * cfg.candidate_factor
-        refs0, sa0 = self.bank.sample_segments(draw, self.segment, self.rng)
-        refs1, sa1 = self.bank.sample_segments(draw, self.segment, self.rng)
+        refs0, sa0 = self.bank.sample_segments(draw, self.segment, self.rng, self.unanswerable)
+        refs1, sa1 = self.bank.sample_segments(draw, self.segment, self.rng, self.unanswerable)
         probs = features = labelled = None
         if scheme != "uniform":
             probs = member_probabilities(self.model, sa0, sa1)
@@ -117,24 +144,18 @@ class RewardCore:
             if len(self.pairs):
                 labelled = pair_features(self.pairs.sa0, self.pairs.sa1, self.spec.obs_dim)
         chosen = select(scheme, count, probs, features, labelled)
-        window = cfg.surf_crop_window if cfg.surf else 0
         queries = []
-        for i, index in enumerate(chosen):
+        for index in chosen:
             query = Query(
-                query_id=f"r{self.schedule.rounds}-{i}",
+                query_id=self._query_id(f"r{self.schedule.rounds}"),
                 round=self.schedule.rounds,
                 first=refs0[index],
                 second=refs1[index],
-                judge_offset=window,
+                judge_offset=self._window,
                 judge_length=cfg.segment,
             )
             self.pending[query.query_id] = PendingQuery(query, sa0[index], sa1[index])
             queries.append(query)
-        if cfg.surf:
-            self._draw_unlabeled(count * cfg.surf_unlabeled_ratio)
-        if not self._heldout_asked and cfg.heldout_pairs > 0:
-            queries += self._heldout_queries(cfg.heldout_pairs, window)
-        self.round_answered = 0
         return queries
 
     def _heldout_queries(self, count: int, window: int) -> list[Query]:
@@ -145,7 +166,7 @@ class RewardCore:
         queries = []
         for i in range(count):
             query = Query(
-                f"h-{i}",
+                self._query_id("h"),
                 self.schedule.rounds,
                 refs0[i],
                 refs1[i],
@@ -180,9 +201,16 @@ class RewardCore:
             self.labels += 1
         return True
 
-    def drop(self, query_id: str) -> None:
-        """Give up on a query (the oracle never saw its segments); it is not counted."""
-        self.pending.pop(query_id, None)
+    def drop(self, query_id: str) -> bool:
+        """Give up on a query the oracle cannot answer (it never saw, or no longer has, its
+        segments): not counted, and its episodes are not asked about again (they stay in the
+        bank for the unlabeled losses). True if it was a training query (the round may top
+        up in its place)."""
+        pending = self.pending.pop(query_id, None)
+        if pending is None:
+            return False
+        self.unanswerable |= {pending.query.first.episode_id, pending.query.second.episode_id}
+        return pending.query.purpose == "train"
 
     @property
     def round_open(self) -> bool:
@@ -203,3 +231,32 @@ class RewardCore:
     # --- weights --------------------------------------------------------------------------------
     def weights(self) -> dict[str, np.ndarray]:
         return module_arrays(self.model)
+
+    # --- checkpoints ----------------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        """The ensemble, its optimiser, the trajectory bank, RNGs and the model version. The
+        labels are not here: they are in labels.sqlite, committed before they counted, and
+        reloaded from there (so labels newer than the checkpoint are kept too)."""
+        return {
+            "model": self.model.state_dict(),
+            "opt": self.trainer.opt.state_dict(),
+            "bank": self.bank,
+            "unlabeled": self.unlabeled,
+            "version": self.version,
+            "unanswerable": self.unanswerable,
+            "heldout_asked": self._heldout_asked,
+            "rng": self.rng.bit_generator.state,
+            "heldout_rng": self.heldout_rng.bit_generator.state,
+            "torch_rng": torch.get_rng_state(),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.model.load_state_dict(state["model"])
+        self.trainer.opt.load_state_dict(state["opt"])
+        self.bank, self.unlabeled = state["bank"], state["unlabeled"]
+        self.version = int(state["version"])
+        self.unanswerable = set(state["unanswerable"])
+        self._heldout_asked = self._heldout_asked or bool(state["heldout_asked"])
+        self.rng.bit_generator.state = state["rng"]
+        self.heldout_rng.bit_generator.state = state["heldout_rng"]
+        torch.set_rng_state(state["torch_rng"])

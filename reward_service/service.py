@@ -10,9 +10,11 @@ import torch
 
 from zenpref.common import wire
 from zenpref.common.bus import Bus, Every
+from zenpref.common.checkpoint import Checkpointer
 from zenpref.common.config import ExperimentConfig
 from zenpref.common.envs import probe_spec
 from zenpref.common.ingest import SequenceTracker
+from zenpref.common.weights import all_finite
 from zenpref.common.zenoh_config import BusSettings
 from zenpref.reward_service.bank import BankError
 from zenpref.reward_service.core import RewardCore
@@ -21,7 +23,8 @@ from zenpref.reward_service.label_store import LabelStore
 log = logging.getLogger("zenpref.reward")
 
 ORACLE_POLL_S = 0.2
-MISSING_TIMEOUT_S = 30.0  # a segment the oracle never saw is given up on after this
+MISSING_TIMEOUT_S = 10.0  # a segment the oracle never saw is given up on after this
+TOP_UPS_PER_ROUND = 3  # rounds of replacement queries for those given up on
 QUERIES_PER_REQUEST = 500
 
 
@@ -53,11 +56,21 @@ def run_reward(cfg: ExperimentConfig, settings: BusSettings, run_dir: str | Path
     spec = probe_spec(cfg.env.task, cfg.env.metaworld_mode)
     store = LabelStore(Path(run_dir) / "labels.sqlite")
     core = RewardCore(spec, cfg.reward, cfg.schedule, store, seed=cfg.seed + 3)
+    checkpoints = Checkpointer(run_dir, "reward", cfg.to_json())
+    saved = checkpoints.load()
+    env_steps = 0
+    if saved is not None:
+        core.load_state_dict(saved["core"])
+        env_steps = saved["env_steps"]
+        log.info("resumed from %s: reward v%d, %d labels", checkpoints.path, core.version, core.labels)
     with Bus(settings, cfg.name, "reward", "reward") as bus:
         inbox = bus.inbox(bus.keys.traj_all, lambda p: wire.decode_experience(p, spec.obs_dim, spec.act_dim))
         weights_out = bus.serve_latest(bus.keys.reward_weights)
         feedback_out = bus.serve_latest(bus.keys.feedback)
         oracle = OracleClient(bus)
+        # The learner's flow keeps this service's counters from going back after a restart:
+        # its env-step count (or a due round would never come) and the reward version it holds.
+        flow_in = bus.latest(bus.keys.flow, wire.decode_flow)
         published: wire.FeedbackState | None = None
 
         def publish_feedback(force: bool = False) -> None:
@@ -74,9 +87,25 @@ def run_reward(cfg: ExperimentConfig, settings: BusSettings, run_dir: str | Path
                 published = state
 
         tracker = SequenceTracker()
-        env_steps = 0
+        if saved is not None:
+            vars(tracker).update(saved["tracker"])
         missing_since: dict[str, float] = {}
         poll, heartbeat = Every(ORACLE_POLL_S), Every(2.0)
+        top_ups = 0
+        nonfinite_models = 0
+
+        def publish_weights() -> None:
+            weights = wire.Weights(
+                "reward", core.version, core.weights(), env_steps=env_steps, labels=core.labels
+            )
+            weights_out.put(wire.encode_weights(weights))
+
+        def checkpoint() -> None:
+            tracker_state = {k: (dict(v) if isinstance(v, dict) else v) for k, v in vars(tracker).items()}
+            checkpoints.save({"core": core.state_dict(), "env_steps": env_steps, "tracker": tracker_state})
+
+        if core.version > 0:
+            publish_weights()  # the resumed model, for a learner that has not got it yet
         publish_feedback(force=True)
         bus.ready()
         log.info("reward service up: %s, %d labels stored", spec.task, core.labels)
@@ -91,29 +120,40 @@ def run_reward(cfg: ExperimentConfig, settings: BusSettings, run_dir: str | Path
                     bus.rejections.add("bank", str(err))
                     continue
                 env_steps += exp.length
+            if (flow := flow_in.poll()) is not None:
+                env_steps = max(env_steps, flow.received)
+                core.version = max(core.version, flow.reward_version)
 
             if not core.round_open and (count := core.queries_due(env_steps)):
                 core.make_queries(count)
                 missing_since.clear()
+                top_ups = 0
                 log.info("round %d: %d queries at env step %d", core.schedule.rounds, count, env_steps)
             if core.round_open and poll():
                 now = time.monotonic()
                 for batch in oracle.ask([p.query for p in core.pending.values()]):
                     for answer in batch.answers:
                         core.record(answer)
+                    dropped = 0
                     for query_id in batch.missing:
                         if now - missing_since.setdefault(query_id, now) > MISSING_TIMEOUT_S:
-                            core.drop(query_id)
+                            dropped += core.drop(query_id)
+                    if dropped and top_ups < TOP_UPS_PER_ROUND:
+                        # E.g. a restarted oracle that lost the truth of older episodes.
+                        top_ups += 1
+                        replaced = core.top_up(dropped)
+                        log.info(
+                            "%d queries the oracle cannot answer: %d asked instead", dropped, len(replaced)
+                        )
                 if not core.round_open:
                     stats = core.finish_round()
-                    weights = wire.Weights(
-                        "reward",
-                        core.version,
-                        core.weights(),
-                        env_steps=env_steps,
-                        labels=core.labels,
-                    )
-                    weights_out.put(wire.encode_weights(weights))
+                    if all_finite(core.weights()):
+                        # Checkpoint first: a restart never republishes an older version.
+                        checkpoint()
+                        publish_weights()
+                    else:
+                        nonfinite_models += 1
+                        log.warning("reward v%d holds NaN or inf: not published", core.version)
                     publish_feedback()
                     fields = stats.metrics() | {
                         "reward/version": core.version,
@@ -139,11 +179,16 @@ def run_reward(cfg: ExperimentConfig, settings: BusSettings, run_dir: str | Path
                         "reward/pending_queries": len(core.pending),
                         "reward/bank_episodes": len(core.bank),
                         "reward/seq_gaps": tracker.gaps,
+                        "reward/skipped_nonfinite": core.trainer.skipped_nonfinite,
+                        "reward/nonfinite_models": nonfinite_models,
+                        **checkpoints.fields("reward"),
                         "reward/version": core.version,
                         "reward_version": core.version,
                     },
                 )
             if not core.round_open:
                 inbox.wait(0.01)
+        if checkpoints.path is not None:
+            checkpoint()
         log.info("reward service stopping: %s", bus.stop_reason)
     store.close()

@@ -56,6 +56,7 @@ class RewardTrainer:
         self.device = next(model.parameters()).device
         self.opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, fused=True)
         self.members = model.members
+        self.skipped_nonfinite = 0  # steps refused because the loss was NaN or inf
 
     def _tensor(self, array: np.ndarray) -> torch.Tensor:
         return torch.from_numpy(array).to(self.device, non_blocking=True)
@@ -135,6 +136,7 @@ class RewardTrainer:
         # Members' losses are summed (B-Pref); the terms above are member means.
         total = total * self.members
         if not torch.isfinite(total):
+            self.skipped_nonfinite += 1
             return False  # skip the step: a non-finite loss never reaches the weights
         self.opt.zero_grad(set_to_none=True)
         total.backward()

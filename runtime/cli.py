@@ -56,8 +56,14 @@ def run(
     timeout: float = typer.Option(None, help="Give up after this many seconds."),
     device: str = typer.Option(None, help="cpu or cuda for the learner and the reward service."),
     precision: str = typer.Option(None, help="fp32 or bf16 for learner, reward service and actors."),
+    resume: Path = typer.Option(
+        None, "--resume", help="Continue the killed run in RUN_DIR from its checkpoints and config.json."
+    ),
 ) -> None:
     """Run an experiment: one process per role on this machine, over loopback Zenoh."""
+    if resume is not None:
+        _resume(resume, actors, listen, timeout)
+        return
     if device is not None:
         sets = [*sets, f"learner.device={device}", f"reward.device={device}"]
     if precision is not None:
@@ -100,6 +106,33 @@ def run(
         typer.echo(f"learning curve: {figure}")
     if not finished:
         typer.echo(f"the run did not finish; the role logs are in {Path(directory) / 'logs'}", err=True)
+        raise typer.Exit(1)
+
+
+def _resume(run_dir: Path, actors: int, listen: str | None, timeout: float | None) -> None:
+    import json
+
+    from zenpref.common.config import from_dict
+    from zenpref.runtime.launcher import launch
+
+    config_file = run_dir / "config.json"
+    if not config_file.exists():
+        fail(f"{run_dir} is not a run directory: it has no config.json")
+    try:
+        cfg = from_dict(ExperimentConfig, json.loads(config_file.read_text()))
+    except (ConfigError, ValueError) as err:
+        fail(f"{config_file}: {err}")
+    typer.echo(f"zenpref: resuming {cfg.method} on {cfg.env.task} in {run_dir}")
+    result = launch(
+        cfg, run_dir, actors=actors, listen=listen, progress=typer.echo, timeout_s=timeout, resume=True
+    )
+    final = result.evals[-1]["eval/true_return"] if result.evals else float("nan")
+    typer.echo(
+        f"{'done' if result.finished else 'stopped'} in {result.wall_s:.0f}s: "
+        f"{result.env_steps:,} env steps, {result.labels} labels, final eval return {final:.1f}, "
+        f"restarts {result.restarts or 'none'}"
+    )
+    if not result.finished:
         raise typer.Exit(1)
 
 

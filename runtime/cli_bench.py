@@ -202,5 +202,17 @@ def e2e(
     typer.echo(json.dumps(result["summary"], indent=2))
 
 
+@bench_app.command("load")
+def load_(
+    actors: int = typer.Option(16, min=1),
+    seconds: float = typer.Option(120.0, min=10.0, help="How long the load is held."),
+    json_out: bool = JsonOpt,
+) -> None:
+    """Many actors on a tiny task for a bounded time: throughput, sequence gaps, peak memory."""
+    from zenpref.bench.load import measure
+
+    _emit(measure(actors, seconds), json_out)
+
+
 def register(app: typer.Typer) -> None:
     app.add_typer(bench_app, name="bench")

@@ -31,6 +31,9 @@ Mode = typer.Option("auto", help=MODE_HELP)
 ZConf = typer.Option(None, "--zenoh-config", help=ZCONF_HELP)
 RunName = typer.Option(None, "--run", help="Run name to join (the config is fetched from its learner).")
 ConfigFile = typer.Option(None, "--config", help="config.json of the run (instead of fetching it).")
+CheckpointDir = typer.Option(
+    None, "--run-dir", help="Checkpoint to RUN_DIR/checkpoints and resume from there (none without it)."
+)
 
 
 def fetch_config(settings: BusSettings, run: str, wait_s: float = 30.0) -> ExperimentConfig:
@@ -58,7 +61,8 @@ def resolve_config(settings: BusSettings, run: str | None, config_file: Path | N
         try:
             cfg = load_config(str(config_file))
         except ConfigError as err:
-            fail(str(err))
+            message = str(err)
+            fail(message if str(config_file) in message else f"{config_file}: {message}")
         if run is not None and run != cfg.name:
             fail(f"--run {run!r} differs from the config's name {cfg.name!r}")
         return cfg
@@ -68,7 +72,7 @@ def resolve_config(settings: BusSettings, run: str | None, config_file: Path | N
 
 
 def _start(
-    role: str, instance: str, cfg: ExperimentConfig, settings: BusSettings, run_dir: str, **kw
+    role: str, instance: str, cfg: ExperimentConfig, settings: BusSettings, run_dir: str | None, **kw
 ) -> None:
     setup_logging(None)
     spec = RoleSpec(role, instance, thread_budget(cfg, role), **kw)
@@ -83,13 +87,14 @@ def learner(
     listen: list[str] = Listen,
     mode: str = Mode,
     zenoh_config_file: str = ZConf,
+    run_dir: Path = CheckpointDir,
 ) -> None:
     """Start the learner of a run (it also serves the run's config to joining roles)."""
     settings = bus_settings(connect, listen, mode, zenoh_config_file)
     if config is None:
         fail("the learner needs --config FILE: it is the one that serves the config to the others")
     cfg = resolve_config(settings, run, config)
-    _start("learner", "learner", cfg, settings, ".")
+    _start("learner", "learner", cfg, settings, _dir(run_dir))
 
 
 def reward(
@@ -116,12 +121,14 @@ def oracle(
     listen: list[str] = Listen,
     mode: str = Mode,
     zenoh_config_file: str = ZConf,
+    run_dir: Path = CheckpointDir,
 ) -> None:
     """Start the oracle of a run: answers preference queries (scripted teacher)."""
     if backend != "scripted":
         fail(f"unknown oracle backend {backend!r}; available: scripted")
     settings = bus_settings(connect, listen, mode, zenoh_config_file)
-    _start("oracle", "oracle", resolve_config(settings, run, config), settings, ".", backend=backend)
+    cfg = resolve_config(settings, run, config)
+    _start("oracle", "oracle", cfg, settings, _dir(run_dir), backend=backend)
 
 
 def actor(
@@ -134,6 +141,7 @@ def actor(
     listen: list[str] = Listen,
     mode: str = Mode,
     zenoh_config_file: str = ZConf,
+    run_dir: Path = CheckpointDir,
 ) -> None:
     """Start an actor; with --connect and --run it joins a running experiment from any machine."""
     import dataclasses
@@ -147,7 +155,14 @@ def actor(
         wire.check_name(name, "actor id")
     except ValueError as err:
         fail(str(err))
-    _start("actor", name, cfg, settings, ".", evaluator=evaluate)
+    _start("actor", name, cfg, settings, _dir(run_dir), evaluator=evaluate)
+
+
+def _dir(run_dir: Path | None) -> str | None:
+    if run_dir is None:
+        return None
+    run_dir.mkdir(parents=True, exist_ok=True)
+    return str(run_dir)
 
 
 def router(

@@ -43,6 +43,61 @@ class LaunchResult:
     finished: bool = False
     wall_s: float = 0.0
     endpoint: str = ""
+    restarts: dict[str, int] = field(default_factory=dict)
+    gave_up: list[str] = field(default_factory=list)
+    resumed: bool = False
+    rejected: dict[str, int] = field(default_factory=dict)  # malformed messages the launcher refused
+
+
+class Supervisor:
+    """Restarts role processes that die, with exponential back-off, up to a limit per role.
+
+    A restarted role resumes from its own checkpoint in the run directory; the others keep
+    going meanwhile (actors act on their last policy, the learner waits for data, the reward
+    service waits for the oracle). After `max_restarts` a role is given up on: the run goes on
+    without a dead actor, and stops if the learner, reward service or oracle is lost.
+    """
+
+    def __init__(
+        self,
+        spawn: Callable[[RoleSpec], mp.Process],
+        specs: list[RoleSpec],
+        result: LaunchResult,
+        max_restarts: int,
+        backoff_s: float,
+        say: Callable[[str], None],
+    ) -> None:
+        self.spawn, self.result, self.say = spawn, result, say
+        self.max_restarts, self.backoff_s = max_restarts, backoff_s
+        self.specs = {spec.instance: spec for spec in specs}
+        self.procs = {name: spawn(spec) for name, spec in self.specs.items()}
+        self._due: dict[str, float] = {}
+
+    def check(self) -> list[str]:
+        """Restart what died and is due; returns essential roles given up on (the run must end)."""
+        now = time.monotonic()
+        lost = []
+        for name, proc in self.procs.items():
+            if proc.exitcode is None or name in self.result.gave_up:
+                continue
+            if name not in self._due:
+                count = self.result.restarts.get(name, 0)
+                if count >= self.max_restarts:
+                    self.result.gave_up.append(name)
+                    self.say(f"{name} died (exit code {proc.exitcode}) {count + 1} times: giving up on it")
+                    log.error("giving up on %s after %d restarts (exit code %s)", name, count, proc.exitcode)
+                    if self.specs[name].role != "actor":
+                        lost.append(name)
+                    continue
+                delay = min(30.0, self.backoff_s * 2**count)
+                self._due[name] = now + delay
+                self.say(f"{name} died (exit code {proc.exitcode}); restarting it in {delay:.0f}s")
+            elif now >= self._due[name]:
+                del self._due[name]
+                self.result.restarts[name] = self.result.restarts.get(name, 0) + 1
+                log.warning("restarting %s (restart %d)", name, self.result.restarts[name])
+                self.procs[name] = self.spawn(self.specs[name])
+        return lost
 
 
 def final_eval_step(cfg: ExperimentConfig) -> int | None:
@@ -58,21 +113,29 @@ def launch(
     progress: Callable[[str], None] | None = None,
     timeout_s: float | None = None,
     on_tick: Callable[[LaunchResult, dict[str, mp.Process]], None] | None = None,
+    resume: bool = False,
 ) -> LaunchResult:
+    """Run `cfg` in `run_dir` (new and empty; or, with `resume`, a killed run's directory,
+    whose roles go on from their checkpoints)."""
     run_dir = Path(run_dir)
-    if run_dir.exists() and any(run_dir.iterdir()):
-        raise FileExistsError(f"run directory {run_dir} is not empty; choose a new one")
-    run_dir.mkdir(parents=True, exist_ok=True)
     config_json = cfg.to_json()
+    if resume:
+        saved = run_dir / "config.json"
+        if not saved.exists():
+            raise FileNotFoundError(f"{run_dir} has no config.json: not a run directory to resume")
+        if saved.read_text() != config_json:
+            raise ValueError(f"the config differs from {saved}; resume with the run's own config")
+    elif run_dir.exists() and any(run_dir.iterdir()):
+        raise FileExistsError(f"run directory {run_dir} is not empty; choose a new one (or --resume it)")
+    run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "config.json").write_text(config_json)
     say = progress or (lambda _m: None)
     endpoint = listen or f"tcp/127.0.0.1:{free_port()}"
     child_settings = BusSettings(connect=(endpoint.replace("0.0.0.0", "127.0.0.1"),))
-    result = LaunchResult(run_dir, endpoint=endpoint)
+    result = LaunchResult(run_dir, endpoint=endpoint, resumed=resume)
     started = time.monotonic()
     ctx = mp.get_context("spawn")  # Zenoh sessions do not survive fork()
     recorder = Recorder(run_dir)
-    procs: dict[str, mp.Process] = {}
     # The launcher is a router, so that roles on other hosts reach every local role through it.
     with Bus(BusSettings(mode="router", listen=(endpoint,)), cfg.name, "launcher", "launcher") as bus:
         metrics = bus.inbox(bus.keys.metrics_all, wire.decode_metrics)
@@ -80,9 +143,17 @@ def launch(
             bus.keys.alive_all, zenoh.handlers.FifoChannel(1024), history=True
         )
         bus.ready()
-        for spec in topology(cfg, actors):
-            procs[spec.instance] = _spawn(ctx, spec, config_json, child_settings, run_dir)
-        say(f"run {cfg.name}: {len(procs)} role processes on {endpoint}; run directory {run_dir}")
+        supervisor = Supervisor(
+            lambda spec: _spawn(ctx, spec, config_json, child_settings, run_dir),
+            topology(cfg, actors),
+            result,
+            cfg.reliability.max_restarts,
+            cfg.reliability.restart_backoff_s,
+            say,
+        )
+        procs = supervisor.procs
+        how = "resumed" if resume else "started"
+        say(f"run {cfg.name} {how}: {len(procs)} role processes on {endpoint}; run directory {run_dir}")
         final_step = final_eval_step(cfg)
         tick = Every(2.0)
         try:
@@ -93,18 +164,14 @@ def launch(
                 _update(result, recorder)
                 if on_tick is not None:
                     on_tick(result, procs)
-                evaluator_alive = procs["actor-0"].is_alive() if "actor-0" in procs else False
+                evaluator_alive = "actor-0" in procs and "actor-0" not in result.gave_up
                 final_in = final_step is None or any(e["env_steps"] >= final_step for e in recorder.evals)
                 if recorder.value("learner", "learner/done") and (final_in or not evaluator_alive):
                     result.finished = True
                     break
-                crashed = [
-                    n
-                    for n, p in procs.items()
-                    if p.exitcode not in (None, 0) and n in ("learner", "reward", "oracle")
-                ]
-                if crashed:
-                    say(f"role(s) {', '.join(crashed)} exited with an error; see {run_dir / 'logs'}")
+                lost = supervisor.check()
+                if lost:
+                    say(f"role(s) {', '.join(lost)} could not be kept up; see {run_dir / 'logs'}")
                     break
                 if timeout_s is not None and time.monotonic() - started > timeout_s:
                     say(f"timed out after {timeout_s:.0f}s")
@@ -119,6 +186,7 @@ def launch(
         for rec in metrics.drain():
             recorder.add(rec)
         alive.undeclare()
+        result.rejected = bus.rejections.fields()
     recorder.close()
     _update(result, recorder)
     result.evals = sorted(recorder.evals, key=lambda r: r["env_steps"])

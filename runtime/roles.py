@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import faulthandler
 import json
 import logging
+import signal
 import sys
 from pathlib import Path
 
@@ -25,30 +27,35 @@ def setup_logging(log_file: Path | None, level: int = logging.INFO) -> None:
     )
 
 
-def run_role(spec: RoleSpec, cfg: ExperimentConfig, settings: BusSettings, run_dir: str) -> None:
+def run_role(spec: RoleSpec, cfg: ExperimentConfig, settings: BusSettings, run_dir: str | None) -> None:
     if spec.role == "learner":
         from zenpref.learner.service import run_learner
 
-        run_learner(cfg, settings, threads=spec.threads)
+        run_learner(cfg, settings, threads=spec.threads, run_dir=run_dir)
     elif spec.role == "reward":
         from zenpref.reward_service.service import run_reward
 
-        run_reward(cfg, settings, run_dir, threads=spec.threads)
+        run_reward(cfg, settings, run_dir or ".", threads=spec.threads)
     elif spec.role == "oracle":
         from zenpref.oracle.service import run_oracle
 
-        run_oracle(cfg, settings, backend=spec.backend)
+        run_oracle(cfg, settings, backend=spec.backend, run_dir=run_dir)
     elif spec.role == "actor":
         from zenpref.actors.service import run_actor
 
-        run_actor(cfg, settings, spec.instance, evaluator=spec.evaluator, threads=spec.threads)
+        run_actor(
+            cfg, settings, spec.instance, evaluator=spec.evaluator, threads=spec.threads, run_dir=run_dir
+        )
     else:
         raise ValueError(f"unknown role {spec.role!r}")
 
 
 def role_process_main(spec: RoleSpec, config_json: str, settings: BusSettings, run_dir: str) -> None:
     """What a spawned role process runs (multiprocessing, `spawn` start method)."""
-    setup_logging(Path(run_dir) / "logs" / f"{spec.instance}.log")
+    log_file = Path(run_dir) / "logs" / f"{spec.instance}.log"
+    setup_logging(log_file)
+    # A role that has to be terminated leaves its threads' stacks in its log: why it hung.
+    faulthandler.register(signal.SIGTERM, file=open(log_file, "a"), all_threads=True, chain=True)  # noqa: SIM115
     cfg = from_dict(ExperimentConfig, json.loads(config_json))
     try:
         run_role(spec, cfg, settings, run_dir)

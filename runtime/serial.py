@@ -114,8 +114,8 @@ def run_serial(
 
             for _ in range(learner.updates_owed()):
                 update_metrics = learner.update()
-                if learner.publish_due():
-                    actor.set_policy(*learner.policy_weights())
+                if learner.publish_due() and (weights := learner.policy_weights()) is not None:
+                    actor.set_policy(*weights)
                 if learner.updates % LEARNER_LOG_EVERY == 0:
                     fields = learner_fields(learner, update_metrics)
                     metrics.write(record("learner", steps, labels(), fields))

@@ -88,3 +88,60 @@ def test_a_remote_actor_joins_a_running_experiment_by_name(two_hosts, tmp_path):
     assert learner[-1].get("learner/steps_from/remote-1", 0) > 0, json.dumps(learner[-1])
     actors = {r.get("instance") for r in records if r["role"] == "actor"}
     assert "remote-1" in actors
+
+
+def test_an_actor_whose_link_is_cut_for_20s_reconnects_and_resumes_publishing(two_hosts, tmp_path):
+    ns_a, ns_b, address = two_hosts
+    veth_b = next(
+        line.split(":")[1].strip().split("@")[0]
+        for line in sh("ip", "-n", ns_b, "-o", "link").stdout.splitlines()
+        if "vb" in line
+    )
+    endpoint = f"tcp/{address}:7447"
+    run_dir = tmp_path / "run"
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    run_cmd = ["run", "--preset", "smoke", "--method", "sac-gt", "--steps", "12000"]
+    run_cmd += ["--name", "partition-test", "--listen", endpoint, "--run-dir", str(run_dir)]
+    run = subprocess.Popen(
+        ["ip", "netns", "exec", ns_a, ZENPREF, *run_cmd, "--timeout", "400"],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
+    )  # fmt: skip
+    remote = None
+
+    def remote_steps() -> int:
+        if not (run_dir / "metrics.jsonl").exists():
+            return 0
+        learner = [r for r in read_metrics(run_dir / "metrics.jsonl") if r["role"] == "learner"]
+        return max((r.get("learner/steps_from/remote-1", 0) for r in learner), default=0)
+
+    try:
+        time.sleep(3)
+        actor_cmd = ["actor", "--connect", endpoint, "--run", "partition-test", "--id", "remote-1"]
+        remote = subprocess.Popen(
+            ["ip", "netns", "exec", ns_b, ZENPREF, *actor_cmd],
+            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
+        )  # fmt: skip
+        deadline = time.monotonic() + 120
+        while remote_steps() < 500 and time.monotonic() < deadline:
+            time.sleep(1)
+        assert remote_steps() >= 500, "the remote actor never got going"
+        sh("ip", "-n", ns_b, "link", "set", veth_b, "down")
+        time.sleep(3)
+        before = remote_steps()
+        time.sleep(17)
+        during = remote_steps()
+        sh("ip", "-n", ns_b, "link", "set", veth_b, "up")
+        deadline = time.monotonic() + 90
+        while remote_steps() < during + 500 and time.monotonic() < deadline and run.poll() is None:
+            time.sleep(1)
+        after = remote_steps()
+        out, _ = run.communicate(timeout=400)
+        assert run.returncode == 0, out
+        remote_out, _ = remote.communicate(timeout=60)
+    finally:
+        for proc in (run, remote):
+            if proc is not None and proc.poll() is None:
+                proc.kill()
+    print(f"\nFIGURES partition: remote steps before={before} during={during} after={after}")
+    assert during == before, "steps arrived through a link that was down"
+    assert after >= during + 500, (before, during, after, remote_out[-2000:])

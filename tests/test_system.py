@@ -49,7 +49,7 @@ def test_distributed_run_learns_with_every_role_and_actor_taking_part(tmp_path):
     assert result.evals[-1]["eval/true_return"] > baseline + 500
 
 
-def test_an_actor_killed_mid_run_is_noticed_and_the_run_finishes(tmp_path):
+def test_an_actor_killed_mid_run_is_noticed_restarted_and_the_run_finishes(tmp_path):
     cfg = resolve("smoke", "pebble", ["schedule.total_env_steps=4000"], name="kill-test")
     killed, status = {}, {}
 
@@ -80,7 +80,7 @@ def test_an_actor_killed_mid_run_is_noticed_and_the_run_finishes(tmp_path):
     for instance in ("learner", "reward", "oracle", "actor-0", "actor-1"):
         assert instance in out
     assert killed, "the run ended before actor-1 could be killed"
-    assert "actor-1" in result.left
-    assert result.exit_codes["actor-1"] == -signal.SIGKILL
+    assert "actor-1" in result.left and result.joined.count("actor-1") == 2  # left, came back
+    assert result.restarts == {"actor-1": 1}
     assert result.finished and result.env_steps >= cfg.schedule.total_env_steps
-    assert all(code == 0 for name, code in result.exit_codes.items() if name != "actor-1")
+    assert all(code == 0 for code in result.exit_codes.values()), result.exit_codes

@@ -1,0 +1,100 @@
+"""Checkpoints: atomic writes (temp file, fsync, rename, fsync of the directory), tagged loads.
+
+A checkpoint is a role's own state, written by the role and read back only by a role of the
+same run: it is pickled (torch.save), so a checkpoint directory must be as trusted as the
+code itself. Every checkpoint carries the run's config fingerprint and is refused by a run
+with another config, so that a stale directory never resumes the wrong experiment.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+
+FORMAT = 1
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint that cannot be used here (other config, other format, unreadable)."""
+
+
+def fingerprint(config_json: str) -> str:
+    return hashlib.sha256(config_json.encode()).hexdigest()[:16]
+
+
+def checkpoint_path(run_dir: str | Path, instance: str) -> Path:
+    return Path(run_dir) / "checkpoints" / f"{instance}.ckpt"
+
+
+def save_atomic(path: Path, state: dict[str, Any], config_fp: str) -> float:
+    """Write `state` so that a crash at any moment leaves the old or the new file, whole.
+
+    Returns the seconds the write took (reported in the metrics).
+    """
+    started = time.monotonic()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with tmp.open("wb") as handle:
+        torch.save({"format": FORMAT, "config": config_fp, "saved_at": time.time(), "state": state}, handle)
+        handle.flush()
+        os.fsync(handle.fileno())
+    os.replace(tmp, path)
+    directory = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(directory)  # the rename itself must survive a power cut
+    finally:
+        os.close(directory)
+    return time.monotonic() - started
+
+
+def load(path: Path, config_fp: str) -> dict[str, Any] | None:
+    """The state saved at `path`, or None if there is none; refuses another run's checkpoint."""
+    if not path.exists():
+        return None
+    try:
+        with path.open("rb") as handle:
+            blob = torch.load(handle, map_location="cpu", weights_only=False)
+    except Exception as err:
+        raise CheckpointError(f"{path}: unreadable checkpoint ({type(err).__name__}: {err})") from err
+    if not isinstance(blob, dict) or blob.get("format") != FORMAT:
+        raise CheckpointError(f"{path}: not a zenpref checkpoint of format {FORMAT}")
+    if blob.get("config") != config_fp:
+        raise CheckpointError(
+            f"{path} belongs to a run with another config; resume with that run's config.json "
+            "or start in a new run directory"
+        )
+    return blob["state"]
+
+
+class Checkpointer:
+    """One role instance's checkpoint file: load once at start, save when due."""
+
+    def __init__(self, run_dir: str | Path | None, instance: str, config_json: str) -> None:
+        self.path = checkpoint_path(run_dir, instance) if run_dir is not None else None
+        self.fp = fingerprint(config_json)
+        self.saves = 0
+        self.last_save_s = 0.0
+
+    def load(self) -> dict[str, Any] | None:
+        return load(self.path, self.fp) if self.path is not None else None
+
+    def save(self, state: dict[str, Any]) -> None:
+        if self.path is not None:
+            self.last_save_s = save_atomic(self.path, state, self.fp)
+            self.saves += 1
+
+    def fields(self, role: str) -> dict[str, float]:
+        return {f"{role}/checkpoints": self.saves, f"{role}/checkpoint_s": round(self.last_save_s, 3)}
+
+
+def rng_state() -> dict[str, Any]:
+    return {"torch": torch.get_rng_state()}
+
+
+def set_rng_state(state: dict[str, Any]) -> None:
+    torch.set_rng_state(state["torch"])

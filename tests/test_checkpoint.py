@@ -1,0 +1,125 @@
+"""Checkpoints: atomic, tagged with the run's config, and a faithful round trip of each core."""
+
+import os
+
+import numpy as np
+import pytest
+import torch
+
+from tests.helpers import chunk, episode_chunks, experience
+from tests.test_heldout import CFG, SCHEDULE, SPEC, fed, one_round
+from tests.test_learner_core import learner, reward_arrays
+from zenpref.common.checkpoint import Checkpointer, CheckpointError, load, save_atomic
+from zenpref.common.config import OracleConfig
+from zenpref.learner.replay import ReplayBuffer
+from zenpref.oracle.core import OracleCore
+from zenpref.reward_service.core import RewardCore
+from zenpref.reward_service.label_store import LabelStore
+
+
+def test_a_checkpoint_is_replaced_whole_and_refused_by_another_config(tmp_path):
+    path = tmp_path / "checkpoints" / "x.ckpt"
+    save_atomic(path, {"a": np.arange(3)}, "fp-1")
+    save_atomic(path, {"a": np.arange(5)}, "fp-1")
+    assert list(load(path, "fp-1")["a"]) == [0, 1, 2, 3, 4]
+    assert [p.name for p in path.parent.iterdir()] == ["x.ckpt"]  # no temp file left behind
+    with pytest.raises(CheckpointError, match="another config"):
+        load(path, "fp-2")
+    assert load(tmp_path / "none.ckpt", "fp-1") is None
+
+
+def test_a_torn_checkpoint_is_a_clear_error_not_a_crash(tmp_path):
+    path = tmp_path / "x.ckpt"
+    save_atomic(path, {"a": 1}, "fp")
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+    with pytest.raises(CheckpointError, match="unreadable"):
+        load(path, "fp")
+
+
+def test_a_checkpointer_without_a_run_dir_writes_nothing(tmp_path):
+    os.chdir(tmp_path)
+    ckpt = Checkpointer(None, "learner", "{}")
+    ckpt.save({"a": 1})
+    assert ckpt.load() is None and not list(tmp_path.iterdir())
+
+
+def test_the_replay_buffer_round_trips_with_its_ring_position():
+    buf = ReplayBuffer(30, 3, 2)
+    for i in range(4):
+        buf.add(experience(start=10 * i, length=10, seed=i), np.full(10, float(i)), 7)
+    again = ReplayBuffer(30, 3, 2)
+    again.load_state_dict(buf.state_dict())
+    assert (again.index, again.full, len(again)) == (buf.index, buf.full, 30)
+    for key in ReplayBuffer._ARRAYS:
+        assert np.array_equal(getattr(again, key), getattr(buf, key))
+
+
+def through_disk(state, tmp_path):
+    save_atomic(tmp_path / "c.ckpt", state, "fp")
+    return load(tmp_path / "c.ckpt", "fp")
+
+
+def test_a_restored_learner_takes_exactly_the_updates_the_original_would(tmp_path):
+    core = learner()
+    core.observe(experience(length=60))
+    core.set_reward_weights(reward_arrays(), 1)
+    for _ in range(5):
+        core.update()
+    core.policy_weights()
+    state = through_disk(core.state_dict(), tmp_path)
+    a = core.update()
+    twin = learner()
+    twin.load_state_dict(state)  # also rewinds torch's global RNG to the checkpoint's
+    assert (twin.env_steps, twin.updates, twin.policy_version, twin.reward_version) == (60, 5, 1, 1)
+    assert twin.update() == a
+    for p, q in zip(core.agent.actor.parameters(), twin.agent.actor.parameters(), strict=True):
+        assert torch.equal(p, q)
+
+
+def test_nan_rewards_skip_the_update_and_a_nan_policy_is_never_published():
+    core = learner()
+    core.observe(experience(length=60))
+    core.set_reward_weights(reward_arrays(), 1)
+    core.buffer.reward[:] = np.nan
+    before = [p.clone() for p in core.agent.critic.parameters()]
+    core.update()
+    assert core.agent.skipped_nonfinite == 1
+    assert all(torch.equal(p, q) for p, q in zip(before, core.agent.critic.parameters(), strict=True))
+    with torch.no_grad():
+        next(core.agent.actor.parameters()).fill_(float("nan"))
+    version = core.policy_version
+    assert core.policy_weights() is None
+    assert core.policy_version == version and core.nonfinite_policies == 1
+
+
+def test_a_restored_reward_service_keeps_its_model_bank_version_and_every_label(tmp_path):
+    core, oracle = fed(tmp_path)
+    one_round(core, oracle)
+    state = through_disk(core.state_dict(), tmp_path)
+    # A label committed after the checkpoint (the service died between the two) is kept too.
+    queries = core.make_queries(core.queries_due(10**6))
+    answers, _ = oracle.answer(queries)
+    core.record(answers[0])
+    core.store.close()
+    again = RewardCore(SPEC, CFG, SCHEDULE, LabelStore(tmp_path / "labels.sqlite"), seed=0)
+    again.load_state_dict(state)
+    assert again.version == 1 and len(again.bank) == len(core.bank)
+    assert again.labels == core.labels == CFG.queries_per_round + 1
+    for p, q in zip(core.model.parameters(), again.model.parameters(), strict=True):
+        assert torch.equal(p, q)
+
+
+def test_a_restored_oracle_answers_a_repeated_query_as_before(tmp_path):
+    teacher = OracleConfig(teacher="mistake", eps_mistake=0.5)
+    oracle = OracleCore(teacher, episode_length=60, seed=0)
+    core = RewardCore(SPEC, CFG, SCHEDULE, LabelStore(tmp_path / "labels.sqlite"), seed=0)
+    for exp in episode_chunks("a/0/0", 60, 20) + episode_chunks("a/0/1", 60, 20):
+        core.observe(exp)
+        oracle.observe(chunk(exp, exp.obs[:, 0]))
+    twin = OracleCore(teacher, episode_length=60, seed=0)
+    twin.load_state_dict(through_disk(oracle.state_dict(), tmp_path))
+    queries = core.make_queries(4)
+    first, _ = oracle.answer(queries)
+    second, missing = twin.answer(queries)
+    assert not missing and [a.label for a in first] == [a.label for a in second]

@@ -1,0 +1,167 @@
+"""Bad input: thousands of malformed messages, first through each decoder, then onto a live run."""
+
+import threading
+import time
+
+import numpy as np
+import pytest
+import zenoh
+
+from tests.fuzzing import malformed, topics
+from zenpref.common import wire
+from zenpref.common.checkpoint import checkpoint_path, fingerprint, load
+from zenpref.common.metrics import read_metrics
+from zenpref.common.policy import SquashedGaussianActor
+from zenpref.common.presets import resolve
+from zenpref.common.reward_model import RewardEnsemble
+from zenpref.common.weights import WeightsError, load_arrays
+from zenpref.common.zenoh_config import BusSettings, zenoh_config
+from zenpref.runtime.launcher import launch
+
+OBS, ACT = 3, 1  # Pendulum-v1
+PER_TOPIC = 1000
+
+
+def receivers(cfg):
+    """What each topic's subscribers do with a payload, as the roles do it."""
+    sac = cfg.learner.sac
+    actor = SquashedGaussianActor(OBS, ACT, sac.hidden, sac.depth, (sac.log_std_min, sac.log_std_max))
+    ensemble = RewardEnsemble.from_config(OBS, ACT, cfg.reward)
+    return {
+        "traj": [
+            lambda p: wire.decode_experience(p, OBS, ACT),
+            lambda p: wire.decode_trajectory(p, OBS, ACT),
+        ],
+        "policy": [lambda p: load_arrays(actor, wire.decode_weights(p, "policy").arrays)],
+        "reward": [lambda p: load_arrays(ensemble, wire.decode_weights(p, "reward").arrays)],
+        "flow": [wire.decode_flow],
+        "feedback": [wire.decode_feedback],
+        "control": [wire.decode_control],
+        "metrics": [wire.decode_metrics],
+        "queries": [wire.decode_queries],
+    }
+
+
+def test_every_malformed_message_is_refused_by_every_decoder_of_its_topic():
+    cfg = resolve("smoke", "ours")
+    all_topics = topics(cfg, OBS, ACT)
+    for name, decoders in receivers(cfg).items():
+        kinds = set()
+        for kind, payload in malformed(all_topics[name], PER_TOPIC, seed=1):
+            kinds.add(kind)
+            for decode in decoders:
+                with pytest.raises((wire.WireError, WeightsError)):
+                    decode(payload)
+        assert len(kinds) >= 6, (name, kinds)
+    # The templates themselves are valid: the damage, not the template, is what is refused.
+    for name, decoders in receivers(cfg).items():
+        import msgpack
+
+        payload = msgpack.packb(all_topics[name].template, use_bin_type=True)
+        for decode in decoders:
+            decode(payload)
+
+
+@pytest.mark.slow
+def test_a_live_run_rejects_and_counts_every_malformed_message_and_stays_up(tmp_path):
+    cfg = resolve("smoke", "ours", ["schedule.total_env_steps=5000"], name="fuzz")
+    keys = wire.Keys(cfg.name)
+    all_topics = topics(cfg, OBS, ACT)
+    key_of = {
+        "traj": keys.traj("fuzzer"),
+        "policy": keys.policy_weights,
+        "reward": keys.reward_weights,
+        "flow": keys.flow,
+        "feedback": keys.feedback,
+        "control": keys.control,
+        "metrics": keys.metrics("fuzzer"),
+    }
+    sent: dict[str, int] = {}
+    replays = {"sent": 0}
+    state: dict = {}
+
+    def fuzz(endpoint: str) -> None:
+        session = zenoh.open(zenoh_config(BusSettings(connect=(endpoint,))))
+        # Real chunks of actor-0, recorded now and sent again later: replayed and out of order.
+        recorded: list[bytes] = []
+        rec = session.declare_subscriber(
+            keys.traj("actor-0"), lambda s: recorded.append(s.payload.to_bytes())
+        )
+        time.sleep(2.0)
+        rec.undeclare()
+        pubs = {n: session.declare_publisher(k, congestion_control=zenoh.CongestionControl.BLOCK)
+                for n, k in key_of.items()}  # fmt: skip
+        for name, pub in pubs.items():
+            for i, (_kind, payload) in enumerate(malformed(all_topics[name], PER_TOPIC, seed=2)):
+                pub.put(payload)
+                sent[name] = sent.get(name, 0) + 1
+                if i % 50 == 0:
+                    time.sleep(0.01)  # a flood, but one the run keeps running under
+        for payload in recorded[::-1][:100]:  # newest first: all at or below the last seq seen
+            pubs["traj"].put(payload)
+            replays["sent"] += 1
+        for _kind, payload in malformed(all_topics["queries"], PER_TOPIC, seed=3):
+            for reply in session.get(keys.oracle, payload=payload, timeout=5.0):
+                state["oracle_errors"] = state.get("oracle_errors", 0) + (reply.err is not None)
+            sent["queries"] = sent.get("queries", 0) + 1
+        for pub in pubs.values():
+            pub.undeclare()
+        session.close()
+        state["done"] = True
+
+    def start_fuzz(result, procs):
+        if "thread" not in state and result.env_steps >= 1500:
+            state["thread"] = threading.Thread(target=fuzz, args=(result.endpoint,), daemon=True)
+            state["thread"].start()
+
+    result = launch(cfg, tmp_path / "run", timeout_s=600, on_tick=start_fuzz)
+    state["thread"].join(timeout=120)
+    assert state.get("done"), "the fuzzer did not finish before the run ended"
+    assert result.finished and not result.restarts, (result.restarts, result.exit_codes)
+    assert all(code == 0 for code in result.exit_codes.values()), result.exit_codes
+    assert sum(sent.values()) >= 8 * PER_TOPIC
+    assert state["oracle_errors"] == sent["queries"]  # every bad query got an error reply
+
+    last: dict[str, dict] = {}
+    for rec in read_metrics(tmp_path / "run" / "metrics.jsonl"):
+        if "wire/rejected" in rec:
+            last[rec["instance"]] = rec
+    # Reliable topics (trajectories, queries, control) are counted exactly; latest-value
+    # topics (weights, flow, feedback) are a ring of one: a value overwritten before it was
+    # looked at is counted as superseded (never decoded, never used).
+    exact = {
+        "learner": sent["traj"] + replays["sent"] + sent["control"],
+        "reward": sent["traj"] + replays["sent"] + sent["control"],
+        "oracle": sent["traj"] + replays["sent"] + sent["control"] + sent["queries"],
+        "actor-0": sent["control"],
+    }
+    latest = {
+        "learner": sent["reward"] + sent["feedback"],
+        "reward": sent["flow"],
+        "oracle": sent["reward"],
+        "actor-0": sent["policy"] + sent["flow"],
+    }
+    for role, floor in exact.items():
+        rec = last[role]
+        rejected, superseded = rec["wire/rejected"], rec["wire/superseded"]
+        assert floor <= rejected <= floor + latest[role], (role, rec)
+        assert rejected + superseded >= floor + latest[role], (role, rec)
+    for role in ("learner", "reward", "oracle"):
+        assert last[role]["wire/rejected_replay"] == replays["sent"]
+    assert result.rejected["wire/rejected"] == sent["metrics"] + sent["control"]  # the launcher's
+    counts = {r: (last[r]["wire/rejected"], last[r]["wire/superseded"]) for r in exact}
+    print(
+        f"\nFIGURES fuzz: sent={sent} replays={replays['sent']} (rejected, superseded)={counts} "
+        f"launcher_rejected={result.rejected['wire/rejected']}"
+    )
+
+    # Nothing malformed entered a buffer: the learner's replay rows and the reward bank, as
+    # checkpointed at the end of the run, are finite and hold exactly what the actor sent.
+    fp = fingerprint(cfg.to_json())
+    learner = load(checkpoint_path(tmp_path / "run", "learner"), fp)
+    buf = learner["core"]["buffer"]
+    assert all(np.isfinite(buf[k]).all() for k in ("obs", "next_obs", "action", "reward"))
+    assert len(buf["obs"]) == learner["core"]["counters"]["env_steps"] == cfg.schedule.total_env_steps
+    assert set(learner["per_actor"]) == {"actor-0"}
+    bank = load(checkpoint_path(tmp_path / "run", "reward"), fp)["core"]["bank"]
+    assert all(ep.episode_id.startswith("actor-0/") and np.isfinite(ep.sa).all() for ep in bank.finished)
