@@ -88,7 +88,8 @@ def run_actor(
                     core.set_policy(weights.arrays, weights.version)
                 except WeightsError as err:
                     bus.rejections.add("weights", f"policy v{weights.version}: {err}")
-            flow = flow_in.poll() or flow
+            fresh = flow_in.poll()
+            flow = fresh or flow
             if flow is None:  # the learner is not up yet
                 time.sleep(0.01)
                 continue
@@ -98,11 +99,14 @@ def run_actor(
                 # A (re)started learner: what it never took in is not in flight any more.
                 learner_incarnation = flow.learner_incarnation
                 sent = received_from_me
-            if received_from_me != last_received:
+            if received_from_me != last_received or sent <= received_from_me:
                 last_received, last_progress = received_from_me, now
-            elif sent > received_from_me and now - last_progress > LOST_AFTER_S:
-                # Chunks sent into a cut link are gone (the learner counts them as a sequence
-                # gap); counting them in flight for ever would hold this actor back for good.
+            elif fresh is not None and now - last_progress > LOST_AFTER_S:
+                # The learner is reachable (its flow is fresh) yet has not counted what this
+                # actor sent for a while: those chunks were lost (a link that was cut and
+                # closed). Counting them in flight for ever would hold this actor back for
+                # good. While no flow arrives (a partition) nothing is presumed: the actor
+                # waits, its unsent chunks queued, rather than send into the void.
                 log.warning("%d env steps sent but never received: presumed lost", sent - received_from_me)
                 lost_steps += sent - received_from_me
                 sent = received_from_me

@@ -8,6 +8,8 @@ from dataclasses import dataclass
 
 import zenoh
 
+from zenpref.common.security import Secure, zenoh_settings
+
 MODES = ("peer", "client", "router")
 
 
@@ -22,6 +24,12 @@ class BusSettings:
     """A Zenoh JSON5 config applied first (TLS, credentials, access control: see docs)."""
     shared_memory: bool = False
     """Zenoh's same-host shared-memory transport; off: it lost messages under load here."""
+    secure: Secure | None = None
+    """The secure profile (TLS, password, and on a router access control): common/security.py."""
+
+    @property
+    def scheme(self) -> str:
+        return "tls" if self.secure is not None else "tcp"
 
 
 def zenoh_config(settings: BusSettings) -> zenoh.Config:
@@ -40,6 +48,9 @@ def zenoh_config(settings: BusSettings) -> zenoh.Config:
     # once a sender's 16 MB pool was held by the receiver's queue; over TCP on loopback,
     # none were lost at about the same rate (docs/performance.md).
     conf.insert_json5("transport/shared_memory/enabled", json.dumps(settings.shared_memory))
+    if settings.secure is not None:
+        for path, value in zenoh_settings(settings.secure, router=settings.mode == "router").items():
+            conf.insert_json5(path, json.dumps(value))
     if settings.connect:
         conf.insert_json5("connect/endpoints", json.dumps(list(settings.connect)))
     if settings.listen:
@@ -47,7 +58,7 @@ def zenoh_config(settings: BusSettings) -> zenoh.Config:
     elif settings.mode == "peer":
         # A peer that does not say where to listen takes a random loopback port, so that
         # peers told of each other by gossip can link directly without leaving the host.
-        conf.insert_json5("listen/endpoints", json.dumps(["tcp/127.0.0.1:0"]))
+        conf.insert_json5("listen/endpoints", json.dumps([f"{settings.scheme}/127.0.0.1:0"]))
     return conf
 
 

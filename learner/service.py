@@ -80,6 +80,7 @@ def run_learner(
         tracker = SequenceTracker()
         per_actor: Counter[str] = Counter()
         labels, done = 0, False
+        over_budget = 0
         incarnation = time.time_ns()
         if saved is not None:
             core.load_state_dict(saved["core"])
@@ -139,6 +140,9 @@ def run_learner(
                 if not tracker.accept(exp.actor_id, exp.incarnation, exp.seq):
                     bus.rejections.add("replay", f"{exp.actor_id} seq {exp.seq}")
                     continue
+                if core.env_steps >= total:
+                    over_budget += exp.length  # in flight when the budget was reached: unused
+                    continue
                 try:
                     core.observe(exp)
                 except LearnerError as err:
@@ -190,6 +194,7 @@ def run_learner(
                     "learner/phase": core.phase,
                     "learner/done": done,
                     "learner/seq_gaps": tracker.gaps,
+                    "learner/over_budget_steps": over_budget,
                     "learner/skipped_nonfinite": core.agent.skipped_nonfinite,
                     "learner/nonfinite_policies": core.nonfinite_policies,
                     **checkpoints.fields("learner"),

@@ -59,10 +59,22 @@ def run(
     resume: Path = typer.Option(
         None, "--resume", help="Continue the killed run in RUN_DIR from its checkpoints and config.json."
     ),
+    secure: Path = typer.Option(
+        None, "--secure", help="Secure profile from `zenpref certs DIR`: TLS, passwords, access control."
+    ),
 ) -> None:
     """Run an experiment: one process per role on this machine, over loopback Zenoh."""
+    if secure is not None:
+        from zenpref.common.security import Secure, SecurityError
+
+        try:
+            Secure(str(secure), "router").check(router=True)
+        except SecurityError as err:
+            fail(str(err))
+        if listen is not None and not listen.startswith("tls/"):
+            fail(f"--secure needs a tls/ endpoint to listen on, got {listen}")
     if resume is not None:
-        _resume(resume, actors, listen, timeout)
+        _resume(resume, actors, listen, timeout, secure)
         return
     if device is not None:
         sets = [*sets, f"learner.device={device}", f"reward.device={device}"]
@@ -87,7 +99,13 @@ def run(
             from zenpref.runtime.launcher import launch
 
             result = launch(
-                cfg, directory, actors=actors, listen=listen, progress=typer.echo, timeout_s=timeout
+                cfg,
+                directory,
+                actors=actors,
+                listen=listen,
+                progress=typer.echo,
+                timeout_s=timeout,
+                secure_dir=secure,
             )
             final = result.evals[-1]["eval/true_return"] if result.evals else float("nan")
             finished = result.finished
@@ -109,7 +127,9 @@ def run(
         raise typer.Exit(1)
 
 
-def _resume(run_dir: Path, actors: int, listen: str | None, timeout: float | None) -> None:
+def _resume(
+    run_dir: Path, actors: int, listen: str | None, timeout: float | None, secure: Path | None
+) -> None:
     import json
 
     from zenpref.common.config import from_dict
@@ -124,7 +144,14 @@ def _resume(run_dir: Path, actors: int, listen: str | None, timeout: float | Non
         fail(f"{config_file}: {err}")
     typer.echo(f"zenpref: resuming {cfg.method} on {cfg.env.task} in {run_dir}")
     result = launch(
-        cfg, run_dir, actors=actors, listen=listen, progress=typer.echo, timeout_s=timeout, resume=True
+        cfg,
+        run_dir,
+        actors=actors,
+        listen=listen,
+        progress=typer.echo,
+        timeout_s=timeout,
+        resume=True,
+        secure_dir=secure,
     )
     final = result.evals[-1]["eval/true_return"] if result.evals else float("nan")
     typer.echo(
@@ -145,6 +172,23 @@ def config(
 ) -> None:
     """Print the resolved config as JSON: what a run with these options would use."""
     typer.echo(build_config(preset, method, seed, None, sets, None).to_json())
+
+
+@app.command()
+def certs(
+    out: Path = typer.Argument(..., help="Directory for the CA, certificates, keys and passwords."),
+    hosts: list[str] = typer.Option(
+        ["localhost", "127.0.0.1"], "--host", help="Names and addresses the certificates are valid for."
+    ),
+    days: int = typer.Option(365, min=1),
+) -> None:
+    """Make the secure profile: a CA, and a certificate, key and password per identity."""
+    from zenpref.common.security import make_certs
+
+    if out.exists() and any(out.iterdir()):
+        fail(f"{out} is not empty: certificates are never overwritten")
+    written = make_certs(out, tuple(hosts), days)
+    typer.echo(f"wrote {len(written)} files to {out}; ca-key.pem signs new certificates: keep it elsewhere")
 
 
 @app.command()

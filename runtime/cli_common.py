@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import NoReturn
 
 import typer
 
+from zenpref.common.security import Secure, SecurityError
 from zenpref.common.zenoh_config import MODES, BusSettings
 
 SET_HELP = "Override a config field, SECTION.FIELD=VALUE (repeatable), e.g. reward.max_feedback=200."
@@ -23,7 +25,14 @@ def fail(message: str, code: int = 2) -> NoReturn:
     raise typer.Exit(code)
 
 
-def bus_settings(connect: list[str], listen: list[str], mode: str, zenoh_config: str | None) -> BusSettings:
+def bus_settings(
+    connect: list[str],
+    listen: list[str],
+    mode: str,
+    zenoh_config: str | None,
+    secure_dir: Path | None = None,
+    identity: str = "actor",
+) -> BusSettings:
     if mode == "auto":
         mode = "client" if connect and not listen else "peer"
     if mode not in MODES:
@@ -33,4 +42,16 @@ def bus_settings(connect: list[str], listen: list[str], mode: str, zenoh_config:
     for endpoint in [*connect, *listen]:
         if "/" not in endpoint:
             fail(f"endpoint {endpoint!r} is not PROTOCOL/ADDRESS, e.g. tcp/127.0.0.1:7447")
-    return BusSettings(mode=mode, connect=tuple(connect), listen=tuple(listen), config_file=zenoh_config)
+    secure = None
+    if secure_dir is not None:
+        secure = Secure(str(secure_dir), identity)
+        try:
+            secure.check(router=mode == "router")
+        except SecurityError as err:
+            fail(str(err))
+        plain = [e for e in [*connect, *listen] if not e.startswith("tls/")]
+        if plain:
+            fail(f"--secure needs tls/ endpoints, got {', '.join(plain)}")
+    return BusSettings(
+        mode=mode, connect=tuple(connect), listen=tuple(listen), config_file=zenoh_config, secure=secure
+    )

@@ -31,6 +31,9 @@ Mode = typer.Option("auto", help=MODE_HELP)
 ZConf = typer.Option(None, "--zenoh-config", help=ZCONF_HELP)
 RunName = typer.Option(None, "--run", help="Run name to join (the config is fetched from its learner).")
 ConfigFile = typer.Option(None, "--config", help="config.json of the run (instead of fetching it).")
+SecureOpt = typer.Option(
+    None, "--secure", help="Secure profile: TLS, password and access control, from `zenpref certs DIR`."
+)
 CheckpointDir = typer.Option(
     None, "--run-dir", help="Checkpoint to RUN_DIR/checkpoints and resume from there (none without it)."
 )
@@ -87,10 +90,11 @@ def learner(
     listen: list[str] = Listen,
     mode: str = Mode,
     zenoh_config_file: str = ZConf,
+    secure: Path = SecureOpt,
     run_dir: Path = CheckpointDir,
 ) -> None:
     """Start the learner of a run (it also serves the run's config to joining roles)."""
-    settings = bus_settings(connect, listen, mode, zenoh_config_file)
+    settings = bus_settings(connect, listen, mode, zenoh_config_file, secure, "learner")
     if config is None:
         fail("the learner needs --config FILE: it is the one that serves the config to the others")
     cfg = resolve_config(settings, run, config)
@@ -105,9 +109,10 @@ def reward(
     listen: list[str] = Listen,
     mode: str = Mode,
     zenoh_config_file: str = ZConf,
+    secure: Path = SecureOpt,
 ) -> None:
     """Start the reward service of a run (labels go to RUN_DIR/labels.sqlite)."""
-    settings = bus_settings(connect, listen, mode, zenoh_config_file)
+    settings = bus_settings(connect, listen, mode, zenoh_config_file, secure, "reward")
     cfg = resolve_config(settings, run, config)
     run_dir.mkdir(parents=True, exist_ok=True)
     _start("reward", "reward", cfg, settings, str(run_dir))
@@ -121,12 +126,13 @@ def oracle(
     listen: list[str] = Listen,
     mode: str = Mode,
     zenoh_config_file: str = ZConf,
+    secure: Path = SecureOpt,
     run_dir: Path = CheckpointDir,
 ) -> None:
     """Start the oracle of a run: answers preference queries (scripted teacher)."""
     if backend != "scripted":
         fail(f"unknown oracle backend {backend!r}; available: scripted")
-    settings = bus_settings(connect, listen, mode, zenoh_config_file)
+    settings = bus_settings(connect, listen, mode, zenoh_config_file, secure, "oracle")
     cfg = resolve_config(settings, run, config)
     _start("oracle", "oracle", cfg, settings, _dir(run_dir), backend=backend)
 
@@ -141,12 +147,13 @@ def actor(
     listen: list[str] = Listen,
     mode: str = Mode,
     zenoh_config_file: str = ZConf,
+    secure: Path = SecureOpt,
     run_dir: Path = CheckpointDir,
 ) -> None:
     """Start an actor; with --connect and --run it joins a running experiment from any machine."""
     import dataclasses
 
-    settings = bus_settings(connect, listen, mode, zenoh_config_file)
+    settings = bus_settings(connect, listen, mode, zenoh_config_file, secure, "actor")
     cfg = resolve_config(settings, run, config)
     if envs is not None:
         cfg = dataclasses.replace(cfg, actor=dataclasses.replace(cfg.actor, envs=envs))
@@ -168,9 +175,10 @@ def _dir(run_dir: Path | None) -> str | None:
 def router(
     listen: list[str] = typer.Option(["tcp/0.0.0.0:7447"], "--listen", help=LISTEN_HELP),
     zenoh_config_file: str = ZConf,
+    secure: Path = SecureOpt,
 ) -> None:
     """A Zenoh router for multi-machine runs (zenohd is not on PyPI; this is a Python router)."""
-    settings = BusSettings(mode="router", listen=tuple(listen), config_file=zenoh_config_file)
+    settings = bus_settings([], listen, "router", zenoh_config_file, secure, "router")
     with zenoh.open(zenoh_config(settings)) as session:
         typer.echo(f"zenpref router {session.zid()} listening on {', '.join(listen)} (Ctrl-C to stop)")
         try:
@@ -186,9 +194,10 @@ def status(
     mode: str = Mode,
     seconds: float = typer.Option(3.0, help="How long to listen for metrics."),
     zenoh_config_file: str = ZConf,
+    secure: Path = SecureOpt,
 ) -> None:
     """The live roles of a run (liveliness), with their latest rates and versions."""
-    settings = bus_settings(connect, [], mode, zenoh_config_file)
+    settings = bus_settings(connect, [], mode, zenoh_config_file, secure, "router")
     keys = wire.Keys(run)
     latest: dict[str, dict] = {}
     with zenoh.open(zenoh_config(settings)) as session:

@@ -8,6 +8,7 @@ final evaluation is in.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import multiprocessing as mp
 import time
@@ -20,6 +21,7 @@ import zenoh
 from zenpref.common import wire
 from zenpref.common.bus import Bus, Every
 from zenpref.common.config import ExperimentConfig
+from zenpref.common.security import Secure
 from zenpref.common.zenoh_config import BusSettings, free_port
 from zenpref.runtime.recorder import Recorder
 from zenpref.runtime.roles import role_process_main
@@ -114,6 +116,7 @@ def launch(
     timeout_s: float | None = None,
     on_tick: Callable[[LaunchResult, dict[str, mp.Process]], None] | None = None,
     resume: bool = False,
+    secure_dir: str | Path | None = None,
 ) -> LaunchResult:
     """Run `cfg` in `run_dir` (new and empty; or, with `resume`, a killed run's directory,
     whose roles go on from their checkpoints)."""
@@ -130,14 +133,25 @@ def launch(
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "config.json").write_text(config_json)
     say = progress or (lambda _m: None)
-    endpoint = listen or f"tcp/127.0.0.1:{free_port()}"
-    child_settings = BusSettings(connect=(endpoint.replace("0.0.0.0", "127.0.0.1"),))
+    secure = None if secure_dir is None else Secure(str(secure_dir), "router")
+    if secure is not None:
+        secure.check(router=True)
+    scheme = "tls" if secure is not None else "tcp"
+    endpoint = listen or f"{scheme}/127.0.0.1:{free_port()}"
+    # Under the secure profile every role is a client of this router, so that all traffic
+    # passes the router's access control (peers would also link to each other directly).
+    child_settings = BusSettings(
+        mode="client" if secure is not None else "peer",
+        connect=(endpoint.replace("0.0.0.0", "127.0.0.1"),),
+        secure=secure,
+    )
     result = LaunchResult(run_dir, endpoint=endpoint, resumed=resume)
     started = time.monotonic()
     ctx = mp.get_context("spawn")  # Zenoh sessions do not survive fork()
     recorder = Recorder(run_dir)
     # The launcher is a router, so that roles on other hosts reach every local role through it.
-    with Bus(BusSettings(mode="router", listen=(endpoint,)), cfg.name, "launcher", "launcher") as bus:
+    router = BusSettings(mode="router", listen=(endpoint,), secure=secure)
+    with Bus(router, cfg.name, "launcher", "launcher") as bus:
         metrics = bus.inbox(bus.keys.metrics_all, wire.decode_metrics)
         alive = bus.session.liveliness().declare_subscriber(
             bus.keys.alive_all, zenoh.handlers.FifoChannel(1024), history=True
@@ -201,6 +215,8 @@ def _spawn(
     settings: BusSettings,
     run_dir: Path,
 ) -> mp.Process:
+    if settings.secure is not None:  # each role speaks as its own identity
+        settings = dataclasses.replace(settings, secure=Secure(settings.secure.directory, spec.role))
     proc = ctx.Process(
         target=role_process_main,
         args=(spec, config_json, settings, str(run_dir)),

@@ -124,7 +124,9 @@ def test_an_actor_whose_link_is_cut_for_20s_reconnects_and_resumes_publishing(tw
         deadline = time.monotonic() + 120
         while remote_steps() < 500 and time.monotonic() < deadline:
             time.sleep(1)
-        assert remote_steps() >= 500, "the remote actor never got going"
+        if remote_steps() < 500:
+            remote.kill()
+            pytest.fail(f"the remote actor never got going: {remote.communicate(timeout=10)[0][-3000:]}")
         sh("ip", "-n", ns_b, "link", "set", veth_b, "down")
         time.sleep(3)
         before = remote_steps()
