@@ -64,3 +64,15 @@ def test_slurm_script_zenpref_lines_parse():
     assert {"router", "learner", "reward", "actor"} <= roles
     for words in lines:
         accepts(["learner" if words[0] == "$role" else words[0], *words[1:]])
+
+
+def test_every_deployed_role_uses_the_secure_profile_over_tls():
+    for commands in (compose_commands(), k8s_commands()):
+        for name, args in commands.items():
+            assert "--secure" in args, name
+            endpoints = [args[i + 1] for i, a in enumerate(args) if a in ("--connect", "--listen")]
+            assert endpoints and all(e.startswith("tls/") for e in endpoints), (name, endpoints)
+    spec = yaml.safe_load((DEPLOY / "docker-compose.yml").read_text())
+    for name, svc in spec["services"].items():  # each container holds its own identity only
+        identity = "router" if name == "router" else svc["command"][0] if name != "evaluator" else "actor"
+        assert all(s == "ca.pem" or s.startswith(identity) or s == "credentials.txt" for s in svc["secrets"])

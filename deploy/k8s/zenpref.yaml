@@ -1,9 +1,13 @@
-# A zenpref run on Kubernetes: a router Service, one pod per singleton role, a scalable actor
-# Deployment. Put the run's config in the ConfigMap first:
+# A zenpref run on Kubernetes under the secure profile: a router Service, one pod per
+# singleton role, a scalable actor Deployment. Certificates live in a Secret, never in the
+# image, and each pod mounts only its own identity's files:
+#   zenpref certs certs --host zenpref-router
+#   kubectl create secret generic zenpref-certs --from-file=certs/   # then keep ca-key.pem offline
 #   zenpref config --preset quadruped-walk --method ours > config.json
 #   kubectl create configmap zenpref-config --from-file=config.json
 #   kubectl apply -f deploy/k8s/zenpref.yaml
 #   kubectl scale deployment/zenpref-actor --replicas=16
+# The learner, reward service and oracle checkpoint to a volume: a pod that restarts resumes.
 apiVersion: v1
 kind: Service
 metadata: { name: zenpref-router }
@@ -23,15 +27,18 @@ spec:
       containers:
         - name: router
           image: zenpref:latest
-          args: ["router", "--listen", "tcp/0.0.0.0:7447"]
+          args: ["router", "--listen", "tls/0.0.0.0:7447", "--secure", "/certs"]
+          volumeMounts: [{ name: certs, mountPath: /certs, readOnly: true }]
           ports: [{ containerPort: 7447 }]
+      volumes:
+        - { name: certs, secret: { secretName: zenpref-certs, defaultMode: 0400, items: [{ key: ca.pem, path: ca.pem }, { key: router-cert.pem, path: router-cert.pem }, { key: router-key.pem, path: router-key.pem }, { key: router.password, path: router.password }, { key: credentials.txt, path: credentials.txt }] } }
 ---
 apiVersion: v1
 kind: PersistentVolumeClaim
-metadata: { name: zenpref-labels }
+metadata: { name: zenpref-learner-state }
 spec:
   accessModes: [ReadWriteOnce]
-  resources: { requests: { storage: 5Gi } }
+  resources: { requests: { storage: 50Gi } }
 ---
 apiVersion: apps/v1
 kind: Deployment
@@ -46,10 +53,20 @@ spec:
       containers:
         - name: learner
           image: zenpref:latest
-          args: ["learner", "--config", "/config/config.json", "--connect", "tcp/zenpref-router:7447"]
-          volumeMounts: [{ name: config, mountPath: /config }]
+          args: ["learner", "--config", "/config/config.json", "--run-dir", "/data", "--connect", "tls/zenpref-router:7447", "--secure", "/certs"]
+          volumeMounts: [{ name: certs, mountPath: /certs, readOnly: true }, { name: config, mountPath: /config }, { name: state, mountPath: /data }]
           resources: { requests: { cpu: "4", memory: 16Gi } }
-      volumes: [{ name: config, configMap: { name: zenpref-config } }]
+      volumes:
+        - { name: certs, secret: { secretName: zenpref-certs, defaultMode: 0400, items: [{ key: ca.pem, path: ca.pem }, { key: learner-cert.pem, path: learner-cert.pem }, { key: learner-key.pem, path: learner-key.pem }, { key: learner.password, path: learner.password }] } }
+        - { name: config, configMap: { name: zenpref-config } }
+        - { name: state, persistentVolumeClaim: { claimName: zenpref-learner-state } }
+---
+apiVersion: v1
+kind: PersistentVolumeClaim
+metadata: { name: zenpref-reward-state }
+spec:
+  accessModes: [ReadWriteOnce]
+  resources: { requests: { storage: 5Gi } }
 ---
 apiVersion: apps/v1
 kind: Deployment
@@ -64,17 +81,26 @@ spec:
       containers:
         - name: reward
           image: zenpref:latest
-          args: ["reward", "--config", "/config/config.json", "--run-dir", "/data", "--connect", "tcp/zenpref-router:7447"]
-          volumeMounts: [{ name: config, mountPath: /config }, { name: labels, mountPath: /data }]
+          args: ["reward", "--config", "/config/config.json", "--run-dir", "/data", "--connect", "tls/zenpref-router:7447", "--secure", "/certs"]
+          volumeMounts: [{ name: certs, mountPath: /certs, readOnly: true }, { name: config, mountPath: /config }, { name: state, mountPath: /data }]
       volumes:
+        - { name: certs, secret: { secretName: zenpref-certs, defaultMode: 0400, items: [{ key: ca.pem, path: ca.pem }, { key: reward-cert.pem, path: reward-cert.pem }, { key: reward-key.pem, path: reward-key.pem }, { key: reward.password, path: reward.password }] } }
         - { name: config, configMap: { name: zenpref-config } }
-        - { name: labels, persistentVolumeClaim: { claimName: zenpref-labels } }
+        - { name: state, persistentVolumeClaim: { claimName: zenpref-reward-state } }
+---
+apiVersion: v1
+kind: PersistentVolumeClaim
+metadata: { name: zenpref-oracle-state }
+spec:
+  accessModes: [ReadWriteOnce]
+  resources: { requests: { storage: 5Gi } }
 ---
 apiVersion: apps/v1
 kind: Deployment
 metadata: { name: zenpref-oracle }
 spec:
   replicas: 1
+  strategy: { type: Recreate }
   selector: { matchLabels: { app: zenpref-oracle } }
   template:
     metadata: { labels: { app: zenpref-oracle } }
@@ -82,9 +108,12 @@ spec:
       containers:
         - name: oracle
           image: zenpref:latest
-          args: ["oracle", "--config", "/config/config.json", "--connect", "tcp/zenpref-router:7447"]
-          volumeMounts: [{ name: config, mountPath: /config }]
-      volumes: [{ name: config, configMap: { name: zenpref-config } }]
+          args: ["oracle", "--config", "/config/config.json", "--run-dir", "/data", "--connect", "tls/zenpref-router:7447", "--secure", "/certs"]
+          volumeMounts: [{ name: certs, mountPath: /certs, readOnly: true }, { name: config, mountPath: /config }, { name: state, mountPath: /data }]
+      volumes:
+        - { name: certs, secret: { secretName: zenpref-certs, defaultMode: 0400, items: [{ key: ca.pem, path: ca.pem }, { key: oracle-cert.pem, path: oracle-cert.pem }, { key: oracle-key.pem, path: oracle-key.pem }, { key: oracle.password, path: oracle.password }] } }
+        - { name: config, configMap: { name: zenpref-config } }
+        - { name: state, persistentVolumeClaim: { claimName: zenpref-oracle-state } }
 ---
 apiVersion: apps/v1
 kind: Deployment
@@ -98,9 +127,11 @@ spec:
       containers:
         - name: evaluator
           image: zenpref:latest
-          args: ["actor", "--config", "/config/config.json", "--id", "evaluator", "--eval", "--connect", "tcp/zenpref-router:7447"]
-          volumeMounts: [{ name: config, mountPath: /config }]
-      volumes: [{ name: config, configMap: { name: zenpref-config } }]
+          args: ["actor", "--config", "/config/config.json", "--id", "evaluator", "--eval", "--connect", "tls/zenpref-router:7447", "--secure", "/certs"]
+          volumeMounts: [{ name: certs, mountPath: /certs, readOnly: true }, { name: config, mountPath: /config }]
+      volumes:
+        - { name: certs, secret: { secretName: zenpref-certs, defaultMode: 0400, items: [{ key: ca.pem, path: ca.pem }, { key: actor-cert.pem, path: actor-cert.pem }, { key: actor-key.pem, path: actor-key.pem }, { key: actor.password, path: actor.password }] } }
+        - { name: config, configMap: { name: zenpref-config } }
 ---
 apiVersion: apps/v1
 kind: Deployment
@@ -114,8 +145,9 @@ spec:
       containers:
         - name: actor
           image: zenpref:latest
-          # No --id: each pod names itself HOST-PID (the pod name is the host name).
-          args: ["actor", "--config", "/config/config.json", "--connect", "tcp/zenpref-router:7447"]
-          volumeMounts: [{ name: config, mountPath: /config }]
+          args: ["actor", "--config", "/config/config.json", "--connect", "tls/zenpref-router:7447", "--secure", "/certs"]
+          volumeMounts: [{ name: certs, mountPath: /certs, readOnly: true }, { name: config, mountPath: /config }]
           resources: { requests: { cpu: "1", memory: 2Gi } }
-      volumes: [{ name: config, configMap: { name: zenpref-config } }]
+      volumes:
+        - { name: certs, secret: { secretName: zenpref-certs, defaultMode: 0400, items: [{ key: ca.pem, path: ca.pem }, { key: actor-cert.pem, path: actor-cert.pem }, { key: actor-key.pem, path: actor-key.pem }, { key: actor.password, path: actor.password }] } }
+        - { name: config, configMap: { name: zenpref-config } }

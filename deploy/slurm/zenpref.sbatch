@@ -1,33 +1,37 @@
 #!/bin/bash
 # A zenpref run on a SLURM allocation: router, learner, reward service, oracle and the
 # evaluator on the first node; one actor per task on the other nodes.
+#   zenpref certs certs --host "$(hostname)"   # on a shared filesystem, readable by you only
 #   zenpref config --preset quadruped-walk --method ours > config.json
 #   sbatch --nodes=3 --ntasks-per-node=4 deploy/slurm/zenpref.sbatch config.json
+# Secure profile by default (CERTS, default ./certs): mutual TLS, passwords, access control.
 #SBATCH --job-name=zenpref
 #SBATCH --time=24:00:00
 set -euo pipefail
 CONFIG=${1:?usage: sbatch deploy/slurm/zenpref.sbatch CONFIG.json}
 RUN_DIR=${RUN_DIR:-runs/slurm-$SLURM_JOB_ID}
 ZENPREF=${ZENPREF:-.venv/bin/zenpref}
+CERTS=${CERTS:-certs}
 mkdir -p "$RUN_DIR"
 cp "$CONFIG" "$RUN_DIR/config.json"
 HEAD=$(scontrol show hostnames "$SLURM_JOB_NODELIST" | head -n 1)
-ROUTER="tcp/$HEAD:7447"
+ROUTER="tls/$HEAD:7447"
 
 # The singleton roles share the head node (one srun step each, one task).
-srun --nodes=1 --ntasks=1 -w "$HEAD" "$ZENPREF" router --listen tcp/0.0.0.0:7447 &
+srun --nodes=1 --ntasks=1 -w "$HEAD" "$ZENPREF" router --listen tls/0.0.0.0:7447 --secure "$CERTS" &
 sleep 5
 for role in learner oracle; do
-    srun --nodes=1 --ntasks=1 -w "$HEAD" "$ZENPREF" "$role" --config "$RUN_DIR/config.json" --connect "$ROUTER" &
+    srun --nodes=1 --ntasks=1 -w "$HEAD" "$ZENPREF" "$role" --config "$RUN_DIR/config.json" \
+        --run-dir "$RUN_DIR" --connect "$ROUTER" --secure "$CERTS" &
 done
 srun --nodes=1 --ntasks=1 -w "$HEAD" "$ZENPREF" reward --config "$RUN_DIR/config.json" \
-    --run-dir "$RUN_DIR" --connect "$ROUTER" &
+    --run-dir "$RUN_DIR" --connect "$ROUTER" --secure "$CERTS" &
 srun --nodes=1 --ntasks=1 -w "$HEAD" "$ZENPREF" actor --config "$RUN_DIR/config.json" \
-    --id evaluator --eval --connect "$ROUTER" &
+    --id evaluator --eval --run-dir "$RUN_DIR" --connect "$ROUTER" --secure "$CERTS" &
 # Every other task is an actor; each fetches nothing but the config it was given.
 ACTORS=$((SLURM_NTASKS - 5))
 if [ "$ACTORS" -gt 0 ]; then
     srun --ntasks="$ACTORS" --exclude="$HEAD" bash -c \
-        "exec $ZENPREF actor --config $RUN_DIR/config.json --id actor-\$SLURM_PROCID --connect $ROUTER" &
+        "exec $ZENPREF actor --config $RUN_DIR/config.json --id actor-\$SLURM_PROCID --connect $ROUTER --secure $CERTS" &
 fi
 wait
