@@ -81,7 +81,9 @@ def test_a_live_run_rejects_and_counts_every_malformed_message_and_stays_up(tmp_
     state: dict = {}
 
     def fuzz(endpoint: str) -> None:
-        session = zenoh.open(zenoh_config(BusSettings(connect=(endpoint,))))
+        # A client, as a remote stranger would be: everything through the router, no direct
+        # peer links appearing half-way (a topology change can lose a message in flight).
+        session = zenoh.open(zenoh_config(BusSettings(mode="client", connect=(endpoint,))))
         # Real chunks of actor-0, recorded now and sent again later: replayed and out of order.
         recorded: list[bytes] = []
         rec = session.declare_subscriber(
