@@ -31,6 +31,12 @@ Mode = typer.Option("auto", help=MODE_HELP)
 ZConf = typer.Option(None, "--zenoh-config", help=ZCONF_HELP)
 RunName = typer.Option(None, "--run", help="Run name to join (the config is fetched from its learner).")
 ConfigFile = typer.Option(None, "--config", help="config.json of the run (instead of fetching it).")
+SecureOpt = typer.Option(
+    None, "--secure", help="Secure profile: TLS, password and access control, from `zenpref certs DIR`."
+)
+CheckpointDir = typer.Option(
+    None, "--run-dir", help="Checkpoint to RUN_DIR/checkpoints and resume from there (none without it)."
+)
 
 
 def fetch_config(settings: BusSettings, run: str, wait_s: float = 30.0) -> ExperimentConfig:
@@ -58,7 +64,8 @@ def resolve_config(settings: BusSettings, run: str | None, config_file: Path | N
         try:
             cfg = load_config(str(config_file))
         except ConfigError as err:
-            fail(str(err))
+            message = str(err)
+            fail(message if str(config_file) in message else f"{config_file}: {message}")
         if run is not None and run != cfg.name:
             fail(f"--run {run!r} differs from the config's name {cfg.name!r}")
         return cfg
@@ -68,7 +75,7 @@ def resolve_config(settings: BusSettings, run: str | None, config_file: Path | N
 
 
 def _start(
-    role: str, instance: str, cfg: ExperimentConfig, settings: BusSettings, run_dir: str, **kw
+    role: str, instance: str, cfg: ExperimentConfig, settings: BusSettings, run_dir: str | None, **kw
 ) -> None:
     setup_logging(None)
     spec = RoleSpec(role, instance, thread_budget(cfg, role), **kw)
@@ -83,13 +90,15 @@ def learner(
     listen: list[str] = Listen,
     mode: str = Mode,
     zenoh_config_file: str = ZConf,
+    secure: Path = SecureOpt,
+    run_dir: Path = CheckpointDir,
 ) -> None:
     """Start the learner of a run (it also serves the run's config to joining roles)."""
-    settings = bus_settings(connect, listen, mode, zenoh_config_file)
+    settings = bus_settings(connect, listen, mode, zenoh_config_file, secure, "learner")
     if config is None:
         fail("the learner needs --config FILE: it is the one that serves the config to the others")
     cfg = resolve_config(settings, run, config)
-    _start("learner", "learner", cfg, settings, ".")
+    _start("learner", "learner", cfg, settings, _dir(run_dir))
 
 
 def reward(
@@ -100,9 +109,10 @@ def reward(
     listen: list[str] = Listen,
     mode: str = Mode,
     zenoh_config_file: str = ZConf,
+    secure: Path = SecureOpt,
 ) -> None:
     """Start the reward service of a run (labels go to RUN_DIR/labels.sqlite)."""
-    settings = bus_settings(connect, listen, mode, zenoh_config_file)
+    settings = bus_settings(connect, listen, mode, zenoh_config_file, secure, "reward")
     cfg = resolve_config(settings, run, config)
     run_dir.mkdir(parents=True, exist_ok=True)
     _start("reward", "reward", cfg, settings, str(run_dir))
@@ -116,12 +126,15 @@ def oracle(
     listen: list[str] = Listen,
     mode: str = Mode,
     zenoh_config_file: str = ZConf,
+    secure: Path = SecureOpt,
+    run_dir: Path = CheckpointDir,
 ) -> None:
     """Start the oracle of a run: answers preference queries (scripted teacher)."""
     if backend != "scripted":
         fail(f"unknown oracle backend {backend!r}; available: scripted")
-    settings = bus_settings(connect, listen, mode, zenoh_config_file)
-    _start("oracle", "oracle", resolve_config(settings, run, config), settings, ".", backend=backend)
+    settings = bus_settings(connect, listen, mode, zenoh_config_file, secure, "oracle")
+    cfg = resolve_config(settings, run, config)
+    _start("oracle", "oracle", cfg, settings, _dir(run_dir), backend=backend)
 
 
 def actor(
@@ -134,11 +147,13 @@ def actor(
     listen: list[str] = Listen,
     mode: str = Mode,
     zenoh_config_file: str = ZConf,
+    secure: Path = SecureOpt,
+    run_dir: Path = CheckpointDir,
 ) -> None:
     """Start an actor; with --connect and --run it joins a running experiment from any machine."""
     import dataclasses
 
-    settings = bus_settings(connect, listen, mode, zenoh_config_file)
+    settings = bus_settings(connect, listen, mode, zenoh_config_file, secure, "actor")
     cfg = resolve_config(settings, run, config)
     if envs is not None:
         cfg = dataclasses.replace(cfg, actor=dataclasses.replace(cfg.actor, envs=envs))
@@ -147,15 +162,23 @@ def actor(
         wire.check_name(name, "actor id")
     except ValueError as err:
         fail(str(err))
-    _start("actor", name, cfg, settings, ".", evaluator=evaluate)
+    _start("actor", name, cfg, settings, _dir(run_dir), evaluator=evaluate)
+
+
+def _dir(run_dir: Path | None) -> str | None:
+    if run_dir is None:
+        return None
+    run_dir.mkdir(parents=True, exist_ok=True)
+    return str(run_dir)
 
 
 def router(
     listen: list[str] = typer.Option(["tcp/0.0.0.0:7447"], "--listen", help=LISTEN_HELP),
     zenoh_config_file: str = ZConf,
+    secure: Path = SecureOpt,
 ) -> None:
     """A Zenoh router for multi-machine runs (zenohd is not on PyPI; this is a Python router)."""
-    settings = BusSettings(mode="router", listen=tuple(listen), config_file=zenoh_config_file)
+    settings = bus_settings([], listen, "router", zenoh_config_file, secure, "router")
     with zenoh.open(zenoh_config(settings)) as session:
         typer.echo(f"zenpref router {session.zid()} listening on {', '.join(listen)} (Ctrl-C to stop)")
         try:
@@ -171,9 +194,10 @@ def status(
     mode: str = Mode,
     seconds: float = typer.Option(3.0, help="How long to listen for metrics."),
     zenoh_config_file: str = ZConf,
+    secure: Path = SecureOpt,
 ) -> None:
     """The live roles of a run (liveliness), with their latest rates and versions."""
-    settings = bus_settings(connect, [], mode, zenoh_config_file)
+    settings = bus_settings(connect, [], mode, zenoh_config_file, secure, "router")
     keys = wire.Keys(run)
     latest: dict[str, dict] = {}
     with zenoh.open(zenoh_config(settings)) as session:
