@@ -31,15 +31,20 @@ def measure(actors: int = 16, seconds: float = 120.0, preset: str = "smoke") -> 
         if "proc/max_rss_mb" in rec:
             role = rec["role"]
             peak[role] = max(peak.get(role, 0.0), rec["proc/max_rss_mb"])
+    # The measured window: from the learner's first heartbeat after the actors started sending
+    # (actor start-up on a loaded machine takes a while) to its last one.
     active = [r for r in learner if r["env_steps"] > 0]
     first, last = (active[0], active[-1]) if len(active) >= 2 else ({}, {})
-    window = (last.get("time", 0) - first.get("time", 0)) or 1.0
+    window = max(last.get("time", 0) - first.get("time", 0), 1e-9)
+    updates = last.get("learner/updates", 0) - first.get("learner/updates", 0)
     return {
         "machine": machine(),
         "actors": actors,
         "seconds": seconds,
         "env_steps": result.env_steps,
+        "window_s": round(window, 1),
         "env_steps_per_s": round((last.get("env_steps", 0) - first.get("env_steps", 0)) / window, 1),
+        "updates_per_s": round(updates / window, 1),
         "actors_seen_by_learner": sum(1 for k in (last or {}) if k.startswith("learner/steps_from/")),
         "seq_gaps": last.get("learner/seq_gaps"),
         "rejected": last.get("wire/rejected"),
