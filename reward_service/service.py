@@ -24,7 +24,7 @@ log = logging.getLogger("zenpref.reward")
 
 ORACLE_POLL_S = 0.2
 MISSING_TIMEOUT_S = 10.0  # a segment the oracle never saw is given up on after this
-TOP_UPS_PER_ROUND = 3  # rounds of replacement queries for those given up on
+TOP_UPS_PER_ROUND = 20  # rounds of replacement queries for those given up on (each excludes episodes)
 QUERIES_PER_REQUEST = 500
 
 

@@ -73,9 +73,6 @@ def run(
             fail(str(err))
         if listen is not None and not listen.startswith("tls/"):
             fail(f"--secure needs a tls/ endpoint to listen on, got {listen}")
-    if resume is not None:
-        _resume(resume, actors, listen, timeout, secure)
-        return
     if device is not None:
         sets = [*sets, f"learner.device={device}", f"reward.device={device}"]
     if precision is not None:
@@ -83,9 +80,15 @@ def run(
             *sets,
             *(f"{role}.precision={precision}" for role in ("learner", "reward", "actor")),
         ]
-    cfg = build_config(preset, method, seed, steps, sets, name)
-    directory = run_dir or default_run_dir(cfg)
+    if resume is not None:
+        if serial:
+            fail("--resume continues a distributed run; the serial driver does not checkpoint")
+        cfg, directory = run_config(resume), resume
+    else:
+        cfg = build_config(preset, method, seed, steps, sets, name)
+        directory = run_dir or default_run_dir(cfg)
     how = "serial, one process" if serial else f"{actors} actor(s), one process per role"
+    how += f", resuming {directory}" if resume is not None else ""
     steps_text = f"{cfg.schedule.total_env_steps:,} env steps"
     typer.echo(f"zenpref: {cfg.method} on {cfg.env.task}, {steps_text}, {how}")
     finished = True
@@ -105,11 +108,14 @@ def run(
                 listen=listen,
                 progress=typer.echo,
                 timeout_s=timeout,
+                resume=resume is not None,
                 secure_dir=secure,
             )
             final = result.evals[-1]["eval/true_return"] if result.evals else float("nan")
             finished = result.finished
-    except FileExistsError as err:
+            if result.restarts:
+                typer.echo(f"restarted roles: {result.restarts}")
+    except (FileExistsError, FileNotFoundError, ValueError) as err:
         fail(str(err))
     from zenpref.runtime.curves import plot_learning_curve
 
@@ -127,40 +133,20 @@ def run(
         raise typer.Exit(1)
 
 
-def _resume(
-    run_dir: Path, actors: int, listen: str | None, timeout: float | None, secure: Path | None
-) -> None:
+def run_config(run_dir: Path) -> ExperimentConfig:
+    """The config of an existing run directory, or a clear error."""
     import json
 
     from zenpref.common.config import from_dict
-    from zenpref.runtime.launcher import launch
 
     config_file = run_dir / "config.json"
     if not config_file.exists():
         fail(f"{run_dir} is not a run directory: it has no config.json")
     try:
-        cfg = from_dict(ExperimentConfig, json.loads(config_file.read_text()))
+        return from_dict(ExperimentConfig, json.loads(config_file.read_text()))
     except (ConfigError, ValueError) as err:
         fail(f"{config_file}: {err}")
-    typer.echo(f"zenpref: resuming {cfg.method} on {cfg.env.task} in {run_dir}")
-    result = launch(
-        cfg,
-        run_dir,
-        actors=actors,
-        listen=listen,
-        progress=typer.echo,
-        timeout_s=timeout,
-        resume=True,
-        secure_dir=secure,
-    )
-    final = result.evals[-1]["eval/true_return"] if result.evals else float("nan")
-    typer.echo(
-        f"{'done' if result.finished else 'stopped'} in {result.wall_s:.0f}s: "
-        f"{result.env_steps:,} env steps, {result.labels} labels, final eval return {final:.1f}, "
-        f"restarts {result.restarts or 'none'}"
-    )
-    if not result.finished:
-        raise typer.Exit(1)
+        raise  # unreachable: fail() exits
 
 
 @app.command()

@@ -9,6 +9,7 @@ final evaluation is in.
 from __future__ import annotations
 
 import dataclasses
+import json
 import logging
 import multiprocessing as mp
 import time
@@ -20,7 +21,7 @@ import zenoh
 
 from zenpref.common import wire
 from zenpref.common.bus import Bus, Every
-from zenpref.common.config import ExperimentConfig
+from zenpref.common.config import ExperimentConfig, from_dict
 from zenpref.common.security import Secure
 from zenpref.common.zenoh_config import BusSettings, free_port
 from zenpref.runtime.recorder import Recorder
@@ -126,7 +127,7 @@ def launch(
         saved = run_dir / "config.json"
         if not saved.exists():
             raise FileNotFoundError(f"{run_dir} has no config.json: not a run directory to resume")
-        if saved.read_text() != config_json:
+        if from_dict(ExperimentConfig, json.loads(saved.read_text())).to_json() != config_json:
             raise ValueError(f"the config differs from {saved}; resume with the run's own config")
     elif run_dir.exists() and any(run_dir.iterdir()):
         raise FileExistsError(f"run directory {run_dir} is not empty; choose a new one (or --resume it)")

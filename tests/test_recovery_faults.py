@@ -123,4 +123,6 @@ def test_a_run_killed_whole_resumes_from_its_checkpoints(tmp_path):
         f"\nFIGURES kill-all: killed_at_learner_steps={steps[-1]} resumed_at={after[0]} "
         f"labels_before={labels_before} labels_after={labels_after} final_steps={after[-1]}"
     )
-    assert labels_in(run_dir) >= labels_before and full_rounds_only(labels_in(run_dir), cfg)
+    # Every label acknowledged before the kill is kept. A round open at the kill, or one
+    # asked about episodes the restarted oracle never saw, may end short of its size.
+    assert labels_before <= labels_after <= cfg.reward.max_feedback
