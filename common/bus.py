@@ -122,7 +122,12 @@ class Inbox(Generic[T]):
 
 
 class Latest(Generic[T]):
-    """The newest value on a key (ring of one), fetched at once from its publisher's queryable."""
+    """The newest value on a key (a slot of one), fetched at once from its publisher's queryable.
+
+    The Zenoh callback only stores the sample (no decoding on Zenoh's threads); a value
+    overwritten before the role looked at it is counted as `superseded` (never decoded, never
+    used), so that every arrival is accounted for.
+    """
 
     def __init__(
         self,
@@ -133,20 +138,18 @@ class Latest(Generic[T]):
     ) -> None:
         self.key, self._session = key, session
         self._decode, self._rejections = decode, rejections
-        self._sub = session.declare_subscriber(key, zenoh.handlers.RingChannel(1))
-        # A second, counting-only subscription: values the ring overwrote before anyone looked
-        # are `superseded` (never decoded, never used), so every arrival is accounted for.
-        self.arrived = self.looked_at = 0
-        self._counter = session.declare_subscriber(key, self._count)
+        self._lock = threading.Lock()
+        self._slot: zenoh.Sample | None = None
+        self.superseded = 0
+        self._sub = session.declare_subscriber(key, self._store)
         self._fetched: T | None = None
         self.fetch()
 
-    def _count(self, _sample: zenoh.Sample) -> None:
-        self.arrived += 1
-
-    @property
-    def superseded(self) -> int:
-        return max(0, self.arrived - self.looked_at)
+    def _store(self, sample: zenoh.Sample) -> None:
+        with self._lock:
+            if self._slot is not None:
+                self.superseded += 1
+            self._slot = sample
 
     def fetch(self, timeout: float = 1.0) -> T | None:
         """Ask the publisher's queryable for the current value (late joiners start here)."""
@@ -167,16 +170,14 @@ class Latest(Generic[T]):
     def poll(self) -> T | None:
         """The newest value since the last poll, or None."""
         value, self._fetched = self._fetched, None
-        sample = self._sub.try_recv()
-        while sample is not None:
-            self.looked_at += 1
+        with self._lock:
+            sample, self._slot = self._slot, None
+        if sample is not None:
             newer = self._accept(sample.payload.to_bytes(), str(sample.key_expr))
             value = newer if newer is not None else value
-            sample = self._sub.try_recv()
         return value
 
     def close(self) -> None:
-        self._counter.undeclare()
         self._sub.undeclare()
 
 
