@@ -18,6 +18,8 @@ app = typer.Typer(
     no_args_is_help=True,
     help="zenpref: preference-based RL (PEBBLE + unlabeled-data losses) over Eclipse Zenoh.",
 )
+# What `zenpref run` runs with no arguments: the method learning on Pendulum in minutes.
+DEFAULT_PRESET = "pendulum"
 PRESET_HELP = f"Preset: {', '.join(PRESETS)}."
 METHOD_HELP = f"Method: {', '.join(METHODS)}."
 
@@ -41,7 +43,7 @@ def default_run_dir(cfg: ExperimentConfig) -> Path:
 
 @app.command()
 def run(
-    preset: str = typer.Option("smoke", help=PRESET_HELP),
+    preset: str = typer.Option(DEFAULT_PRESET, help=PRESET_HELP),
     method: str = typer.Option("ours", help=METHOD_HELP),
     seed: int = typer.Option(None, help="Experiment seed (default: the preset's)."),
     steps: int = typer.Option(None, help="Total env steps (default: the preset's)."),
@@ -151,7 +153,7 @@ def run_config(run_dir: Path) -> ExperimentConfig:
 
 @app.command()
 def config(
-    preset: str = typer.Option("smoke", help=PRESET_HELP),
+    preset: str = typer.Option(DEFAULT_PRESET, help=PRESET_HELP),
     method: str = typer.Option("ours", help=METHOD_HELP),
     seed: int = typer.Option(None),
     sets: list[str] = typer.Option([], "--set", help=SET_HELP),
