@@ -6,7 +6,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from zenpref.common.envs import make_env
+from zenpref.common.envs import Env, make_env
 from zenpref.common.types import Experience, SegmentRef
 from zenpref.oracle.teacher import TEACHER_PRESETS, label_pairs
 from zenpref.reward_service.bank import TrajectoryBank
@@ -16,6 +16,35 @@ Policy = Callable[[np.ndarray, np.random.Generator], np.ndarray]
 
 def random_policy(act_dim: int) -> Policy:
     return lambda obs, rng: rng.uniform(-1, 1, act_dim)
+
+
+def rollout(
+    env: Env, policy: Policy, rng: np.random.Generator, actor_id: str, episode_id: str, seq: int = 0
+) -> tuple[Experience, np.ndarray]:
+    """One whole episode under `policy` (actions clipped to [-1, 1]) and its true rewards."""
+    obs, rows, rewards = env.reset(), [], []
+    while True:
+        action = np.clip(policy(obs, rng), -1, 1).astype(np.float32)
+        result = env.step(action)
+        rows.append((obs, action, result.obs, result.terminated, result.truncated))
+        rewards.append(result.reward)
+        obs = result.obs
+        if result.terminated or result.truncated:
+            break
+    o, a, n, t, tr = (np.asarray(x) for x in zip(*rows, strict=True))
+    exp = Experience(
+        actor_id,
+        episode_id,
+        0,
+        seq,
+        np.zeros(len(o), np.int64),
+        o.astype(np.float32),
+        a.astype(np.float32),
+        n.astype(np.float32),
+        t.astype(bool),
+        tr.astype(bool),
+    )
+    return exp, np.asarray(rewards, np.float32)
 
 
 def collect(
@@ -32,32 +61,10 @@ def collect(
     bank = TrajectoryBank(episodes, env.spec.obs_dim, env.spec.act_dim)
     truth: dict[str, np.ndarray] = {}
     for e in range(episodes):
-        obs, rows, rewards = env.reset(), [], []
-        while True:
-            action = np.clip(act(obs, rng), -1, 1).astype(np.float32)
-            result = env.step(action)
-            rows.append((obs, action, result.obs, result.terminated, result.truncated))
-            rewards.append(result.reward)
-            obs = result.obs
-            if result.terminated or result.truncated:
-                break
-        o, a, n, t, tr = (np.asarray(x) for x in zip(*rows, strict=True))
         episode_id = f"bench/{e}"
-        bank.add(
-            Experience(
-                "bench",
-                episode_id,
-                0,
-                e,
-                np.zeros(len(o), np.int64),
-                o.astype(np.float32),
-                a.astype(np.float32),
-                n.astype(np.float32),
-                t.astype(bool),
-                tr.astype(bool),
-            )
-        )
-        truth[episode_id] = np.asarray(rewards, np.float32)
+        exp, rewards = rollout(env, act, rng, "bench", episode_id, seq=e)
+        bank.add(exp)
+        truth[episode_id] = rewards
     env.close()
     return bank, truth
 

@@ -19,11 +19,14 @@ from zenpref.learner.core import LearnerCore
 FILL = 20_000  # transitions in each replay buffer
 
 
-def random_experience(obs_dim: int, act_dim: int, steps: int, seed: int = 0) -> Experience:
+def random_experience(
+    obs_dim: int, act_dim: int, steps: int, seed: int = 0, actor_id: str = "bench", env_reward: bool = True
+) -> Experience:
+    """A chunk of random transitions (with a random env reward, for the sac-gt learner, unless not)."""
     rng = np.random.default_rng(seed)
     return Experience(
-        actor_id="bench",
-        episode_id="bench/0",
+        actor_id=actor_id,
+        episode_id=f"{actor_id}/0/{seed}",
         step_index=0,
         seq=0,
         policy_version=np.zeros(steps, np.int64),
@@ -32,7 +35,7 @@ def random_experience(obs_dim: int, act_dim: int, steps: int, seed: int = 0) -> 
         next_obs=rng.normal(size=(steps, obs_dim)).astype(np.float32),
         terminated=np.zeros(steps, bool),
         truncated=np.zeros(steps, bool),
-        env_reward=rng.normal(size=steps).astype(np.float32),
+        env_reward=rng.normal(size=steps).astype(np.float32) if env_reward else None,
     )
 
 

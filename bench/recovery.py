@@ -22,12 +22,12 @@ import numpy as np
 import torch
 
 from zenpref.bench.common import machine
+from zenpref.bench.data import rollout
 from zenpref.common.config import RewardConfig
 from zenpref.common.envs import make_env
 from zenpref.common.presets import resolve
 from zenpref.common.recovery import predicted_returns, return_correlation
 from zenpref.common.reward_model import RewardEnsemble
-from zenpref.common.types import Experience
 from zenpref.oracle.teacher import TEACHER_PRESETS, label_pairs
 from zenpref.reward_service.bank import TrajectoryBank
 from zenpref.reward_service.pairs import PairSet
@@ -52,24 +52,16 @@ def graded_bank(task: str, per_level: int, seed: int) -> tuple[TrajectoryBank, d
     bank = TrajectoryBank(len(NOISE_LEVELS) * per_level, env.spec.obs_dim, env.spec.act_dim)
     truth: dict[str, np.ndarray] = {}
     for level, noise in enumerate(NOISE_LEVELS):
+
+        def policy(obs: np.ndarray, rng: np.random.Generator, noise: float | None = noise) -> np.ndarray:
+            if noise is None:
+                return rng.uniform(-1, 1, env.spec.act_dim)
+            return act(obs.astype(np.float64)) + rng.normal(0, noise, env.spec.act_dim)
+
         for e in range(per_level):
-            obs, rows, rewards = env.reset(), [], []
-            while True:
-                if noise is None:
-                    action = rng.uniform(-1, 1, env.spec.act_dim)
-                else:
-                    action = act(obs.astype(np.float64)) + rng.normal(0, noise, env.spec.act_dim)
-                action = np.clip(action, -1, 1).astype(np.float32)
-                result = env.step(action)
-                rows.append((obs, action, result.obs, result.terminated, result.truncated))
-                rewards.append(result.reward)
-                obs = result.obs
-                if result.terminated or result.truncated:
-                    break
-            o, a, n, t, tr = (np.asarray(x) for x in zip(*rows, strict=True))
             episode_id = f"graded/{level}/{e}"
-            bank.add(Experience("graded", episode_id, 0, 0, np.zeros(len(o), np.int64), o, a, n, t, tr))
-            truth[episode_id] = np.asarray(rewards, np.float32)
+            exp, truth[episode_id] = rollout(env, policy, rng, "graded", episode_id)
+            bank.add(exp)
     env.close()
     return bank, truth
 

@@ -10,25 +10,10 @@ import time
 import numpy as np
 
 from zenpref.bench.common import machine
+from zenpref.bench.learner import random_experience
 from zenpref.common import wire
-from zenpref.common.types import Experience, TrajectoryChunk
+from zenpref.common.types import TrajectoryChunk
 from zenpref.common.zenoh_config import BusSettings, free_port
-
-
-def _experience(actor_id: str, obs_dim: int, act_dim: int, steps: int, seed: int) -> Experience:
-    rng = np.random.default_rng(seed)
-    return Experience(
-        actor_id=actor_id,
-        episode_id=f"{actor_id}/0/{seed}",
-        step_index=0,
-        seq=0,
-        policy_version=np.zeros(steps, np.int64),
-        obs=rng.normal(size=(steps, obs_dim)).astype(np.float32),
-        action=rng.uniform(-1, 1, size=(steps, act_dim)).astype(np.float32),
-        next_obs=rng.normal(size=(steps, obs_dim)).astype(np.float32),
-        terminated=np.zeros(steps, bool),
-        truncated=np.zeros(steps, bool),
-    )
 
 
 def _actor(
@@ -42,7 +27,9 @@ def _actor(
     from zenpref.common.zenoh_config import zenoh_config
 
     obs_dim, act_dim, steps = dims
-    templates = [_experience(actor_id, obs_dim, act_dim, steps, seed) for seed in range(16)]
+    templates = [
+        random_experience(obs_dim, act_dim, steps, seed, actor_id, env_reward=False) for seed in range(16)
+    ]
     zeros = np.zeros(steps, np.float32)
     with zenoh.open(zenoh_config(BusSettings(connect=(endpoint,)))) as session:
         pub = session.declare_publisher(
