@@ -23,6 +23,9 @@ QUERY_SCHEMES = (
     "kcenter_entropy",
 )
 
+ORACLE_BACKENDS = ("scripted", "human")
+RENDERABLE_FAMILIES = ("dmc:", "metaworld:")  # tasks whose actors can record MuJoCo states
+
 
 class ConfigError(ValueError):
     """A config value or override that cannot be used; the message says which and why."""
@@ -148,6 +151,11 @@ class RewardConfig:
     surf_mu: int = 4
     surf_unlabeled_ratio: int = 10
     surf_crop_window: int = 5
+    partial_train_labels: int = 5
+    """With a slow teacher (a person): train and publish a new version as soon as this many
+    labels have come in since the last training, without waiting for the round to fill."""
+    partial_train_s: float = 30.0
+    """... or once this long has passed since the last training with at least one new label."""
     surf_unlabeled_capacity: int = 20_000
     device: str = "cpu"
     precision: str = "fp32"
@@ -165,6 +173,19 @@ class OracleConfig:
     eps_equal: float | None = None
     truth_episodes: int = 400
     """Episodes of ground truth the oracle keeps for answering (more than the bank holds)."""
+    backend: str = "scripted"
+    """Who answers: scripted (a B-Pref teacher from the true reward) or human (a web page,
+    `zenpref oracle --http`; the actors then record physics states for rendering clips)."""
+    human_lease_s: float = 300.0
+    """A query shown to one person is offered to nobody else for this long (then it returns)."""
+    human_labels_per_query: int = 1
+    """Distinct people asked about each query; with more than one, the answer is their mean."""
+    clip_width: int = 320
+    clip_height: int = 240
+    clip_fps: float = 20.0
+    """Playback speed of both clips of a query (the same for both, whatever the task's rate)."""
+    clip_camera: str = ""
+    """Camera to render from (a name or an index); empty: the task's default view."""
 
 
 @dataclass(frozen=True)
@@ -317,6 +338,17 @@ def validate(cfg: ExperimentConfig) -> ExperimentConfig:
     ):
         if value not in ("fp32", "bf16"):
             problems.append(f"{name} must be fp32 or bf16, got {value!r}")
+    if cfg.oracle.backend not in ORACLE_BACKENDS:
+        problems.append(f"oracle.backend {cfg.oracle.backend!r} not in {', '.join(ORACLE_BACKENDS)}")
+    if cfg.oracle.backend == "human" and not cfg.env.task.startswith(RENDERABLE_FAMILIES):
+        problems.append(
+            f"oracle.backend=human shows clips rendered from MuJoCo physics: {cfg.env.task} has none "
+            f"(use a task of {' or '.join(RENDERABLE_FAMILIES)})"
+        )
+    if cfg.oracle.human_labels_per_query < 1 or cfg.oracle.human_lease_s <= 0:
+        problems.append("oracle.human_labels_per_query must be >= 1 and oracle.human_lease_s positive")
+    if cfg.reward.partial_train_labels < 1:
+        problems.append("reward.partial_train_labels must be >= 1")
     if cfg.learner.reward_source not in ("model", "env"):
         problems.append("learner.reward_source must be model or env")
     if cfg.learner.reward_source == "env" and cfg.method != "sac-gt":
@@ -334,6 +366,9 @@ def validate(cfg: ExperimentConfig) -> ExperimentConfig:
         "reward.num_interact": cfg.reward.num_interact,
         "learner.publish_every": cfg.learner.publish_every,
         "schedule.eval_every": cfg.schedule.eval_every,
+        "oracle.clip_width": cfg.oracle.clip_width,
+        "oracle.clip_height": cfg.oracle.clip_height,
+        "oracle.clip_fps": cfg.oracle.clip_fps,
     }
     problems += [f"{k} must be positive, got {v}" for k, v in positive.items() if v <= 0]
     if cfg.schedule.seed_steps < 0 or cfg.schedule.unsup_steps < 0:

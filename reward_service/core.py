@@ -2,6 +2,9 @@
 
 Transport-free: the serial driver and the Zenoh service shell drive the same object.
 A round is `make_queries` -> (the oracle answers) -> `record` each answer -> `finish_round`.
+A slow teacher (a person) may accept queries without answering them yet: `defer` moves those
+out of the round, which then closes on time; their answers are `record`ed whenever they come,
+counted as feedback then, and trained on by `train_partial` without waiting for a round.
 """
 
 from __future__ import annotations
@@ -61,9 +64,14 @@ class RewardCore:
             budget=cfg.max_feedback,
         )
         self.pending: dict[str, PendingQuery] = {}
+        # Queued at a slow teacher, carried past the round that asked them (at most one
+        # round's worth: new rounds ask only what keeps the queue that long).
+        self.deferred: dict[str, PendingQuery] = {}
+        self.in_round = False
         self.version = 0
         self.labels = 0
         self.round_answered = 0
+        self.untrained = 0  # labels recorded since the last training
         # Held-out pairs: evaluation only (reward recovery); drawn with their own RNG so that
         # having them changes nothing about the training queries.
         self.heldout = PairSet(self.segment, dim)
@@ -108,12 +116,23 @@ class RewardCore:
         if count <= 0:
             return []
         self.round_answered = 0
-        queries = self._draw(count)
+        self.in_round = True
+        # What a slow teacher still has queued counts against the round (and the budget).
+        fresh = count - self.deferred_train
+        queries = self._draw(fresh) if fresh > 0 else []
         if self.cfg.surf:
             self._draw_unlabeled(count * self.cfg.surf_unlabeled_ratio)
         if not self._heldout_asked and self.cfg.heldout_pairs > 0:
             queries += self._heldout_queries(self.cfg.heldout_pairs, self._window)
         return queries
+
+    @property
+    def deferred_train(self) -> int:
+        return sum(p.query.purpose == "train" for p in self.deferred.values())
+
+    def open_queries(self) -> list[Query]:
+        """Every query waiting for an answer: the round's and those a slow teacher queued."""
+        return [p.query for p in (*self.pending.values(), *self.deferred.values())]
 
     def top_up(self, count: int) -> list[Query]:
         """More pairs for the open round, in place of queries the oracle could not answer."""
@@ -185,7 +204,8 @@ class RewardCore:
 
     def record(self, answer: Answer) -> bool:
         """Store an answer durably, then count it; False for unknown or duplicate answers."""
-        pending = self.pending.pop(answer.query_id, None)
+        late = answer.query_id in self.deferred
+        pending = (self.deferred if late else self.pending).pop(answer.query_id, None)
         if pending is None:
             return False
         purpose = pending.query.purpose
@@ -195,10 +215,22 @@ class RewardCore:
             if answer.label is not None:
                 self.heldout.add(pending.first_sa[None], pending.second_sa[None], np.array([answer.label]))
             return True
-        self.round_answered += 1
+        if late:
+            self.schedule.used += 1  # its round closed without it: counted now that it is answered
+        else:
+            self.round_answered += 1
         if answer.label is not None:
             self.pairs.add(pending.first_sa[None], pending.second_sa[None], np.array([answer.label]))
             self.labels += 1
+            self.untrained += 1
+        return True
+
+    def defer(self, query_id: str) -> bool:
+        """The teacher has queued this query for later: the round need not wait for it."""
+        pending = self.pending.pop(query_id, None)
+        if pending is None:
+            return False
+        self.deferred[query_id] = pending
         return True
 
     def drop(self, query_id: str) -> bool:
@@ -206,7 +238,7 @@ class RewardCore:
         segments): not counted, and its episodes are not asked about again (they stay in the
         bank for the unlabeled losses). True if it was a training query (the round may top
         up in its place)."""
-        pending = self.pending.pop(query_id, None)
+        pending = self.pending.pop(query_id, None) or self.deferred.pop(query_id, None)
         if pending is None:
             return False
         self.unanswerable |= {pending.query.first.episode_id, pending.query.second.episode_id}
@@ -216,11 +248,21 @@ class RewardCore:
     def round_open(self) -> bool:
         return bool(self.pending)
 
-    def finish_round(self) -> RoundStats:
-        """Close the round (unanswered queries are dropped, not counted) and train."""
+    def finish_round(self) -> RoundStats | None:
+        """Close the round (unanswered queries are dropped, not counted) and train; None (no
+        new version) while there is no label at all to train on (a person has not answered)."""
         self.pending.clear()
+        self.in_round = False
         self.schedule.round_done(self.round_answered)
+        return self._train() if len(self.pairs) else None
+
+    def train_partial(self) -> RoundStats | None:
+        """Train on the labels there are, between rounds (a slow teacher's late answers)."""
+        return self._train() if self.untrained and not self.in_round else None
+
+    def _train(self) -> RoundStats:
         stats = self.trainer.train(self.pairs, self.bank, self.unlabeled)
+        self.untrained = 0
         self.version += 1
         if len(self.heldout):
             stats.heldout_accuracy = preference_agreement(
@@ -243,6 +285,8 @@ class RewardCore:
             "bank": self.bank,
             "unlabeled": self.unlabeled,
             "version": self.version,
+            "deferred": self.deferred,
+            "untrained": self.untrained,
             "unanswerable": self.unanswerable,
             "heldout_asked": self._heldout_asked,
             "rng": self.rng.bit_generator.state,
@@ -255,6 +299,9 @@ class RewardCore:
         self.trainer.opt.load_state_dict(state["opt"])
         self.bank, self.unlabeled = state["bank"], state["unlabeled"]
         self.version = int(state["version"])
+        # Queries a slow teacher had queued: still open (their answers may be waiting).
+        self.deferred = dict(state["deferred"])
+        self.untrained = int(state["untrained"])
         self.unanswerable = set(state["unanswerable"])
         self._heldout_asked = self._heldout_asked or bool(state["heldout_asked"])
         self.rng.bit_generator.state = state["rng"]

@@ -93,6 +93,7 @@ def run_reward(cfg: ExperimentConfig, settings: BusSettings, run_dir: str | Path
         poll, heartbeat = Every(ORACLE_POLL_S), Every(2.0)
         top_ups = 0
         nonfinite_models = 0
+        last_trained = time.monotonic()
 
         def publish_weights() -> None:
             weights = wire.Weights(
@@ -124,50 +125,70 @@ def run_reward(cfg: ExperimentConfig, settings: BusSettings, run_dir: str | Path
                 env_steps = max(env_steps, flow.received)
                 core.version = max(core.version, flow.reward_version)
 
-            if not core.round_open and (count := core.queries_due(env_steps)):
-                core.make_queries(count)
+            if not core.in_round and (count := core.queries_due(env_steps)):
+                asked = core.make_queries(count)
                 missing_since.clear()
                 top_ups = 0
-                log.info("round %d: %d queries at env step %d", core.schedule.rounds, count, env_steps)
-            if core.round_open and poll():
+                log.info(
+                    "round %d: %d new queries at env step %d (%d queued at the teacher)",
+                    core.schedule.rounds,
+                    sum(q.purpose == "train" for q in asked),
+                    env_steps,
+                    len(core.deferred),
+                )
+            if (core.round_open or core.deferred) and poll():
                 now = time.monotonic()
-                for batch in oracle.ask([p.query for p in core.pending.values()]):
+                for batch in oracle.ask(core.open_queries()):
                     for answer in batch.answers:
                         core.record(answer)
+                    for query_id in batch.pending:
+                        core.defer(query_id)  # a person has it queued: the round goes on
                     dropped = 0
                     for query_id in batch.missing:
                         if now - missing_since.setdefault(query_id, now) > MISSING_TIMEOUT_S:
                             dropped += core.drop(query_id)
-                    if dropped and top_ups < TOP_UPS_PER_ROUND:
+                    if dropped and top_ups < TOP_UPS_PER_ROUND and core.in_round:
                         # E.g. a restarted oracle that lost the truth of older episodes.
                         top_ups += 1
                         replaced = core.top_up(dropped)
                         log.info(
                             "%d queries the oracle cannot answer: %d asked instead", dropped, len(replaced)
                         )
-                if not core.round_open:
-                    stats = core.finish_round()
-                    if all_finite(core.weights()):
-                        # Checkpoint first: a restart never republishes an older version.
-                        checkpoint()
-                        publish_weights()
-                    else:
-                        nonfinite_models += 1
-                        log.warning("reward v%d holds NaN or inf: not published", core.version)
-                    publish_feedback()
-                    fields = stats.metrics() | {
-                        "reward/version": core.version,
-                        "reward/feedback_used": core.schedule.used,
-                        "reward/round": core.schedule.rounds,
-                        "reward_version": core.version,
-                    }
-                    bus.publish_metrics(env_steps, core.labels, fields)
-                    log.info(
-                        "reward v%d: %d labels, accuracy %.2f",
-                        core.version,
-                        core.labels,
-                        stats.accuracy,
-                    )
+            stats = None
+            if core.in_round and not core.round_open:
+                stats = core.finish_round()
+                if stats is None:
+                    log.info("round %d closed with no label yet: training waits", core.schedule.rounds - 1)
+                publish_feedback()
+            elif core.untrained and (
+                core.untrained >= cfg.reward.partial_train_labels
+                or time.monotonic() - last_trained > cfg.reward.partial_train_s
+            ):
+                stats = core.train_partial()  # late answers: train now, not at the next round
+            if stats is not None:
+                last_trained = time.monotonic()
+                if all_finite(core.weights()):
+                    # Checkpoint first: a restart never republishes an older version.
+                    checkpoint()
+                    publish_weights()
+                else:
+                    nonfinite_models += 1
+                    log.warning("reward v%d holds NaN or inf: not published", core.version)
+                publish_feedback()
+                fields = stats.metrics() | {
+                    "reward/version": core.version,
+                    "reward/feedback_used": core.schedule.used,
+                    "reward/round": core.schedule.rounds,
+                    "reward/deferred_queries": len(core.deferred),
+                    "reward_version": core.version,
+                }
+                bus.publish_metrics(env_steps, core.labels, fields)
+                log.info(
+                    "reward v%d: %d labels, accuracy %.2f",
+                    core.version,
+                    core.labels,
+                    stats.accuracy,
+                )
             publish_feedback()
             if heartbeat():
                 publish_feedback(force=True)
@@ -177,6 +198,7 @@ def run_reward(cfg: ExperimentConfig, settings: BusSettings, run_dir: str | Path
                     {
                         "reward/feedback_used": core.schedule.used,
                         "reward/pending_queries": len(core.pending),
+                        "reward/deferred_queries": len(core.deferred),
                         "reward/bank_episodes": len(core.bank),
                         "reward/seq_gaps": tracker.gaps,
                         "reward/skipped_nonfinite": core.trainer.skipped_nonfinite,
@@ -186,7 +208,7 @@ def run_reward(cfg: ExperimentConfig, settings: BusSettings, run_dir: str | Path
                         "reward_version": core.version,
                     },
                 )
-            if not core.round_open:
+            if not core.in_round:
                 inbox.wait(0.01)
         if checkpoints.path is not None:
             checkpoint()

@@ -72,6 +72,8 @@ def run_serial(
     spec = actor.spec
     learner = LearnerCore(spec, cfg.learner, cfg.schedule, cfg.reward, seed=cfg.seed + 2)
     reward = oracle = store = None
+    if cfg.oracle.backend != "scripted":
+        raise ValueError("the serial driver answers with the scripted teacher: oracle.backend=scripted")
     if cfg.uses_reward_model:
         store = LabelStore(run_dir / "labels.sqlite")
         reward = RewardCore(spec, cfg.reward, cfg.schedule, store, seed=cfg.seed + 3)
@@ -92,12 +94,14 @@ def run_serial(
                     oracle.observe(chunk)
             steps = learner.env_steps
 
+            stats = None
             if reward is not None and oracle is not None and (count := reward.queries_due(steps)):
                 queries = reward.make_queries(count)
                 answers, _missing = oracle.answer(queries)
                 for answer in answers:
                     reward.record(answer)
-                stats = reward.finish_round()
+                stats = reward.finish_round()  # None only if no label at all has come yet
+            if reward is not None and oracle is not None and stats is not None:
                 fields = stats.metrics() | {
                     "reward/version": reward.version,
                     "reward_version": reward.version,
