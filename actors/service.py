@@ -51,6 +51,8 @@ def run_actor(
         cfg.learner.sac,
         actor_seed(cfg.seed, actor_id),
         incarnation=time.time_ns(),
+        # A person labels from clips rendered of these states; a script needs none.
+        record_physics=cfg.oracle.backend == "human",
     )
     spec = core.spec
     pending_evals = eval_steps(cfg) if evaluator else []

@@ -49,5 +49,13 @@ class DmControlEnv:
     def physics_state(self) -> np.ndarray:
         return np.asarray(self._env.physics.get_state(), dtype=np.float64).copy()
 
+    def render_state(self, state: np.ndarray, width: int, height: int, camera: str = "") -> np.ndarray:
+        """The RGB frame [height, width, 3] of a recorded `physics_state()`."""
+        physics = self._env.physics
+        with physics.reset_context():  # runs mj_forward on exit, so positions are consistent
+            physics.set_state(np.asarray(state, dtype=np.float64))
+        camera_id: int | str = int(camera) if camera.lstrip("-").isdigit() else (camera or 0)
+        return np.asarray(physics.render(height, width, camera_id=camera_id))
+
     def close(self) -> None:
         self._env.close()

@@ -68,5 +68,27 @@ class MetaWorldEnv:
         data = self._env.data
         return np.concatenate([data.qpos, data.qvel, data.mocap_pos.ravel(), data.mocap_quat.ravel()])
 
+    def render_state(self, state: np.ndarray, width: int, height: int, camera: str = "") -> np.ndarray:
+        """The RGB frame [height, width, 3] of a recorded `physics_state()`."""
+        import mujoco
+
+        model, data = self._env.model, self._env.data
+        sizes = (model.nq, model.nv, model.nmocap * 3, model.nmocap * 4)
+        qpos, qvel, mocap_pos, mocap_quat = np.split(np.asarray(state, np.float64), np.cumsum(sizes)[:-1])
+        data.qpos[:], data.qvel[:] = qpos, qvel
+        data.mocap_pos[:], data.mocap_quat[:] = mocap_pos.reshape(-1, 3), mocap_quat.reshape(-1, 4)
+        mujoco.mj_forward(model, data)
+        if getattr(self, "_renderer", None) is None or self._renderer_size != (width, height):
+            self._renderer = mujoco.Renderer(model, height, width)
+            self._renderer_size = (width, height)
+        # corner2 sees the whole table; a number picks a camera by index, -1 the free camera.
+        named = int(camera) if camera.lstrip("-").isdigit() else camera or "corner2"
+        self._renderer.update_scene(data, camera=named)
+        # Meta-World's cameras are mounted upside down (its own renderer flips them too).
+        return self._renderer.render()[::-1].copy()
+
     def close(self) -> None:
+        if getattr(self, "_renderer", None) is not None:
+            self._renderer.close()  # before the GL context goes, not in a destructor at exit
+            self._renderer = None
         self._env.close()

@@ -19,27 +19,44 @@ from zenpref.common.reward_model import RewardEnsemble
 from zenpref.common.types import Answer
 from zenpref.common.weights import WeightsError, load_arrays
 from zenpref.common.zenoh_config import BusSettings
+from zenpref.oracle.clips import ClipRenderer, choose_gl_backend
 from zenpref.oracle.core import OracleBackend, OracleCore
+from zenpref.oracle.human import HumanBackend
+from zenpref.oracle.journal import VoteJournal
+from zenpref.oracle.web import LabellingServer
+from zenpref.oracle.web_settings import WebSettings
 
 log = logging.getLogger("zenpref.oracle")
 
 ANSWER_CACHE = 100_000  # answers kept so a repeated question gets the same answer
 
 
-def make_backend(name: str, cfg: ExperimentConfig, episode_length: int) -> OracleBackend:
-    if name == "scripted":
+def make_backend(cfg: ExperimentConfig, episode_length: int, run_dir: str | Path | None) -> OracleBackend:
+    if cfg.oracle.backend == "scripted":
         return OracleCore(cfg.oracle, episode_length, seed=cfg.seed + 4)
-    raise ValueError(f"unknown oracle backend {name!r}; available: scripted")
+    if cfg.oracle.backend == "human":
+        journal = VoteJournal(Path(run_dir or ".") / "human_votes.sqlite")
+        return HumanBackend(cfg.oracle, episode_length, seed=cfg.seed + 4, journal=journal)
+    raise ValueError(f"unknown oracle backend {cfg.oracle.backend!r}; available: scripted, human")
 
 
 def run_oracle(
     cfg: ExperimentConfig,
     settings: BusSettings,
-    backend: str = "scripted",
     run_dir: str | Path | None = None,
+    web: WebSettings | None = None,
 ) -> None:
+    human = cfg.oracle.backend == "human"
+    if human:
+        choose_gl_backend()  # before anything imports MuJoCo
     spec = probe_spec(cfg.env.task, cfg.env.metaworld_mode)
-    core = make_backend(backend, cfg, spec.max_episode_steps)
+    core = make_backend(cfg, spec.max_episode_steps, run_dir)
+    page: LabellingServer | None = None
+    if isinstance(core, HumanBackend):
+        clips = ClipRenderer(cfg.env, cfg.oracle)
+        clips.check()  # no clips, no labels: fail now, with what to install, not on the first query
+        about = {"name": cfg.name, "method": cfg.method, "task": cfg.env.task}
+        page = LabellingServer(web or WebSettings(), core, clips, cfg.reward.max_feedback, about)
     answered: OrderedDict[str, Answer] = OrderedDict()
     tracker = SequenceTracker()
     checkpoints = Checkpointer(run_dir, "oracle", cfg.to_json())
@@ -62,6 +79,8 @@ def run_oracle(
         reward_in = bus.latest(bus.keys.reward_weights, lambda p: wire.decode_weights(p, "reward"))
         model = RewardEnsemble.from_config(spec.obs_dim, spec.act_dim, cfg.reward)
         heartbeat, checkpoint_due = Every(2.0), Every(cfg.reliability.checkpoint_every_s)
+        # The page's learning curve: the evaluator actor's records.
+        evals = bus.inbox(bus.keys.metrics("actor"), wire.decode_metrics, capacity=1000) if page else None
         bus.ready()
 
         def take_in() -> None:
@@ -94,6 +113,12 @@ def run_oracle(
                     take_in()
                     fields = core.recovery(model, cfg.reward.segment) | {"reward_version": weights.version}
                     bus.publish_metrics(weights.env_steps, weights.labels, fields)
+                    if isinstance(core, HumanBackend):
+                        core.reward_version = weights.version
+            if evals is not None and isinstance(core, HumanBackend):
+                for rec in evals.drain():
+                    if isinstance(rec.get("eval/true_return"), int | float):
+                        core.curve.append((int(rec["env_steps"]), float(rec["eval/true_return"])))
             if checkpoints.path is not None and checkpoint_due():
                 checkpoint()
             if heartbeat():
@@ -104,10 +129,14 @@ def run_oracle(
                         "oracle/answered": len(answered),
                         "oracle/pending": len(core.pending()),
                         "oracle/backend": core.name,
+                        **(page.metrics() if page else {}),
                         **checkpoints.fields("oracle"),
                     },
                 )
         queryable.undeclare()
+        if page is not None:
+            page.close()
+            page.clips.close()
         if checkpoints.path is not None:
             checkpoint()
         log.info("oracle stopping: %s", bus.stop_reason)
@@ -134,9 +163,10 @@ def answer_query(
         answered[answer.query_id] = answer
     while len(answered) > ANSWER_CACHE:
         answered.popitem(last=False)
+    waiting = set(core.pending())
     batch = wire.AnswerBatch(
         answers=[answered[q.query_id] for q in queries if q.query_id in answered],
-        pending=[q.query_id for q in queries if q.query_id in set(core.pending())],
+        pending=[q.query_id for q in queries if q.query_id in waiting],
         missing=[q.query_id for q in missing],
     )
     query.reply(bus.keys.oracle, wire.encode_answers(batch))

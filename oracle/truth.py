@@ -77,6 +77,10 @@ class TruthStore:
             rewards = self._cache[ref.episode_id] = episode.reward_array()
         return rewards[ref.start : ref.start + ref.length]
 
+    def has_physics(self, ref: SegmentRef) -> bool:
+        episode = self._episodes.get(ref.episode_id)
+        return episode is not None and bool(episode.physics) and episode.length >= ref.start + ref.length
+
     def segment_physics(self, ref: SegmentRef) -> np.ndarray | None:
         episode = self._episodes.get(ref.episode_id)
         if episode is None or not episode.physics or episode.length < ref.start + ref.length:

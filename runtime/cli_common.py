@@ -9,6 +9,7 @@ import typer
 
 from zenpref.common.security import Secure, SecurityError
 from zenpref.common.zenoh_config import MODES, BusSettings
+from zenpref.oracle.web_settings import WebError, WebSettings
 
 SET_HELP = "Override a config field, SECTION.FIELD=VALUE (repeatable), e.g. reward.max_feedback=200."
 CONNECT_HELP = "Zenoh endpoint to connect to, e.g. tcp/10.0.0.5:7447 (repeatable)."
@@ -18,6 +19,17 @@ MODE_HELP = (
     " reaches every role through the router or peer it connects to), else peer."
 )
 ZCONF_HELP = "A Zenoh JSON5 config file applied first (TLS, credentials, access control)."
+HTTP_HELP = "Serve the labelling page (oracle.backend=human) on HOST:PORT; loopback unless --http-public."
+HTTP_TOKEN_HELP = "Token the page asks for (open it as /?token=...); required with --http-public."
+HTTP_PUBLIC_HELP = "Allow a --http address beyond loopback (needs a token of 16+ characters)."
+
+
+def web_settings(address: str, token: str | None, public: bool) -> WebSettings:
+    """The labelling page's address, checked: loopback, or --http-public with a token."""
+    try:
+        return WebSettings.parse(address, token, public)
+    except WebError as err:
+        fail(str(err))
 
 
 def fail(message: str, code: int = 2) -> NoReturn:

@@ -11,16 +11,20 @@ import typer
 import zenoh
 
 from zenpref.common import wire
-from zenpref.common.config import ConfigError, ExperimentConfig
+from zenpref.common.config import ORACLE_BACKENDS, ConfigError, ExperimentConfig
 from zenpref.common.presets import load_config
 from zenpref.common.zenoh_config import BusSettings, zenoh_config
 from zenpref.runtime.cli_common import (
     CONNECT_HELP,
+    HTTP_HELP,
+    HTTP_PUBLIC_HELP,
+    HTTP_TOKEN_HELP,
     LISTEN_HELP,
     MODE_HELP,
     ZCONF_HELP,
     bus_settings,
     fail,
+    web_settings,
 )
 from zenpref.runtime.roles import run_role, setup_logging
 from zenpref.runtime.topology import RoleSpec, thread_budget
@@ -121,7 +125,12 @@ def reward(
 def oracle(
     run: str = RunName,
     config: Path = ConfigFile,
-    backend: str = typer.Option("scripted", help="scripted"),
+    backend: str = typer.Option(
+        None, help=f"{' or '.join(ORACLE_BACKENDS)} (default: the run's oracle.backend; must match it)."
+    ),
+    http: str = typer.Option("127.0.0.1:8080", help=HTTP_HELP),
+    http_token: str = typer.Option(None, envvar="ZENPREF_HTTP_TOKEN", help=HTTP_TOKEN_HELP),
+    http_public: bool = typer.Option(False, "--http-public", help=HTTP_PUBLIC_HELP),
     connect: list[str] = Connect,
     listen: list[str] = Listen,
     mode: str = Mode,
@@ -129,12 +138,21 @@ def oracle(
     secure: Path = SecureOpt,
     run_dir: Path = CheckpointDir,
 ) -> None:
-    """Start the oracle of a run: answers preference queries (scripted teacher)."""
-    if backend != "scripted":
-        fail(f"unknown oracle backend {backend!r}; available: scripted")
+    """Start the oracle of a run: the scripted teacher, or a labelling page for people."""
+    if backend is not None and backend not in ORACLE_BACKENDS:
+        fail(f"unknown oracle backend {backend!r}; available: {', '.join(ORACLE_BACKENDS)}")
+    web = web_settings(http, http_token, http_public)
     settings = bus_settings(connect, listen, mode, zenoh_config_file, secure, "oracle")
     cfg = resolve_config(settings, run, config)
-    _start("oracle", "oracle", cfg, settings, _dir(run_dir), backend=backend)
+    if backend is not None and backend != cfg.oracle.backend:
+        # The actors record physics states for clips only when the run says a person labels.
+        fail(
+            f"--backend {backend} but run {cfg.name} has oracle.backend={cfg.oracle.backend}: start the "
+            f"run with --oracle {backend} (or --set oracle.backend={backend})"
+        )
+    if cfg.oracle.backend == "human":
+        typer.echo(f"labelling page: http://{web.host}:{web.port}/")
+    _start("oracle", "oracle", cfg, settings, _dir(run_dir), http=web)
 
 
 def actor(

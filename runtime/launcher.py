@@ -24,6 +24,7 @@ from zenpref.common.bus import Bus, Every
 from zenpref.common.config import ExperimentConfig, from_dict
 from zenpref.common.security import Secure
 from zenpref.common.zenoh_config import BusSettings, free_port
+from zenpref.oracle.web_settings import WebSettings
 from zenpref.runtime.recorder import Recorder
 from zenpref.runtime.roles import role_process_main
 from zenpref.runtime.topology import RoleSpec, topology
@@ -118,6 +119,7 @@ def launch(
     on_tick: Callable[[LaunchResult, dict[str, mp.Process]], None] | None = None,
     resume: bool = False,
     secure_dir: str | Path | None = None,
+    http: WebSettings | None = None,
 ) -> LaunchResult:
     """Run `cfg` in `run_dir` (new and empty; or, with `resume`, a killed run's directory,
     whose roles go on from their checkpoints)."""
@@ -160,7 +162,7 @@ def launch(
         bus.ready()
         supervisor = Supervisor(
             lambda spec: _spawn(ctx, spec, config_json, child_settings, run_dir),
-            topology(cfg, actors),
+            topology(cfg, actors, http),
             result,
             cfg.reliability.max_restarts,
             cfg.reliability.restart_backoff_s,

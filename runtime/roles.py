@@ -39,7 +39,7 @@ def run_role(spec: RoleSpec, cfg: ExperimentConfig, settings: BusSettings, run_d
     elif spec.role == "oracle":
         from zenpref.oracle.service import run_oracle
 
-        run_oracle(cfg, settings, backend=spec.backend, run_dir=run_dir)
+        run_oracle(cfg, settings, run_dir=run_dir, web=spec.http)
     elif spec.role == "actor":
         from zenpref.actors.service import run_actor
 

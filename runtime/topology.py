@@ -6,6 +6,7 @@ import os
 from dataclasses import dataclass
 
 from zenpref.common.config import ExperimentConfig
+from zenpref.oracle.web_settings import WebSettings
 
 ROLES = ("learner", "reward", "oracle", "actor")
 
@@ -16,7 +17,7 @@ class RoleSpec:
     instance: str
     threads: int = 1
     evaluator: bool = False
-    backend: str = "scripted"  # the oracle's
+    http: WebSettings | None = None  # the oracle's labelling page (oracle.backend=human)
 
 
 def thread_budget(cfg: ExperimentConfig, role: str, cpus: int | None = None) -> int:
@@ -34,17 +35,18 @@ def thread_budget(cfg: ExperimentConfig, role: str, cpus: int | None = None) -> 
     return 1
 
 
-def topology(cfg: ExperimentConfig, actors: int) -> list[RoleSpec]:
+def topology(cfg: ExperimentConfig, actors: int, http: WebSettings | None = None) -> list[RoleSpec]:
     """The role instances of a run: learner, (reward service and oracle), `actors` actors.
 
     actor-0 also runs the evaluation episodes. sac-gt has no reward service or oracle.
+    `http` is where a human oracle serves its labelling page.
     """
     if actors < 1:
         raise ValueError("a run needs at least one actor")
     roles = [RoleSpec("learner", "learner", thread_budget(cfg, "learner"))]
     if cfg.uses_reward_model:
         roles.append(RoleSpec("reward", "reward", thread_budget(cfg, "reward")))
-        roles.append(RoleSpec("oracle", "oracle", 1))
+        roles.append(RoleSpec("oracle", "oracle", 1, http=http))
     roles += [
         RoleSpec("actor", f"actor-{i}", thread_budget(cfg, "actor"), evaluator=i == 0) for i in range(actors)
     ]

@@ -42,10 +42,23 @@ def bad_files(tmp: Path) -> dict[str, Path]:
         ["run", "--resume", "no/such/dir"],
         ["actor", "--id", "bad id with spaces", "--config", "CONFIG"],
         ["sweep", "--preset", "smoke", "--methods", "ours,nope"],
+        # The labelling page: a person's oracle needs a MuJoCo task, and stays on loopback
+        # unless told otherwise, with a token.
+        ["run", "--oracle", "human"],  # the default preset is Gym's Pendulum: nothing to render
+        ["run", "--oracle", "nobody"],
+        ["run", "--http", "0.0.0.0:8080"],
+        ["run", "--http", "0.0.0.0:8080", "--http-public"],
+        ["run", "--http", "0.0.0.0:8080", "--http-public", "--http-token", "short"],
+        ["run", "--http", "no-port"],
+        ["oracle", "--backend", "human", "--config", "SCRIPTED"],
+        ["oracle", "--backend", "crowd", "--config", "SCRIPTED"],
     ],
 )
 def test_a_bad_cli_value_is_one_clear_error(args, tmp_path):
-    args = [str(bad_files(tmp_path)["unknown key"]) if a == "CONFIG" else a for a in args]
+    scripted = tmp_path / "scripted.json"
+    scripted.write_text(json.dumps({"env": {"task": "dmc:cartpole-swingup"}}))
+    swap = {"CONFIG": str(bad_files(tmp_path)["unknown key"]), "SCRIPTED": str(scripted)}
+    args = [swap.get(a, a) for a in args]
     result = zenpref(*args, cwd=tmp_path)
     assert result.returncode == 2, result.stdout + result.stderr
     assert "Traceback" not in result.stderr + result.stdout

@@ -1,0 +1,131 @@
+"""Who labels what: the queue of queries waiting for people, with leases so none is shown twice.
+
+A query goes to `labels_per_query` distinct people (1 unless asked for more). While one person
+has it on screen it is leased to them and offered to nobody else; a lease that runs out (the
+person left) puts it back. Pure bookkeeping: the clock is injected, no I/O.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import OrderedDict
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from zenpref.common.types import Answer, Query
+
+CHOICES = ("left", "right", "equal", "skip")
+# The left clip is the query's first segment: labels as the losses take them (types.py).
+CHOICE_LABELS: dict[str, float | None] = {"left": 0.0, "right": 1.0, "equal": 0.5, "skip": None}
+
+
+class QueueError(ValueError):
+    """A label the queue cannot take (unknown query, not leased to this person, done already)."""
+
+
+@dataclass
+class Vote:
+    labeller: str
+    label: float | None
+    at: float
+
+
+@dataclass
+class Waiting:
+    query: Query
+    votes: dict[str, Vote] = field(default_factory=dict)
+    leases: dict[str, float] = field(default_factory=dict)  # labeller -> lease end
+
+
+def combine(query_id: str, votes: list[Vote]) -> Answer:
+    """One answer from everyone's votes: the mean of their labels (skips abstain); a skip if
+    all skipped. The teacher names every person, the time is the last vote's."""
+    labels = [v.label for v in votes if v.label is not None]
+    label = float(np.mean(labels)) if labels else None
+    who = "+".join(sorted(v.labeller for v in votes))
+    return Answer(query_id, label, f"human:{who}", max(v.at for v in votes))
+
+
+class LabelQueue:
+    def __init__(self, labels_per_query: int, lease_s: float, clock: Callable[[], float] = time.time) -> None:
+        self.labels_per_query, self.lease_s, self.clock = labels_per_query, lease_s, clock
+        self.waiting: OrderedDict[str, Waiting] = OrderedDict()  # oldest first
+
+    def add(self, query: Query, votes: list[Vote] = ()) -> bool:
+        """Queue a query (with votes already given, after a restart); False if queued already."""
+        if query.query_id in self.waiting:
+            return False
+        self.waiting[query.query_id] = Waiting(query, {v.labeller: v for v in votes})
+        return True
+
+    def remove(self, query_id: str) -> None:
+        self.waiting.pop(query_id, None)
+
+    def __contains__(self, query_id: str) -> bool:
+        return query_id in self.waiting
+
+    def __len__(self) -> int:
+        return len(self.waiting)
+
+    def _live_leases(self, item: Waiting, now: float) -> dict[str, float]:
+        item.leases = {who: until for who, until in item.leases.items() if until > now}
+        return item.leases
+
+    def next_for(self, labeller: str, usable: Callable[[Query], bool] = lambda _q: True) -> Query | None:
+        """The query to show `labeller`: the one they already hold, else the oldest nobody
+        else holds that they have not voted on. Leases it to them."""
+        now = self.clock()
+        for item in self.waiting.values():
+            if labeller in self._live_leases(item, now) and usable(item.query):
+                item.leases[labeller] = now + self.lease_s
+                return item.query
+        for item in self.waiting.values():
+            if labeller in item.votes or not usable(item.query):
+                continue
+            if len(item.votes) + len(self._live_leases(item, now)) >= self.labels_per_query:
+                continue
+            item.leases[labeller] = now + self.lease_s
+            return item.query
+        return None
+
+    def give(
+        self, query_id: str, labeller: str, choice: str, commit: Callable[[Vote], object] = lambda _v: None
+    ) -> tuple[Vote, Answer | None]:
+        """Take `labeller`'s vote; returns it, and the query's answer once enough people voted.
+
+        `commit` (the durable journal) runs once the vote is valid and before the queue changes,
+        so a vote that failed to commit is not counted either."""
+        if choice not in CHOICE_LABELS:
+            raise QueueError(f"choice {choice!r} is not one of {', '.join(CHOICES)}")
+        item = self.waiting.get(query_id)
+        if item is None:
+            raise QueueError(f"query {query_id} is not waiting for a label (answered, or never asked)")
+        if labeller in item.votes:
+            raise QueueError(f"{labeller} has labelled query {query_id} already")
+        if labeller not in item.leases and len(item.votes) + len(self._live_leases(item, self.clock())) >= (
+            self.labels_per_query
+        ):
+            raise QueueError(f"query {query_id} is with someone else")
+        vote = Vote(labeller, CHOICE_LABELS[choice], self.clock())
+        commit(vote)
+        item.votes[labeller] = vote
+        item.leases.pop(labeller, None)
+        if len(item.votes) < self.labels_per_query:
+            return vote, None
+        del self.waiting[query_id]
+        return vote, combine(query_id, list(item.votes.values()))
+
+    def view(self) -> list[dict]:
+        """The queue as the progress page shows it, oldest first."""
+        now = self.clock()
+        return [
+            {
+                "id": item.query.query_id,
+                "round": item.query.round,
+                "votes": len(item.votes),
+                "with": sorted(self._live_leases(item, now)),
+            }
+            for item in self.waiting.values()
+        ]

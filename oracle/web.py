@@ -1,0 +1,205 @@
+"""The labelling page's HTTP server: the page, the next query, its clips, votes, progress.
+
+Binds to loopback unless told otherwise; beyond loopback it needs a token, given once as
+`?token=` (then kept in a cookie) or as `Authorization: Bearer`. Votes must come as JSON with
+an `X-Zenpref` header, which a page of another site cannot send without a CORS preflight this
+server never answers: a site the labeller visits cannot vote on their behalf.
+"""
+
+from __future__ import annotations
+
+import hmac
+import json
+import logging
+import re
+import threading
+from concurrent.futures import TimeoutError as FutureTimeout
+from http import HTTPStatus
+from http.cookies import SimpleCookie
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from importlib import resources
+from urllib.parse import parse_qs, urlparse
+
+from zenpref.common.types import Query
+from zenpref.oracle.clips import ClipRenderer, RenderError
+from zenpref.oracle.human import HumanBackend
+from zenpref.oracle.label_queue import QueueError
+from zenpref.oracle.web_settings import WebSettings
+
+log = logging.getLogger("zenpref.oracle.web")
+
+LABELLER = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.@-]{0,39}$")
+CLIP_WAIT_S = 120.0
+PREFETCH = 3  # queries ahead whose clips are rendered before anyone asks
+MAX_BODY = 4096
+# The page loads nothing from elsewhere; its script and style are inline.
+PAGE_POLICY = "default-src 'self'; img-src blob:; style-src 'unsafe-inline'; script-src 'unsafe-inline'"
+
+
+class LabellingServer:
+    """The page of one run, served from a thread; `close` stops it."""
+
+    def __init__(
+        self, settings: WebSettings, backend: HumanBackend, clips: ClipRenderer, budget: int, about: dict
+    ) -> None:
+        self.settings, self.backend, self.clips, self.budget = settings, backend, clips, budget
+        self.about = about  # run name, task, method: shown in the page's header
+        self.rejected = 0
+        page = resources.files("zenpref.oracle").joinpath("static/label.html").read_bytes()
+        handler = _handler(self, page)
+        self.httpd = ThreadingHTTPServer((settings.host, settings.port), handler)
+        self.httpd.daemon_threads = True
+        self.port = self.httpd.server_address[1]
+        self._thread = threading.Thread(target=self.httpd.serve_forever, name="labelling-page", daemon=True)
+        self._thread.start()
+        log.info("labelling page on http://%s:%d/", settings.host, self.port)
+
+    def close(self) -> None:
+        self.httpd.shutdown()
+        self.httpd.server_close()
+
+    # --- what the handler calls ---------------------------------------------------------------------
+    def next_query(self, labeller: str) -> dict:
+        query = self.backend.next_for(labeller)
+        for ahead in ([query] if query else []) + self.backend.upcoming(PREFETCH):
+            self._render(ahead)
+        if query is None:
+            return {"query": None}
+        frames = query.judged_window()[1] - query.judged_window()[0]
+        return {
+            "query": {
+                "id": query.query_id,
+                "round": query.round,
+                "left": {"episode": query.first.episode_id, "start": query.first.start},
+                "right": {"episode": query.second.episode_id, "start": query.second.start},
+                "clip": self.clips.layout(frames).as_dict(),
+            }
+        }
+
+    def _render(self, query: Query) -> None:
+        physics = self.backend.physics(query)
+        if physics is not None:
+            for side, states in zip(("left", "right"), physics, strict=True):
+                self.clips.clip(query.query_id, side, states)
+
+    def clip(self, query_id: str, side: str) -> bytes:
+        query = next((q for q in self.backend.upcoming(10**9) if q.query_id == query_id), None)
+        if query is None or side not in ("left", "right"):
+            raise KeyError(query_id)
+        physics = self.backend.physics(query)
+        if physics is None:
+            raise KeyError(query_id)
+        states = physics[0] if side == "left" else physics[1]
+        return self.clips.clip(query_id, side, states).result(CLIP_WAIT_S)
+
+    def vote(self, body: dict) -> dict:
+        query_id, labeller, choice = body.get("id"), body.get("who"), body.get("choice")
+        if not isinstance(query_id, str) or not isinstance(choice, str):
+            raise QueueError("a vote needs id and choice")
+        check_labeller(labeller)
+        vote = self.backend.give(query_id, labeller, choice)
+        return {"saved": True, "id": query_id, "who": labeller, "label": vote.label, "at": vote.at}
+
+    def metrics(self) -> dict:
+        return {"oracle/http_port": self.port, "oracle/http_rejected": self.rejected,
+                "oracle/clips_rendered": self.clips.rendered}  # fmt: skip
+
+    def progress(self) -> dict:
+        return self.backend.progress(self.budget) | {"clips_rendered": self.clips.rendered, "run": self.about}
+
+
+def check_labeller(name: object) -> str:
+    if not isinstance(name, str) or not LABELLER.match(name):
+        raise QueueError("give a name: 1-40 letters, digits, or _ . @ - (starting with a letter or digit)")
+    return name
+
+
+def _handler(server: LabellingServer, page: bytes) -> type[BaseHTTPRequestHandler]:
+    token = server.settings.token
+
+    class Handler(BaseHTTPRequestHandler):
+        server_version = "zenpref"
+
+        def log_message(self, format: str, *args: object) -> None:  # noqa: A002 - the base's name
+            log.debug("%s " + format, self.address_string(), *args)
+
+        # --- plumbing ---
+        def _send(self, status: int, body: bytes, kind: str, extra: dict[str, str] | None = None) -> None:
+            self.send_response(status)
+            self.send_header("Content-Type", kind)
+            self.send_header("Content-Length", str(len(body)))
+            self.send_header("Cache-Control", "no-store")
+            self.send_header("X-Content-Type-Options", "nosniff")
+            for key, value in (extra or {}).items():
+                self.send_header(key, value)
+            self.end_headers()
+            self.wfile.write(body)
+
+        def _json(self, status: int, data: dict) -> None:
+            self._send(status, json.dumps(data).encode(), "application/json")
+
+        def _error(self, status: int, message: str) -> None:
+            server.rejected += 1
+            self._json(status, {"error": message})
+
+        def _authorised(self, query: dict[str, list[str]]) -> bool:
+            if token is None:
+                return True
+            given = query.get("token", [None])[0]
+            header = self.headers.get("Authorization", "")
+            if given is None and header.startswith("Bearer "):
+                given = header[len("Bearer ") :]
+            if given is None:
+                cookie = SimpleCookie(self.headers.get("Cookie", ""))
+                given = cookie["zenpref_token"].value if "zenpref_token" in cookie else None
+            return given is not None and hmac.compare_digest(given.encode(), token.encode())
+
+        # --- routes ---
+        def do_GET(self) -> None:  # noqa: N802 - http.server's name
+            url = urlparse(self.path)
+            query = parse_qs(url.query)
+            if not self._authorised(query):
+                return self._error(HTTPStatus.UNAUTHORIZED, "a token is needed: open the link with ?token=")
+            try:
+                if url.path in ("/", "/index.html"):
+                    extra = {"Content-Security-Policy": PAGE_POLICY}
+                    if token is not None and "token" in query:
+                        extra["Set-Cookie"] = f"zenpref_token={token}; HttpOnly; SameSite=Strict; Path=/"
+                    return self._send(HTTPStatus.OK, page, "text/html; charset=utf-8", extra)
+                if url.path == "/api/next":
+                    who = check_labeller(query.get("who", [None])[0])
+                    return self._json(HTTPStatus.OK, server.next_query(who))
+                if url.path == "/api/clip":
+                    jpeg = server.clip(query.get("id", [""])[0], query.get("side", [""])[0])
+                    return self._send(HTTPStatus.OK, jpeg, "image/jpeg")
+                if url.path == "/api/progress":
+                    return self._json(HTTPStatus.OK, server.progress())
+            except QueueError as err:
+                return self._error(HTTPStatus.BAD_REQUEST, str(err))
+            except KeyError:
+                return self._error(HTTPStatus.NOT_FOUND, "no such query waiting for a label")
+            except (RenderError, FutureTimeout) as err:
+                return self._error(HTTPStatus.SERVICE_UNAVAILABLE, f"clip not rendered: {err}")
+            return self._error(HTTPStatus.NOT_FOUND, f"no page {url.path}")
+
+        def do_POST(self) -> None:  # noqa: N802 - http.server's name
+            url = urlparse(self.path)
+            if not self._authorised(parse_qs(url.query)):
+                return self._error(HTTPStatus.UNAUTHORIZED, "a token is needed")
+            if url.path != "/api/label":
+                return self._error(HTTPStatus.NOT_FOUND, f"no page {url.path}")
+            kind = self.headers.get("Content-Type", "")
+            if self.headers.get("X-Zenpref") != "1" or not kind.startswith("application/json"):
+                return self._error(HTTPStatus.FORBIDDEN, "votes come from the page (JSON, X-Zenpref)")
+            length = int(self.headers.get("Content-Length") or 0)
+            if not 0 < length <= MAX_BODY:
+                return self._error(HTTPStatus.BAD_REQUEST, "a vote is a small JSON object")
+            try:
+                body = json.loads(self.rfile.read(length))
+                if not isinstance(body, dict):
+                    raise QueueError("a vote is a JSON object")
+                return self._json(HTTPStatus.OK, server.vote(body))
+            except (QueueError, json.JSONDecodeError, UnicodeDecodeError) as err:
+                return self._error(HTTPStatus.CONFLICT if isinstance(err, QueueError) else 400, str(err))
+
+    return Handler
