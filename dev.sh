@@ -20,6 +20,29 @@ ensure_venv() {
     echo "$want" >"$stamp"
 }
 
+# Debian packages: Mesa's EGL for offscreen MuJoCo rendering (the human oracle's clips), and
+# for the tests Chromium with its driver (the labelling page's browser test).
+RENDER_DEBS="libegl1 libgl1-mesa-dri"
+TEST_DEBS="chromium chromium-driver"
+
+ensure_debs() {
+    local missing=() pkg
+    for pkg in "$@"; do
+        dpkg-query -W -f='${Status}' "$pkg" 2>/dev/null | grep -q "install ok installed" || missing+=("$pkg")
+    done
+    [ ${#missing[@]} -eq 0 ] && return
+    local sudo=""
+    if [ "$(id -u)" -ne 0 ]; then
+        if command -v sudo >/dev/null; then sudo="sudo"; else
+            echo "dev.sh: please install the Debian packages: ${missing[*]}" >&2
+            return
+        fi
+    fi
+    echo "dev.sh: installing Debian packages: ${missing[*]}" >&2
+    $sudo apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq --no-install-recommends "${missing[@]}" >/dev/null
+}
+
 cmd=${1:-}
 [ $# -gt 0 ] && shift
 case "$cmd" in
@@ -28,6 +51,8 @@ case "$cmd" in
         exec .venv/bin/zenpref run "$@"
         ;;
     test)
+        # shellcheck disable=SC2086
+        ensure_debs $RENDER_DEBS $TEST_DEBS
         ensure_venv
         .venv/bin/ruff check .
         exec .venv/bin/python -m pytest "$@"
