@@ -30,6 +30,15 @@ def answer(query_id: str, label: float | None = 1.0) -> Answer:
     return Answer(query_id, label, "human:alice", 123.0)
 
 
+def round_a_person_queues(core: RewardCore, env_steps: int) -> list:
+    """A round whose every query the oracle reports pending (a person has it queued)."""
+    asked = core.make_queries(core.queries_due(env_steps))
+    for q in asked:
+        assert core.defer(q.query_id)
+    core.finish_round()
+    return asked
+
+
 def test_a_round_a_person_has_queued_closes_at_once_without_a_version(tmp_path):
     core = core_with_episodes(tmp_path)
     asked = core.make_queries(core.queries_due(60))
@@ -44,10 +53,7 @@ def test_a_round_a_person_has_queued_closes_at_once_without_a_version(tmp_path):
 
 def test_late_answers_count_when_they_come_and_train_without_waiting_for_a_round(tmp_path):
     core = core_with_episodes(tmp_path)
-    asked = core.make_queries(core.queries_due(60))
-    for q in asked:
-        core.defer(q.query_id)
-    core.finish_round()
+    asked = round_a_person_queues(core, 60)
     for q in asked[:2]:
         assert core.record(answer(q.query_id))
     assert core.record(answer(asked[2].query_id, None))  # a skip: counted, not trained on
@@ -64,18 +70,11 @@ def test_late_answers_count_when_they_come_and_train_without_waiting_for_a_round
 
 def test_the_queue_holds_one_round_and_the_budget_counts_only_what_was_answered(tmp_path):
     core = core_with_episodes(tmp_path)
-    first = core.make_queries(core.queries_due(60))
-    for q in first:
-        core.defer(q.query_id)
-    core.finish_round()
+    first = round_a_person_queues(core, 60)
     for q in first[:4]:
         core.record(answer(q.query_id))
     # The next round asks only what tops the person's queue back up to one round.
-    second = core.make_queries(core.queries_due(60 + 100))
-    assert len(second) == 4 and len(core.open_queries()) == 6
-    for q in second:
-        core.defer(q.query_id)
-    core.finish_round()
+    assert len(round_a_person_queues(core, 60 + 100)) == 4 and len(core.open_queries()) == 6
     assert core.schedule.rounds == 2 and core.schedule.used == 4 and core.version == 1
     # A round while the queue is full asks nothing, and still closes (the learner goes on).
     assert core.make_queries(core.queries_due(60 + 200)) == [] and core.in_round
@@ -87,10 +86,7 @@ def test_the_queue_holds_one_round_and_the_budget_counts_only_what_was_answered(
 
 def test_queued_queries_survive_a_reward_service_restart(tmp_path):
     core = core_with_episodes(tmp_path)
-    asked = core.make_queries(core.queries_due(60))
-    for q in asked:
-        core.defer(q.query_id)
-    core.finish_round()
+    asked = round_a_person_queues(core, 60)
     core.record(answer(asked[0].query_id))
     state = core.state_dict()
     core.store.close()
