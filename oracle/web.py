@@ -3,7 +3,9 @@
 Binds to loopback unless told otherwise; beyond loopback it needs a token, given once as
 `?token=` (then kept in a cookie) or as `Authorization: Bearer`. Votes must come as JSON with
 an `X-Zenpref` header, which a page of another site cannot send without a CORS preflight this
-server never answers: a site the labeller visits cannot vote on their behalf.
+server never answers: a site the labeller visits cannot vote on their behalf. On loopback
+without a token, requests must name a loopback host, so that a site whose DNS name is
+rebound to 127.0.0.1 cannot read or vote either.
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ LABELLER = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.@-]{0,39}$")
 CLIP_WAIT_S = 120.0
 PREFETCH = 3  # queries ahead whose clips are rendered before anyone asks
 MAX_BODY = 4096
+LOOPBACK_NAMES = ("localhost", "127.0.0.1", "::1")
 # The page loads nothing from elsewhere; its script and style are inline.
 PAGE_POLICY = "default-src 'self'; img-src blob:; style-src 'unsafe-inline'; script-src 'unsafe-inline'"
 
@@ -144,7 +147,8 @@ def _handler(server: LabellingServer, page: bytes) -> type[BaseHTTPRequestHandle
 
         def _authorised(self, query: dict[str, list[str]]) -> bool:
             if token is None:
-                return True
+                host = urlparse(f"//{self.headers.get('Host', '')}").hostname or ""
+                return host in LOOPBACK_NAMES
             given = query.get("token", [None])[0]
             header = self.headers.get("Authorization", "")
             if given is None and header.startswith("Bearer "):
@@ -159,7 +163,8 @@ def _handler(server: LabellingServer, page: bytes) -> type[BaseHTTPRequestHandle
             url = urlparse(self.path)
             query = parse_qs(url.query)
             if not self._authorised(query):
-                return self._error(HTTPStatus.UNAUTHORIZED, "a token is needed: open the link with ?token=")
+                return self._error(HTTPStatus.UNAUTHORIZED, "a token is needed (open the link with ?token=), "
+                                   "or, without one, a loopback host name")  # fmt: skip
             try:
                 if url.path in ("/", "/index.html"):
                     extra = {"Content-Security-Policy": PAGE_POLICY}

@@ -71,6 +71,16 @@ def body(driver, name):
     return driver.execute_script(f"return document.body.dataset.{name}")
 
 
+def query_of_a_second_person(port):
+    other = chromium()
+    try:
+        other.get(f"http://127.0.0.1:{port}/?who=second-labeller")
+        wait_for(lambda: body(other, "state") == "ready", 120, "the second person's query", 0.1)
+        return body(other, "query")
+    finally:
+        other.quit()
+
+
 def test_a_person_labels_five_queries_with_the_keyboard_and_a_new_reward_version_follows(tmp_path):
     from selenium.webdriver.common.keys import Keys
 
@@ -108,6 +118,10 @@ def test_a_person_labels_five_queries_with_the_keyboard_and_a_new_reward_version
             )
             query_id = body(driver, "query")
             seen.append(query_id)
+            if index == 0:
+                # A second person at the same time is shown another query.
+                seen_by_other = query_of_a_second_person(port)
+                assert seen_by_other != query_id
             if index == len(KEYS) - 1:
                 # Both clips play: the canvases are not blank, and differ from frame to frame.
                 frames = driver.execute_script(
@@ -117,6 +131,7 @@ def test_a_person_labels_five_queries_with_the_keyboard_and_a_new_reward_version
             driver.find_element("tag name", "body").send_keys(getattr(Keys, key))
             wait_for(lambda i=index: body(driver, "saved") == str(i + 1), 30, f"vote {index + 1} saved", 0.1)
         assert len(set(seen)) == 5, "a query was shown twice"
+        assert seen_by_other not in seen, "the second person's query was shown to the first too"
 
         # They landed in labels.sqlite (via the reward service), as the scripted oracle's do.
         def stored():

@@ -96,6 +96,10 @@ def test_votes_are_taken_once_from_the_person_holding_the_query_and_bad_ones_are
     status, saved = page.vote(alice, "alice", "right")
     assert status == 200 and saved["saved"] and saved["label"] == 1.0
     assert page.vote(alice, "alice", "left")[0] == 409  # answered: not taken twice
+    # A site whose name was rebound to 127.0.0.1 is not a loopback host name: refused.
+    assert page.vote(page.get("/api/next?who=carol")["query"]["id"], "carol", "left",
+                     Host="evil.example:80")[0] == 401  # fmt: skip
+    assert page.request("/api/progress", headers={"Host": "evil.example"})[0] == 401
     progress = page.get("/api/progress")
     assert progress["answered"] == 1 and progress["labellers"] == {"alice": 1}
     assert progress["budget_left"] == 9 and alice not in [q["id"] for q in progress["queue"]]
