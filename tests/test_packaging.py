@@ -51,3 +51,14 @@ def test_console_script_is_installed():
     exe = Path(sys.executable).parent / "zenpref"
     out = subprocess.run([str(exe), "--help"], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0 and "run" in out.stdout
+
+
+def test_a_built_wheel_carries_the_labelling_page(tmp_path):
+    import zipfile
+
+    build = [sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation"]
+    out = subprocess.run([*build, "-w", tmp_path, "."], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    (wheel,) = tmp_path.glob("zenpref-*.whl")
+    names = zipfile.ZipFile(wheel).namelist()
+    assert "zenpref/oracle/static/label.html" in names and "zenpref/oracle/web.py" in names
