@@ -184,6 +184,9 @@ class OracleConfig:
     clip_height: int = 240
     clip_fps: float = 20.0
     """Playback speed of both clips of a query (the same for both, whatever the task's rate)."""
+    clip_stride: int = 1
+    """Render every k-th step of a segment: k times less rendering (Meta-World's frames cost
+    ~120 ms each here, `zenpref bench clips`), k times fewer frames to judge from."""
     clip_camera: str = ""
     """Camera to render from (a name or an index); empty: the task's default view."""
 
@@ -369,6 +372,7 @@ def validate(cfg: ExperimentConfig) -> ExperimentConfig:
         "oracle.clip_width": cfg.oracle.clip_width,
         "oracle.clip_height": cfg.oracle.clip_height,
         "oracle.clip_fps": cfg.oracle.clip_fps,
+        "oracle.clip_stride": cfg.oracle.clip_stride,
     }
     problems += [f"{k} must be positive, got {v}" for k, v in positive.items() if v <= 0]
     if cfg.schedule.seed_steps < 0 or cfg.schedule.unsup_steps < 0:

@@ -101,7 +101,9 @@ class ClipRenderer:
         self._thread = threading.Thread(target=self._work, name="clip-renderer", daemon=True)
         self._thread.start()
 
-    def layout(self, frames: int) -> ClipLayout:
+    def layout(self, steps: int) -> ClipLayout:
+        """The sprite sheet of a `steps`-long segment: every clip_stride-th step is a frame."""
+        frames = len(range(0, steps, self.cfg.clip_stride))
         return ClipLayout(frames, min(COLUMNS, frames), self.cfg.clip_width, self.cfg.clip_height,
                           self.cfg.clip_fps)  # fmt: skip
 
@@ -120,7 +122,7 @@ class ClipRenderer:
             future = self._cache[key] = Future()
             while len(self._cache) > 2 * CACHE_QUERIES:
                 self._cache.popitem(last=False)
-        self._jobs.put((query_id, side, states, future))
+        self._jobs.put((query_id, side, states[:: self.cfg.clip_stride], future))
         return future
 
     def close(self) -> None:

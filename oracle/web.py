@@ -68,14 +68,14 @@ class LabellingServer:
             self._render(ahead)
         if query is None:
             return {"query": None}
-        frames = query.judged_window()[1] - query.judged_window()[0]
+        lo, hi = query.judged_window()
         return {
             "query": {
                 "id": query.query_id,
                 "round": query.round,
                 "left": {"episode": query.first.episode_id, "start": query.first.start},
                 "right": {"episode": query.second.episode_id, "start": query.second.start},
-                "clip": self.clips.layout(frames).as_dict(),
+                "clip": self.clips.layout(hi - lo).as_dict(),
             }
         }
 

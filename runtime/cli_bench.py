@@ -66,6 +66,22 @@ def _emit(result: dict, as_json: bool) -> None:
             typer.echo(f"{key}: {value}")
 
 
+@bench_app.command("clips")
+def clips(
+    tasks: list[str] = typer.Option(
+        ["dmc:cartpole-swingup", "dmc:quadruped-walk", "metaworld:sweep-into"], "--task", help="Repeatable."
+    ),
+    frames: int = typer.Option(50, help="Frames per clip (the judged segment length)."),
+    width: int = typer.Option(320),
+    height: int = typer.Option(240),
+    json_out: bool = typer.Option(False, "--json", help="Print JSON instead of a table."),
+) -> None:
+    """The labelling page's clips: ms per frame to render from a state and to encode, per task."""
+    from zenpref.bench.clips import measure
+
+    print_rows(measure(tasks, frames, width, height), json_out)
+
+
 @bench_app.command("learner")
 def learner(
     preset: str = PresetOpt,

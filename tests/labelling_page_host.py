@@ -39,7 +39,8 @@ def queries(episodes: list[str]) -> list[Query]:
 def main() -> None:
     run_dir = Path(sys.argv[1])
     token = sys.argv[2] if len(sys.argv) > 2 else None
-    env, cfg = EnvConfig(task=TASK), OracleConfig(backend="human", clip_width=160, clip_height=120)
+    env = EnvConfig(task=TASK)
+    cfg = OracleConfig(backend="human", clip_width=160, clip_height=120, clip_stride=2)
     actor = ActorCore("a", env, ActorConfig(chunk_steps=100), SACConfig(hidden=16, depth=1), seed=0,
                       record_physics=True)  # fmt: skip
     journal = VoteJournal(run_dir / "votes.sqlite")

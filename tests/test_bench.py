@@ -5,7 +5,7 @@ import dataclasses
 
 import pytest
 
-from zenpref.bench import actor, learner, reward, transport
+from zenpref.bench import actor, clips, learner, reward, transport
 from zenpref.common.policy import SquashedGaussianActor
 from zenpref.common.presets import resolve
 from zenpref.common.weights import module_arrays
@@ -47,3 +47,10 @@ def test_transport_bench_ingests_without_gaps_and_times_weights():
     assert ingest["steps"] > 0 and ingest["seq_gaps"] == 0 and ingest["rejected"] == 0
     weights = transport.broadcast_latency(2, policy, rounds=3)
     assert weights["median_ms"] > 0
+
+
+def test_clips_bench_renders_in_a_child_process_and_reports_each_part():
+    (row,) = clips.measure(["dmc:cartpole-swingup"], frames=4, width=64, height=48)
+    assert "error" not in row, row
+    assert row["gl"] in ("egl", "osmesa") and row["size"] == "64x48" and row["sheet_kb"] > 0
+    assert row["render_ms_per_frame"] > 0 and row["query_ready_s"] > 0

@@ -66,14 +66,14 @@ def test_two_people_see_different_queries_with_both_clips_rendered_alike(page):
     assert alice["id"] != bob["id"]
     assert page.get("/api/next?who=alice")["query"]["id"] == alice["id"]  # a reload: the same
     layout = alice["clip"]
-    assert layout["frames"] == 12 and layout["fps"] > 0
+    assert layout["frames"] == 6 and layout["fps"] > 0  # 12 judged steps, every 2nd rendered
     sheets = []
     for side in ("left", "right"):
         status, jpeg, headers = page.request(f"/api/clip?id={alice['id']}&side={side}")
         assert status == 200 and headers["Content-Type"] == "image/jpeg"
         sheet = Image.open(io.BytesIO(jpeg))
         # Both clips: the same frame size, the same grid (the page plays them frame for frame).
-        assert sheet.size == (layout["columns"] * layout["width"], 2 * layout["height"])
+        assert sheet.size == (layout["columns"] * layout["width"], layout["height"]) == (6 * 160, 120)
         sheets.append(sheet.convert("L"))
     assert sheets[0].getextrema()[1] > sheets[0].getextrema()[0], "a blank clip"
     assert sheets[0].tobytes() != sheets[1].tobytes(), "both sides show the same segment"
