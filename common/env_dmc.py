@@ -59,3 +59,6 @@ class DmControlEnv:
 
     def close(self) -> None:
         self._env.close()
+        # Frees the GL context a render made, on the thread that made it current; left to
+        # dm_control's atexit hook it is freed from the main thread, which EGL refuses.
+        self._env.physics.free()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import logging
 from collections import OrderedDict
 from collections.abc import Callable
@@ -71,7 +72,8 @@ def run_oracle(
         tracker_state = {k: (dict(v) if isinstance(v, dict) else v) for k, v in vars(tracker).items()}
         checkpoints.save({"core": core.state_dict(), "answered": answered, "tracker": tracker_state})
 
-    with Bus(settings, cfg.name, "oracle", "oracle") as bus:
+    # The page (and its GL context) goes down however the loop ends, a Ctrl-C included.
+    with Bus(settings, cfg.name, "oracle", "oracle") as bus, page or contextlib.nullcontext():
         inbox = bus.inbox(bus.keys.traj_all, lambda p: wire.decode_trajectory(p, spec.obs_dim, spec.act_dim))
         queryable = bus.session.declare_queryable(bus.keys.oracle, zenoh.handlers.FifoChannel(256))
         # Reward recovery needs the truth, so it is measured here: each new reward model is
@@ -94,7 +96,7 @@ def run_oracle(
                 except ValueError as err:
                     bus.rejections.add("truth", str(err))
 
-        log.info("oracle up: %s teacher", cfg.oracle.teacher)
+        log.info("oracle up: %s", core.name)
         while not bus.stop_requested:
             take_in()
             query = queryable.try_recv()
@@ -134,9 +136,6 @@ def run_oracle(
                     },
                 )
         queryable.undeclare()
-        if page is not None:
-            page.close()
-            page.clips.close()
         if checkpoints.path is not None:
             checkpoint()
         log.info("oracle stopping: %s", bus.stop_reason)

@@ -58,8 +58,16 @@ class LabellingServer:
         log.info("labelling page on http://%s:%d/", settings.host, self.port)
 
     def close(self) -> None:
+        """Stop serving, then the renderer (which releases its GL context on its own thread)."""
         self.httpd.shutdown()
         self.httpd.server_close()
+        self.clips.close()
+
+    def __enter__(self) -> LabellingServer:
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self.close()
 
     # --- what the handler calls ---------------------------------------------------------------------
     def next_query(self, labeller: str) -> dict:
