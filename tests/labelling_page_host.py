@@ -2,7 +2,7 @@
 real cartpole episodes from an actor that records physics, four queries about them, the real
 HumanBackend, clip renderer and web server. Prints {"port": ...} when it serves.
 
-    python -m tests.labelling_page_host DIR [TOKEN]
+    python -m tests.labelling_page_host DIR [TOKEN|-] [QUERIES]
 """
 
 from __future__ import annotations
@@ -29,16 +29,17 @@ TASK = "dmc:cartpole-swingup"
 SEGMENT = 12
 
 
-def queries(episodes: list[str]) -> list[Query]:
+def queries(episodes: list[str], count: int) -> list[Query]:
     return [
-        Query(f"q{i}", 0, SegmentRef(episodes[0], 100 * i, SEGMENT), SegmentRef(episodes[1], 50 * i, SEGMENT))
-        for i in range(4)
+        Query(f"q{i}", 0, SegmentRef(episodes[0], 40 * i, SEGMENT), SegmentRef(episodes[1], 20 * i, SEGMENT))
+        for i in range(count)
     ]
 
 
 def main() -> None:
     run_dir = Path(sys.argv[1])
-    token = sys.argv[2] if len(sys.argv) > 2 else None
+    token = sys.argv[2] if len(sys.argv) > 2 and sys.argv[2] != "-" else None
+    count = int(sys.argv[3]) if len(sys.argv) > 3 else 4
     env = EnvConfig(task=TASK)
     cfg = OracleConfig(backend="human", clip_width=160, clip_height=120, clip_stride=2)
     actor = ActorCore("a", env, ActorConfig(chunk_steps=100), SACConfig(hidden=16, depth=1), seed=0,
@@ -51,7 +52,7 @@ def main() -> None:
             backend.observe(chunk)
             if chunk.experience.ends_episode:
                 episodes.append(chunk.experience.episode_id)
-    asked = queries(episodes)
+    asked = queries(episodes, count)
     backend.answer(asked)  # queued, as when the reward service first asks
     clips = ClipRenderer(env, cfg)
     clips.check()

@@ -8,6 +8,7 @@ import subprocess
 import sys
 import urllib.error
 import urllib.request
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
@@ -22,8 +23,8 @@ TOKEN = "a-token-of-enough-length"
 class Page:
     """One host process serving the page; `get`/`vote` speak HTTP to it."""
 
-    def __init__(self, run_dir: Path, token: str | None = None) -> None:
-        args = [sys.executable, "-m", "tests.labelling_page_host", str(run_dir)] + ([token] if token else [])
+    def __init__(self, run_dir: Path, token: str | None = None, queries: int = 4) -> None:
+        args = [sys.executable, "-m", "tests.labelling_page_host", str(run_dir), token or "-", str(queries)]
         self.proc = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.PIPE, text=True)
         line = self.proc.stdout.readline()
         assert line, "the page host did not start"
@@ -104,6 +105,31 @@ def test_votes_are_taken_once_from_the_person_holding_the_query_and_bad_ones_are
     assert progress["answered"] == 1 and progress["labellers"] == {"alice": 1}
     assert progress["budget_left"] == 9 and alice not in [q["id"] for q in progress["queue"]]
     assert page.get("/api/next?who=alice")["query"]["id"] != alice
+
+
+def test_four_people_labelling_as_fast_as_they_can_never_get_or_answer_a_query_twice(tmp_path):
+    page = Page(tmp_path, queries=20)
+    votes: dict[str, list[str]] = {}
+
+    def person(name: str) -> None:
+        mine = votes.setdefault(name, [])
+        while (query := page.get(f"/api/next?who={name}")["query"]) is not None:
+            status, saved = page.vote(query["id"], name, "left")
+            assert status == 200, saved
+            mine.append(query["id"])
+
+    try:
+        with ThreadPoolExecutor(4) as pool:
+            for future in [pool.submit(person, f"p{i}") for i in range(4)]:
+                future.result()
+        answered = [q for mine in votes.values() for q in mine]
+        assert sorted(answered) == sorted(f"q{i}" for i in range(20)), "a query twice, or one lost"
+        assert sum(1 for mine in votes.values() if mine) >= 2, "one person took every query"
+        progress = page.get("/api/progress")
+        assert progress["answered"] == 20 and progress["queue"] == []
+        assert progress["labellers"] == {name: len(mine) for name, mine in votes.items() if mine}
+    finally:
+        page.kill()
 
 
 def test_a_vote_acknowledged_before_the_oracle_is_killed_is_answered_after_it_restarts(tmp_path):
