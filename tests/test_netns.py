@@ -50,31 +50,29 @@ def two_hosts():
             sh("ip", "netns", "del", ns, check=False)
 
 
+def zenpref_on(host: str, *args: str) -> subprocess.Popen:
+    """`zenpref ARGS` on one of the two hosts (inside its namespace), output captured."""
+    return subprocess.Popen(
+        ["ip", "netns", "exec", host, ZENPREF, *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )
+
+
 def test_a_remote_actor_joins_a_running_experiment_by_name(two_hosts, tmp_path):
     ns_a, ns_b, address = two_hosts
     endpoint = f"tcp/{address}:7447"
     run_dir = tmp_path / "run"
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     run_cmd = ["run", "--preset", "smoke", "--method", "pebble", "--steps", "10000"]
     run_cmd += ["--name", "netns-test", "--listen", endpoint, "--run-dir", str(run_dir)]
-    run = subprocess.Popen(
-        ["ip", "netns", "exec", ns_a, ZENPREF, *run_cmd, "--timeout", "300"],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-        env=env,
-    )
+    run = zenpref_on(ns_a, *run_cmd, "--timeout", "300")
     remote = None
     try:
         time.sleep(3)
         actor_cmd = ["actor", "--connect", endpoint, "--run", "netns-test", "--id", "remote-1"]
-        remote = subprocess.Popen(
-            ["ip", "netns", "exec", ns_b, ZENPREF, *actor_cmd],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            text=True,
-            env=env,
-        )
+        remote = zenpref_on(ns_b, *actor_cmd)
         out, _ = run.communicate(timeout=360)
         assert run.returncode == 0, out
         remote_out, _ = remote.communicate(timeout=60)  # the run's stop reaches it too
@@ -99,13 +97,9 @@ def test_an_actor_whose_link_is_cut_for_20s_reconnects_and_resumes_publishing(tw
     )
     endpoint = f"tcp/{address}:7447"
     run_dir = tmp_path / "run"
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     run_cmd = ["run", "--preset", "smoke", "--method", "sac-gt", "--steps", "12000"]
     run_cmd += ["--name", "partition-test", "--listen", endpoint, "--run-dir", str(run_dir)]
-    run = subprocess.Popen(
-        ["ip", "netns", "exec", ns_a, ZENPREF, *run_cmd, "--timeout", "400"],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
-    )  # fmt: skip
+    run = zenpref_on(ns_a, *run_cmd, "--timeout", "400")
     remote = None
 
     def remote_steps() -> int:
@@ -117,10 +111,7 @@ def test_an_actor_whose_link_is_cut_for_20s_reconnects_and_resumes_publishing(tw
     try:
         time.sleep(3)
         actor_cmd = ["actor", "--connect", endpoint, "--run", "partition-test", "--id", "remote-1"]
-        remote = subprocess.Popen(
-            ["ip", "netns", "exec", ns_b, ZENPREF, *actor_cmd],
-            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
-        )  # fmt: skip
+        remote = zenpref_on(ns_b, *actor_cmd)
         deadline = time.monotonic() + 120
         while remote_steps() < 500 and time.monotonic() < deadline:
             time.sleep(1)
