@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from zenpref.common.envs import EnvSpec, StepResult, rescale_action
+from zenpref.common.envs import EnvSpec, StepResult, camera_choice, rescale_action
 
 
 def flatten_observation(observation: dict) -> np.ndarray:
@@ -54,8 +54,7 @@ class DmControlEnv:
         physics = self._env.physics
         with physics.reset_context():  # runs mj_forward on exit, so positions are consistent
             physics.set_state(np.asarray(state, dtype=np.float64))
-        camera_id: int | str = int(camera) if camera.lstrip("-").isdigit() else (camera or 0)
-        return np.asarray(physics.render(height, width, camera_id=camera_id))
+        return np.asarray(physics.render(height, width, camera_id=camera_choice(camera, 0)))
 
     def close(self) -> None:
         self._env.close()

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from zenpref.common.envs import EnvSpec, StepResult, rescale_action
+from zenpref.common.envs import EnvSpec, StepResult, camera_choice, rescale_action
 
 
 class MetaWorldEnv:
@@ -81,9 +81,8 @@ class MetaWorldEnv:
         if getattr(self, "_renderer", None) is None or self._renderer_size != (width, height):
             self._renderer = mujoco.Renderer(model, height, width)
             self._renderer_size = (width, height)
-        # corner2 sees the whole table; a number picks a camera by index, -1 the free camera.
-        named = int(camera) if camera.lstrip("-").isdigit() else camera or "corner2"
-        self._renderer.update_scene(data, camera=named)
+        # corner2 sees the whole table.
+        self._renderer.update_scene(data, camera=camera_choice(camera, "corner2"))
         # Meta-World's cameras are mounted upside down (its own renderer flips them too).
         return self._renderer.render()[::-1].copy()
 

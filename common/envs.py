@@ -61,6 +61,14 @@ def rescale_action(action: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.
     return low + (unit + 1.0) * 0.5 * (high - low)
 
 
+def camera_choice(camera: str, default: int | str) -> int | str:
+    """A camera as MuJoCo takes it: an index ("-1": the free camera), a name, or `default`
+    (the task's own view) when empty."""
+    if camera.lstrip("-").isdigit():
+        return int(camera)
+    return camera or default
+
+
 def parse_task(task: str) -> tuple[str, str]:
     family, sep, name = task.partition(":")
     if not sep or family not in FAMILIES or not name:

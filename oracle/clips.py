@@ -78,15 +78,6 @@ class ClipLayout:
     height: int
     fps: float
 
-    def as_dict(self) -> dict:
-        return {
-            "frames": self.frames,
-            "columns": self.columns,
-            "width": self.width,
-            "height": self.height,
-            "fps": self.fps,
-        }
-
 
 class ClipRenderer:
     """Renders on its own thread; `clip` returns a future so the web threads can wait on it."""
@@ -137,8 +128,13 @@ class ClipRenderer:
             env.reset()
             if not hasattr(env, "render_state") or env.physics_state() is None:
                 raise RenderError(f"{self.env_cfg.task} has no MuJoCo physics to render")
-            env.render_state(env.physics_state(), self.cfg.clip_width, self.cfg.clip_height,
-                             self.cfg.clip_camera)  # fmt: skip
+
+            cfg = self.cfg
+
+            def render(state: np.ndarray) -> np.ndarray:
+                return env.render_state(state, cfg.clip_width, cfg.clip_height, cfg.clip_camera)
+
+            render(env.physics_state())
         except Exception as err:  # noqa: BLE001 - any failure here means no clips at all
             error = err if isinstance(err, RenderError) else RenderError(
                 f"offscreen rendering failed with MUJOCO_GL={os.environ.get('MUJOCO_GL')}: {err} "
@@ -156,13 +152,7 @@ class ClipRenderer:
             if future.done():
                 continue
             try:
-                frames = np.stack(
-                    [
-                        env.render_state(s, self.cfg.clip_width, self.cfg.clip_height, self.cfg.clip_camera)
-                        for s in states
-                    ]
-                )
-                future.set_result(sprite_sheet(frames))
+                future.set_result(sprite_sheet(np.stack([render(state) for state in states])))
                 self.rendered += 1
             except Exception as err:  # noqa: BLE001 - one bad clip must not end the renderer
                 log.warning("clip %s/%s failed: %s", query_id, side, err)

@@ -24,7 +24,6 @@ from zenpref.oracle.label_queue import LabelQueue, Vote, combine
 class HumanBackend:
     def __init__(self, cfg: OracleConfig, episode_length: int, seed: int, journal: VoteJournal) -> None:
         self.name = "human"
-        self.cfg = cfg
         # Truth (with physics), held-out answers and recovery metrics: the scripted core's.
         self.scripted = OracleCore(OracleConfig(teacher="oracle", truth_episodes=cfg.truth_episodes),
                                    episode_length, seed)  # fmt: skip
@@ -52,7 +51,7 @@ class HumanBackend:
         """Answers people have given; unknown segments are missing; the rest wait in the queue."""
         with self.lock:
             heldout = [q for q in queries if q.purpose == "heldout"]
-            answers, missing = self.scripted.answer(heldout) if heldout else ([], [])
+            answers, missing = self.scripted.answer(heldout)
             for query in queries:
                 if query.purpose == "heldout":
                     continue
@@ -99,6 +98,12 @@ class HumanBackend:
     def next_for(self, labeller: str) -> Query | None:
         with self.lock:
             return self.queue.next_for(labeller, usable=self.showable)
+
+    def queued(self, query_id: str) -> Query | None:
+        """The query if it is waiting in the queue (for someone's label)."""
+        with self.lock:
+            item = self.queue.waiting.get(query_id)
+            return None if item is None else item.query
 
     def upcoming(self, count: int) -> list[Query]:
         with self.lock:

@@ -10,11 +10,13 @@ rebound to 127.0.0.1 cannot read or vote either.
 
 from __future__ import annotations
 
+import dataclasses
 import hmac
 import json
 import logging
 import re
 import threading
+from concurrent.futures import Future
 from concurrent.futures import TimeoutError as FutureTimeout
 from http import HTTPStatus
 from http.cookies import SimpleCookie
@@ -83,25 +85,24 @@ class LabellingServer:
                 "round": query.round,
                 "left": {"episode": query.first.episode_id, "start": query.first.start},
                 "right": {"episode": query.second.episode_id, "start": query.second.start},
-                "clip": self.clips.layout(hi - lo).as_dict(),
+                "clip": dataclasses.asdict(self.clips.layout(hi - lo)),
             }
         }
 
-    def _render(self, query: Query) -> None:
-        physics = self.backend.physics(query)
-        if physics is not None:
-            for side, states in zip(("left", "right"), physics, strict=True):
-                self.clips.clip(query.query_id, side, states)
-
-    def clip(self, query_id: str, side: str) -> bytes:
-        query = next((q for q in self.backend.upcoming(10**9) if q.query_id == query_id), None)
-        if query is None or side not in ("left", "right"):
-            raise KeyError(query_id)
+    def _render(self, query: Query) -> dict[str, Future]:
+        """Both clips of a query, rendering (or rendered); none if its physics is gone."""
         physics = self.backend.physics(query)
         if physics is None:
+            return {}
+        return {side: self.clips.clip(query.query_id, side, states)
+                for side, states in zip(("left", "right"), physics, strict=True)}  # fmt: skip
+
+    def clip(self, query_id: str, side: str) -> bytes:
+        query = self.backend.queued(query_id)
+        clips = self._render(query) if query is not None else {}
+        if side not in clips:
             raise KeyError(query_id)
-        states = physics[0] if side == "left" else physics[1]
-        return self.clips.clip(query_id, side, states).result(CLIP_WAIT_S)
+        return clips[side].result(CLIP_WAIT_S)
 
     def vote(self, body: dict) -> dict:
         query_id, labeller, choice = body.get("id"), body.get("who"), body.get("choice")

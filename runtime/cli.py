@@ -12,10 +12,10 @@ from zenpref.common.config import METHODS, ConfigError, ExperimentConfig
 from zenpref.common.presets import PRESETS, resolve
 from zenpref.runtime import cli_bench, cli_results, cli_roles
 from zenpref.runtime.cli_common import (
-    HTTP_HELP,
-    HTTP_PUBLIC_HELP,
-    HTTP_TOKEN_HELP,
     SET_HELP,
+    HttpOpt,
+    HttpPublicOpt,
+    HttpTokenOpt,
     fail,
     web_settings,
 )
@@ -74,9 +74,9 @@ def run(
     oracle: str = typer.Option(
         None, "--oracle", help="Who labels: scripted (the teacher preset) or human (a web page at --http)."
     ),
-    http: str = typer.Option("127.0.0.1:8080", help=HTTP_HELP),
-    http_token: str = typer.Option(None, envvar="ZENPREF_HTTP_TOKEN", help=HTTP_TOKEN_HELP),
-    http_public: bool = typer.Option(False, "--http-public", help=HTTP_PUBLIC_HELP),
+    http: str = HttpOpt,
+    http_token: str = HttpTokenOpt,
+    http_public: bool = HttpPublicOpt,
 ) -> None:
     """Run an experiment: one process per role on this machine, over loopback Zenoh."""
     web = web_settings(http, http_token, http_public)
@@ -105,14 +105,12 @@ def run(
     else:
         cfg = build_config(preset, method, seed, steps, sets, name)
         directory = run_dir or default_run_dir(cfg)
-    if serial and cfg.oracle.backend != "scripted":
-        fail("--serial answers with the scripted teacher; a person labels in a distributed run")
     how = "serial, one process" if serial else f"{actors} actor(s), one process per role"
     how += f", resuming {directory}" if resume is not None else ""
     steps_text = f"{cfg.schedule.total_env_steps:,} env steps"
     typer.echo(f"zenpref: {cfg.method} on {cfg.env.task}, {steps_text}, {how}")
-    if cfg.oracle.backend == "human" and cfg.uses_reward_model:
-        typer.echo(f"labelling page: http://{web.host}:{web.port}/ (the run waits for labels there)")
+    if cfg.oracle.backend == "human" and cfg.uses_reward_model and not serial:
+        typer.echo(f"labelling page: http://{web.host}:{web.port}/ (the run goes on while people label)")
     finished = True
     try:
         if serial:

@@ -19,9 +19,21 @@ MODE_HELP = (
     " reaches every role through the router or peer it connects to), else peer."
 )
 ZCONF_HELP = "A Zenoh JSON5 config file applied first (TLS, credentials, access control)."
-HTTP_HELP = "Serve the labelling page (oracle.backend=human) on HOST:PORT; loopback unless --http-public."
-HTTP_TOKEN_HELP = "Token the page asks for (open it as /?token=...); required with --http-public."
-HTTP_PUBLIC_HELP = "Allow a --http address beyond loopback (needs a token of 16+ characters)."
+# The labelling page's options, shared by `zenpref run` and `zenpref oracle`.
+HttpOpt = typer.Option(
+    "127.0.0.1:8080",
+    "--http",
+    help="Serve the labelling page (oracle.backend=human) on HOST:PORT; loopback unless --http-public.",
+)
+HttpTokenOpt = typer.Option(
+    None,
+    "--http-token",
+    envvar="ZENPREF_HTTP_TOKEN",
+    help="Token the page asks for (open it as /?token=...); required with --http-public.",
+)
+HttpPublicOpt = typer.Option(
+    False, "--http-public", help="Allow a --http address beyond loopback (needs a token of 16+ characters)."
+)
 
 
 def web_settings(address: str, token: str | None, public: bool) -> WebSettings:

@@ -16,12 +16,12 @@ from zenpref.common.presets import load_config
 from zenpref.common.zenoh_config import BusSettings, zenoh_config
 from zenpref.runtime.cli_common import (
     CONNECT_HELP,
-    HTTP_HELP,
-    HTTP_PUBLIC_HELP,
-    HTTP_TOKEN_HELP,
     LISTEN_HELP,
     MODE_HELP,
     ZCONF_HELP,
+    HttpOpt,
+    HttpPublicOpt,
+    HttpTokenOpt,
     bus_settings,
     fail,
     web_settings,
@@ -128,9 +128,9 @@ def oracle(
     backend: str = typer.Option(
         None, help=f"{' or '.join(ORACLE_BACKENDS)} (default: the run's oracle.backend; must match it)."
     ),
-    http: str = typer.Option("127.0.0.1:8080", help=HTTP_HELP),
-    http_token: str = typer.Option(None, envvar="ZENPREF_HTTP_TOKEN", help=HTTP_TOKEN_HELP),
-    http_public: bool = typer.Option(False, "--http-public", help=HTTP_PUBLIC_HELP),
+    http: str = HttpOpt,
+    http_token: str = HttpTokenOpt,
+    http_public: bool = HttpPublicOpt,
     connect: list[str] = Connect,
     listen: list[str] = Listen,
     mode: str = Mode,

@@ -57,6 +57,8 @@ def run_serial(
     run_dir: str | Path,
     progress: Callable[[str], None] | None = None,
 ) -> SerialResult:
+    if cfg.oracle.backend != "scripted":
+        raise ValueError("--serial answers with the scripted teacher; a person labels in a distributed run")
     run_dir = Path(run_dir)
     if run_dir.exists() and any(run_dir.iterdir()):
         raise FileExistsError(f"run directory {run_dir} is not empty; choose a new one")
@@ -72,8 +74,6 @@ def run_serial(
     spec = actor.spec
     learner = LearnerCore(spec, cfg.learner, cfg.schedule, cfg.reward, seed=cfg.seed + 2)
     reward = oracle = store = None
-    if cfg.oracle.backend != "scripted":
-        raise ValueError("the serial driver answers with the scripted teacher: oracle.backend=scripted")
     if cfg.uses_reward_model:
         store = LabelStore(run_dir / "labels.sqlite")
         reward = RewardCore(spec, cfg.reward, cfg.schedule, store, seed=cfg.seed + 3)

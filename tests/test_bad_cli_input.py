@@ -46,6 +46,7 @@ def bad_files(tmp: Path) -> dict[str, Path]:
         # unless told otherwise, with a token.
         ["run", "--oracle", "human"],  # the default preset is Gym's Pendulum: nothing to render
         ["run", "--oracle", "nobody"],
+        ["run", "--serial", "--oracle", "human", "--set", "env.task=dmc:cartpole-swingup"],
         ["run", "--http", "0.0.0.0:8080"],
         ["run", "--http", "0.0.0.0:8080", "--http-public"],
         ["run", "--http", "0.0.0.0:8080", "--http-public", "--http-token", "short"],
