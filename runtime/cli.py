@@ -10,7 +10,7 @@ import typer
 
 from zenpref.common.config import METHODS, ConfigError, ExperimentConfig
 from zenpref.common.presets import PRESETS, resolve
-from zenpref.runtime import cli_bench, cli_results, cli_roles
+from zenpref.runtime import cli_bench, cli_certs, cli_results, cli_roles
 from zenpref.runtime.cli_common import (
     SET_HELP,
     HttpOpt,
@@ -83,10 +83,11 @@ def run(
     if oracle is not None:
         sets = [*sets, f"oracle.backend={oracle}"]
     if secure is not None:
-        from zenpref.common.security import Secure, SecurityError
+        from zenpref.common.security import Secure, SecurityError, actor_names, check_actors
 
-        try:
+        try:  # every local actor speaks as its own identity: refuse before anything starts
             Secure(str(secure), "router").check(router=True)
+            check_actors(secure, actor_names(actors))
         except SecurityError as err:
             fail(str(err))
         if listen is not None and not listen.startswith("tls/"):
@@ -182,23 +183,6 @@ def config(
 
 
 @app.command()
-def certs(
-    out: Path = typer.Argument(..., help="Directory for the CA, certificates, keys and passwords."),
-    hosts: list[str] = typer.Option(
-        ["localhost", "127.0.0.1"], "--host", help="Names and addresses the certificates are valid for."
-    ),
-    days: int = typer.Option(365, min=1),
-) -> None:
-    """Make the secure profile: a CA, and a certificate, key and password per identity."""
-    from zenpref.common.security import make_certs
-
-    if out.exists() and any(out.iterdir()):
-        fail(f"{out} is not empty: certificates are never overwritten")
-    written = make_certs(out, tuple(hosts), days)
-    typer.echo(f"wrote {len(written)} files to {out}; ca-key.pem signs new certificates: keep it elsewhere")
-
-
-@app.command()
 def presets() -> None:
     """List the presets and methods."""
     for preset_name in PRESETS:
@@ -211,6 +195,7 @@ def presets() -> None:
 
 
 cli_roles.register(app)
+cli_certs.register(app)
 cli_results.register(app)
 cli_bench.register(app)
 

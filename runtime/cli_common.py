@@ -54,9 +54,10 @@ def bus_settings(
     listen: list[str],
     mode: str,
     zenoh_config: str | None,
-    secure_dir: Path | None = None,
-    identity: str = "actor",
+    secure_dir: Path | None,
+    identity: str,
 ) -> BusSettings:
+    """The bus options of one role command; under `--secure`, as `identity` (checked here)."""
     if mode == "auto":
         mode = "client" if connect and not listen else "peer"
     if mode not in MODES:

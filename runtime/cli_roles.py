@@ -158,7 +158,9 @@ def oracle(
 def actor(
     run: str = RunName,
     config: Path = ConfigFile,
-    actor_id: str = typer.Option(None, "--id", help="Unique actor id (default: HOST-PID)."),
+    actor_id: str = typer.Option(
+        None, "--id", help="Unique actor id (default: HOST-PID); under --secure also its identity (required)."
+    ),
     envs: int = typer.Option(None, min=1, help="Environments in this actor (default: the config's)."),
     evaluate: bool = typer.Option(False, "--eval", help="Also run the evaluation episodes."),
     connect: list[str] = Connect,
@@ -171,15 +173,18 @@ def actor(
     """Start an actor; with --connect and --run it joins a running experiment from any machine."""
     import dataclasses
 
-    settings = bus_settings(connect, listen, mode, zenoh_config_file, secure, "actor")
-    cfg = resolve_config(settings, run, config)
-    if envs is not None:
-        cfg = dataclasses.replace(cfg, actor=dataclasses.replace(cfg.actor, envs=envs))
+    if secure is not None and actor_id is None:
+        # The router lets an identity publish only its own trajectories: the id is the identity.
+        fail(f"--secure needs --id NAME, the actor's own identity (`zenpref certs add-actor NAME {secure}`)")
     name = actor_id or f"{socket.gethostname()}-{os.getpid()}".replace(".", "-")
     try:
         wire.check_name(name, "actor id")
     except ValueError as err:
         fail(str(err))
+    settings = bus_settings(connect, listen, mode, zenoh_config_file, secure, name)
+    cfg = resolve_config(settings, run, config)
+    if envs is not None:
+        cfg = dataclasses.replace(cfg, actor=dataclasses.replace(cfg.actor, envs=envs))
     _start("actor", name, cfg, settings, _dir(run_dir), evaluator=evaluate)
 
 

@@ -22,7 +22,7 @@ import zenoh
 from zenpref.common import wire
 from zenpref.common.bus import Bus, Every
 from zenpref.common.config import ExperimentConfig, from_dict
-from zenpref.common.security import Secure
+from zenpref.common.security import Secure, check_actors
 from zenpref.common.zenoh_config import BusSettings, free_port
 from zenpref.oracle.web_settings import WebSettings
 from zenpref.runtime.recorder import Recorder
@@ -125,6 +125,11 @@ def launch(
     whose roles go on from their checkpoints)."""
     run_dir = Path(run_dir)
     config_json = cfg.to_json()
+    specs = topology(cfg, actors, http)
+    secure = None if secure_dir is None else Secure(str(secure_dir), "router")
+    if secure is not None:  # before anything is written, so that the same run directory can be retried
+        secure.check(router=True)
+        check_actors(secure.directory, [spec.instance for spec in specs if spec.role == "actor"])
     if resume:
         saved = run_dir / "config.json"
         if not saved.exists():
@@ -136,9 +141,6 @@ def launch(
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "config.json").write_text(config_json)
     say = progress or (lambda _m: None)
-    secure = None if secure_dir is None else Secure(str(secure_dir), "router")
-    if secure is not None:
-        secure.check(router=True)
     scheme = "tls" if secure is not None else "tcp"
     endpoint = listen or f"{scheme}/127.0.0.1:{free_port()}"
     # Under the secure profile every role is a client of this router, so that all traffic
@@ -162,7 +164,7 @@ def launch(
         bus.ready()
         supervisor = Supervisor(
             lambda spec: _spawn(ctx, spec, config_json, child_settings, run_dir),
-            topology(cfg, actors, http),
+            specs,
             result,
             cfg.reliability.max_restarts,
             cfg.reliability.restart_backoff_s,
@@ -218,8 +220,8 @@ def _spawn(
     settings: BusSettings,
     run_dir: Path,
 ) -> mp.Process:
-    if settings.secure is not None:  # each role speaks as its own identity
-        settings = dataclasses.replace(settings, secure=Secure(settings.secure.directory, spec.role))
+    if settings.secure is not None:  # each role, and each actor, speaks as its own identity
+        settings = dataclasses.replace(settings, secure=Secure(settings.secure.directory, identity(spec)))
     proc = ctx.Process(
         target=role_process_main,
         args=(spec, config_json, settings, str(run_dir)),
@@ -228,6 +230,11 @@ def _spawn(
     )
     proc.start()
     return proc
+
+
+def identity(spec: RoleSpec) -> str:
+    """Whose certificate a role instance uses: its role's, or for an actor its own (actor-i)."""
+    return spec.instance if spec.role == "actor" else spec.role
 
 
 def _liveliness(alive: zenoh.Subscriber, result: LaunchResult, say: Callable[[str], None]) -> None:
