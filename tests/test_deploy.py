@@ -1,6 +1,7 @@
 """The deploy files cannot run here (no container engine, no cluster); their zenpref command
 lines must at least be ones the real CLI accepts."""
 
+import re
 import shlex
 from pathlib import Path
 
@@ -73,6 +74,39 @@ def test_every_deployed_role_uses_the_secure_profile_over_tls():
             endpoints = [args[i + 1] for i, a in enumerate(args) if a in ("--connect", "--listen")]
             assert endpoints and all(e.startswith("tls/") for e in endpoints), (name, endpoints)
     spec = yaml.safe_load((DEPLOY / "docker-compose.yml").read_text())
-    for name, svc in spec["services"].items():  # each container holds its own identity only
-        identity = "router" if name == "router" else svc["command"][0] if name != "evaluator" else "actor"
-        assert all(s == "ca.pem" or s.startswith(identity) or s == "credentials.txt" for s in svc["secrets"])
+    for svc in spec["services"].values():  # each container holds its own identity only
+        extra = {"credentials.txt"} if svc["command"][0] == "router" else set()
+        assert set(svc["secrets"]) == own_files(identity(svc["command"])) | extra, svc["command"]
+
+
+def identity(args: list[str]) -> str:
+    """Whose certificate a deployed command uses: an actor's is its --id, a role's is the role."""
+    return args[args.index("--id") + 1] if args[0] == "actor" else args[0]
+
+
+def own_files(name: str) -> set[str]:
+    return {"ca.pem", f"{name}-cert.pem", f"{name}-key.pem", f"{name}.password"}
+
+
+def k8s_deployments():
+    docs = yaml.safe_load_all((DEPLOY / "k8s" / "zenpref.yaml").read_text())
+    return {doc["metadata"]["name"]: doc for doc in docs if doc and doc["kind"] == "Deployment"}
+
+
+def test_every_deployed_actor_is_its_own_identity_with_its_own_files_only():
+    for commands in (compose_commands(), k8s_commands()):
+        actors = [args for args in commands.values() if args[0] == "actor"]
+        ids = [identity(args) for args in actors]  # an actor without --id fails here
+        assert len(ids) == len(set(ids)) >= 2, ids  # no two actors share an identity
+        # The evaluator is actor-0, as under `zenpref run`: the same identities serve both.
+        assert [identity(args) for args in actors if "--eval" in args] == ["actor-0"]
+    for name, doc in k8s_deployments().items():
+        pod = doc["spec"]["template"]["spec"]
+        args = pod["containers"][0]["args"]
+        certs = next(v for v in pod["volumes"] if v["name"] == "certs")
+        extra = {"credentials.txt"} if args[0] == "router" else set()
+        assert {item["key"] for item in certs["secret"]["items"]} == own_files(identity(args)) | extra, name
+        assert args[0] != "actor" or doc["spec"]["replicas"] == 1, name  # a replica: the same identity twice
+    text = (DEPLOY / "slurm" / "zenpref.sbatch").read_text().replace("\\\n", " ")
+    lines = [line for line in text.splitlines() if re.search(r'(ZENPREF|ZENPREF") actor ', line)]
+    assert len(lines) == 2 and all("--id actor-" in line for line in lines), lines

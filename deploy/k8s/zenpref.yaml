@@ -1,12 +1,17 @@
 # A zenpref run on Kubernetes under the secure profile: a router Service, one pod per
-# singleton role, a scalable actor Deployment. Certificates live in a Secret, never in the
+# singleton role, and one Deployment per actor. Certificates live in a Secret, never in the
 # image, and each pod mounts only its own identity's files:
-#   zenpref certs certs --host zenpref-router
-#   kubectl create secret generic zenpref-certs --from-file=certs/   # then keep ca-key.pem offline
+#   zenpref certs certs --host zenpref-router --actors 3     # actor-0 evaluates; actor-1, actor-2 act
+#   mkdir secret && cp certs/* secret/ && rm secret/ca-key.pem  # the CA's key stays off the cluster
+#   kubectl create secret generic zenpref-certs --from-file=secret/
 #   zenpref config --preset quadruped-walk --method ours > config.json
 #   kubectl create configmap zenpref-config --from-file=config.json
 #   kubectl apply -f deploy/k8s/zenpref.yaml
-#   kubectl scale deployment/zenpref-actor --replicas=16
+# Every actor is its own identity (the router lets actor-i publish on traj/actor-i only), so
+# actors are Deployments of their own, not replicas of one. Another actor:
+# `zenpref certs add-actor actor-3 certs`, update the Secret, copy the zenpref-actor-2
+# Deployment as zenpref-actor-3 (name, --id, items), apply, and
+# `kubectl rollout restart deployment/zenpref-router` (deploy/README.md, Rotation).
 # The learner, reward service and oracle checkpoint to a volume: a pod that restarts resumes.
 apiVersion: v1
 kind: Service
@@ -127,27 +132,46 @@ spec:
       containers:
         - name: evaluator
           image: zenpref:latest
-          args: ["actor", "--config", "/config/config.json", "--id", "evaluator", "--eval", "--connect", "tls/zenpref-router:7447", "--secure", "/certs"]
+          args: ["actor", "--config", "/config/config.json", "--id", "actor-0", "--eval", "--connect", "tls/zenpref-router:7447", "--secure", "/certs"]
           volumeMounts: [{ name: certs, mountPath: /certs, readOnly: true }, { name: config, mountPath: /config }]
       volumes:
-        - { name: certs, secret: { secretName: zenpref-certs, defaultMode: 0400, items: [{ key: ca.pem, path: ca.pem }, { key: actor-cert.pem, path: actor-cert.pem }, { key: actor-key.pem, path: actor-key.pem }, { key: actor.password, path: actor.password }] } }
+        - { name: certs, secret: { secretName: zenpref-certs, defaultMode: 0400, items: [{ key: ca.pem, path: ca.pem }, { key: actor-0-cert.pem, path: actor-0-cert.pem }, { key: actor-0-key.pem, path: actor-0-key.pem }, { key: actor-0.password, path: actor-0.password }] } }
         - { name: config, configMap: { name: zenpref-config } }
 ---
 apiVersion: apps/v1
 kind: Deployment
-metadata: { name: zenpref-actor }
+metadata: { name: zenpref-actor-1 }
 spec:
-  replicas: 4
-  selector: { matchLabels: { app: zenpref-actor } }
+  replicas: 1  # one pod per identity: a second replica would be the same actor twice
+  selector: { matchLabels: { app: zenpref-actor-1 } }
   template:
-    metadata: { labels: { app: zenpref-actor } }
+    metadata: { labels: { app: zenpref-actor-1 } }
     spec:
       containers:
         - name: actor
           image: zenpref:latest
-          args: ["actor", "--config", "/config/config.json", "--connect", "tls/zenpref-router:7447", "--secure", "/certs"]
+          args: ["actor", "--config", "/config/config.json", "--id", "actor-1", "--connect", "tls/zenpref-router:7447", "--secure", "/certs"]
           volumeMounts: [{ name: certs, mountPath: /certs, readOnly: true }, { name: config, mountPath: /config }]
           resources: { requests: { cpu: "1", memory: 2Gi } }
       volumes:
-        - { name: certs, secret: { secretName: zenpref-certs, defaultMode: 0400, items: [{ key: ca.pem, path: ca.pem }, { key: actor-cert.pem, path: actor-cert.pem }, { key: actor-key.pem, path: actor-key.pem }, { key: actor.password, path: actor.password }] } }
+        - { name: certs, secret: { secretName: zenpref-certs, defaultMode: 0400, items: [{ key: ca.pem, path: ca.pem }, { key: actor-1-cert.pem, path: actor-1-cert.pem }, { key: actor-1-key.pem, path: actor-1-key.pem }, { key: actor-1.password, path: actor-1.password }] } }
+        - { name: config, configMap: { name: zenpref-config } }
+---
+apiVersion: apps/v1
+kind: Deployment
+metadata: { name: zenpref-actor-2 }
+spec:
+  replicas: 1  # one pod per identity: a second replica would be the same actor twice
+  selector: { matchLabels: { app: zenpref-actor-2 } }
+  template:
+    metadata: { labels: { app: zenpref-actor-2 } }
+    spec:
+      containers:
+        - name: actor
+          image: zenpref:latest
+          args: ["actor", "--config", "/config/config.json", "--id", "actor-2", "--connect", "tls/zenpref-router:7447", "--secure", "/certs"]
+          volumeMounts: [{ name: certs, mountPath: /certs, readOnly: true }, { name: config, mountPath: /config }]
+          resources: { requests: { cpu: "1", memory: 2Gi } }
+      volumes:
+        - { name: certs, secret: { secretName: zenpref-certs, defaultMode: 0400, items: [{ key: ca.pem, path: ca.pem }, { key: actor-2-cert.pem, path: actor-2-cert.pem }, { key: actor-2-key.pem, path: actor-2-key.pem }, { key: actor-2.password, path: actor-2.password }] } }
         - { name: config, configMap: { name: zenpref-config } }
