@@ -13,6 +13,9 @@ import typing
 from dataclasses import dataclass, field
 from typing import Any
 
+# People who may vote on one query: the votes one answer carries on the wire (wire.MAX_VOTES).
+MAX_PEOPLE_PER_QUERY = 20
+
 METHODS = ("sac-gt", "pebble", "triplet", "ad", "ours", "surf")
 QUERY_SCHEMES = (
     "uniform",
@@ -348,8 +351,11 @@ def validate(cfg: ExperimentConfig) -> ExperimentConfig:
             f"oracle.backend=human shows clips rendered from MuJoCo physics: {cfg.env.task} has none "
             f"(use a task of {' or '.join(RENDERABLE_FAMILIES)})"
         )
-    if cfg.oracle.human_labels_per_query < 1 or cfg.oracle.human_lease_s <= 0:
-        problems.append("oracle.human_labels_per_query must be >= 1 and oracle.human_lease_s positive")
+    if not 1 <= cfg.oracle.human_labels_per_query <= MAX_PEOPLE_PER_QUERY or cfg.oracle.human_lease_s <= 0:
+        problems.append(
+            f"oracle.human_labels_per_query must be 1..{MAX_PEOPLE_PER_QUERY} "
+            "and oracle.human_lease_s positive"
+        )
     if cfg.reward.partial_train_labels < 1:
         problems.append("reward.partial_train_labels must be >= 1")
     if cfg.learner.reward_source not in ("model", "env"):

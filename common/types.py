@@ -96,13 +96,29 @@ LABEL_FIRST, LABEL_SECOND, LABEL_EQUAL = 0.0, 1.0, 0.5
 
 
 @dataclass(frozen=True)
+class Vote:
+    """One person's vote on a query (`label` None: they skipped it)."""
+
+    labeller: str
+    label: float | None
+    at: float
+
+
+@dataclass(frozen=True)
 class Answer:
-    """The teacher's answer to a query; `label` None means the teacher skipped it."""
+    """The teacher's answer to a query; `label` None means the teacher skipped it.
+
+    `label` is in [0, 1]: 0, 0.5 or 1 from one teacher, or the mean of several people's votes
+    (a soft target for the cross-entropy; its majority side is the preferred segment for the
+    triplet loss and the accuracy). `votes` keeps each person's vote behind it (none for a
+    scripted teacher).
+    """
 
     query_id: str
     label: float | None
     teacher: str
     answered_at: float
+    votes: tuple[Vote, ...] = ()
 
     @property
     def skipped(self) -> bool:

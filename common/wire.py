@@ -17,12 +17,14 @@ from typing import Any
 import msgpack
 import numpy as np
 
+from zenpref.common.config import MAX_PEOPLE_PER_QUERY
 from zenpref.common.types import (
     Answer,
     Experience,
     Query,
     SegmentRef,
     TrajectoryChunk,
+    Vote,
     with_env_reward,
 )
 
@@ -33,6 +35,10 @@ MAX_QUERIES = 100_000
 MAX_CONTROL_BYTES = 64 * 1024
 _NAME = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 _ID = re.compile(r"^[A-Za-z0-9_.:/-]{1,200}$")
+# Who answered: a script's name, or `human:` and the people who voted, joined by '+'.
+_TEACHER = re.compile(r"^[A-Za-z0-9_.:/@+-]{1,1000}$")
+_LABELLER = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.@-]{0,39}$")
+MAX_VOTES = MAX_PEOPLE_PER_QUERY
 
 
 class WireError(ValueError):
@@ -390,18 +396,74 @@ class AnswerBatch:
     answers: list[Answer]
     pending: list[str]  # accepted, not answered yet (a person is looking)
     missing: list[str]  # the oracle has not seen those segments (yet)
+    # Answered, but not an answer the wire carries (check_answer's reason): the oracle keeps
+    # the votes and reports the query here instead of sending it; the reward service keeps
+    # it open and asks again.
+    refused: dict[str, str] = field(default_factory=dict)
+
+
+def check_answer(answer: Answer) -> None:
+    """Raise WireError unless `answer` is one the wire carries: a label in [0, 1] or None, a
+    valid teacher, and votes (if any) whose mean is the label. Both ends call this, so an
+    oracle never sends what the reward service would refuse."""
+    if not _ID.match(answer.query_id):
+        raise WireError("schema", f"answer id {answer.query_id[:40]!r} is not a valid identifier")
+    label = answer.label
+    if label is not None and (
+        isinstance(label, bool) or not isinstance(label, float | int) or not 0.0 <= label <= 1.0
+    ):
+        raise WireError("range", f"label {label!r} is not in [0, 1] or null")
+    if not _TEACHER.match(answer.teacher):
+        raise WireError("schema", f"teacher {answer.teacher[:40]!r} is not a valid name")
+    if not math.isfinite(answer.answered_at):
+        raise WireError("range", "answer time is not finite")
+    if len(answer.votes) > MAX_VOTES:
+        raise WireError("size", f"{len(answer.votes)} votes behind one answer (at most {MAX_VOTES})")
+    for vote in answer.votes:
+        if not _LABELLER.match(vote.labeller):
+            raise WireError("schema", f"labeller {vote.labeller[:40]!r} is not a valid name")
+        if vote.label is not None and vote.label not in (0.0, 0.5, 1.0):
+            raise WireError("range", f"{vote.labeller}'s vote {vote.label!r} is not 0, 0.5, 1 or null")
+        if not math.isfinite(vote.at):
+            raise WireError("range", "vote time is not finite")
+    if len({v.labeller for v in answer.votes}) != len(answer.votes):
+        raise WireError("schema", "two votes by one person")
+    given = [v.label for v in answer.votes if v.label is not None]
+    if answer.votes and (
+        (label is None) != (not given) or (given and abs(float(np.mean(given)) - label) > 1e-6)
+    ):
+        raise WireError("range", f"label {label!r} is not the mean of its votes {given}")
 
 
 def encode_answers(batch: AnswerBatch) -> bytes:
+    for answer in batch.answers:
+        check_answer(answer)
     body = {
         "answers": [
-            {"id": a.query_id, "label": a.label, "teacher": a.teacher, "at": a.answered_at}
+            {
+                "id": a.query_id,
+                "label": a.label,
+                "teacher": a.teacher,
+                "at": a.answered_at,
+                "votes": [{"by": v.labeller, "label": v.label, "at": v.at} for v in a.votes],
+            }
             for a in batch.answers
         ],
         "pending": batch.pending,
         "missing": batch.missing,
+        "refused": batch.refused,
     }
     return _pack("answers", body)
+
+
+def _vote(raw: Any) -> Vote:
+    if not isinstance(raw, dict):
+        raise WireError("schema", "a vote is not a map")
+    label = raw.get("label")
+    if label is not None and (isinstance(label, bool) or not isinstance(label, float | int)):
+        raise WireError("schema", f"vote label {label!r}")
+    at = _field(raw, "at", float | int)
+    return Vote(_field(raw, "by", str), None if label is None else float(label), float(at))
 
 
 def decode_answers(payload: bytes) -> AnswerBatch:
@@ -411,24 +473,30 @@ def decode_answers(payload: bytes) -> AnswerBatch:
         if not isinstance(item, dict):
             raise WireError("schema", "an answer is not a map")
         label = item.get("label")
-        if label is not None and (isinstance(label, bool) or label not in (0.0, 0.5, 1.0)):
-            raise WireError("range", f"label {label!r} is not 0, 0.5, 1 or null")
-        at = _field(item, "at", float | int)
-        answers.append(
-            Answer(
-                _str(item, "id"),
-                None if label is None else float(label),
-                _str(item, "teacher"),
-                float(at),
-            )
+        if label is not None and (isinstance(label, bool) or not isinstance(label, float | int)):
+            raise WireError("range", f"label {label!r} is not a number or null")
+        votes = _field(item, "votes", list)
+        if len(votes) > MAX_VOTES:
+            raise WireError("size", f"{len(votes)} votes behind one answer")
+        answer = Answer(
+            _field(item, "id", str),
+            None if label is None else float(label),
+            _field(item, "teacher", str),
+            float(_field(item, "at", float | int)),
+            tuple(_vote(v) for v in votes),
         )
+        check_answer(answer)
+        answers.append(answer)
     ids = []
     for name in ("pending", "missing"):
         values = _field(msg, name, list)
         if not all(isinstance(v, str) and _ID.match(v) for v in values):
             raise WireError("schema", f"{name} holds a bad id")
         ids.append(values)
-    return AnswerBatch(answers, ids[0], ids[1])
+    refused = _field(msg, "refused", dict)
+    if not all(isinstance(k, str) and _ID.match(k) and isinstance(v, str) for k, v in refused.items()):
+        raise WireError("schema", "refused must map query ids to reasons")
+    return AnswerBatch(answers, ids[0], ids[1], {k: v[:200] for k, v in refused.items()})
 
 
 # --- flow control, metrics, control, config ----------------------------------------------------

@@ -29,6 +29,10 @@ class OracleBackend(Protocol):
     """
 
     name: str
+    # Answers the wire refused to carry (wire.check_answer), by query id, with the reason:
+    # kept by the backend (a person's votes stay in the journal), reported to the reward
+    # service, which keeps the query open and asks again. Filled by the service shell.
+    refused: dict[str, str]
 
     def observe(self, chunk: TrajectoryChunk) -> None: ...
 
@@ -51,6 +55,7 @@ class OracleCore:
     """The scripted teacher as an oracle backend: labels at once from the true rewards."""
 
     def __init__(self, cfg: OracleConfig, episode_length: int, seed: int) -> None:
+        self.refused: dict[str, str] = {}
         self.params: TeacherParams = teacher_params(cfg)
         self.name = f"scripted:{cfg.teacher}"
         self.truth = TruthStore(cfg.truth_episodes)

@@ -24,6 +24,7 @@ from zenpref.oracle.label_queue import LabelQueue, Vote, combine
 class HumanBackend:
     def __init__(self, cfg: OracleConfig, episode_length: int, seed: int, journal: VoteJournal) -> None:
         self.name = "human"
+        self.refused: dict[str, str] = {}
         # Truth (with physics), held-out answers and recovery metrics: the scripted core's.
         self.scripted = OracleCore(OracleConfig(teacher="oracle", truth_episodes=cfg.truth_episodes),
                                    episode_length, seed)  # fmt: skip
@@ -125,6 +126,9 @@ class HumanBackend:
             answered = len(self.done)
             return {
                 "answered": answered,
+                "votes": sum(self.by_labeller.values()),
+                # Answered here but refused on the way to training: kept, asked about again.
+                "refused": dict(self.refused),
                 "labelled": sum(a.label is not None for a in self.done.values()),
                 "budget": budget,
                 "budget_left": max(0, budget - answered),

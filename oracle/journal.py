@@ -11,7 +11,7 @@ import sqlite3
 import threading
 from pathlib import Path
 
-from zenpref.oracle.label_queue import Vote
+from zenpref.common.types import Vote
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS votes (

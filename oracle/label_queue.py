@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from zenpref.common.types import Answer, Query
+from zenpref.common.types import Answer, Query, Vote
 
 CHOICES = ("left", "right", "equal", "skip")
 # The left clip is the query's first segment: labels as the losses take them (types.py).
@@ -26,13 +26,6 @@ class QueueError(ValueError):
 
 
 @dataclass
-class Vote:
-    labeller: str
-    label: float | None
-    at: float
-
-
-@dataclass
 class Waiting:
     query: Query
     votes: dict[str, Vote] = field(default_factory=dict)
@@ -40,12 +33,14 @@ class Waiting:
 
 
 def combine(query_id: str, votes: list[Vote]) -> Answer:
-    """One answer from everyone's votes: the mean of their labels (skips abstain); a skip if
-    all skipped. The teacher names every person, the time is the last vote's."""
+    """One answer from everyone's votes: the mean of their labels (skips abstain), a soft label
+    in [0, 1]; a skip if all skipped. The teacher names every person, the time is the last
+    vote's, and each vote travels with it (labels.sqlite keeps them)."""
     labels = [v.label for v in votes if v.label is not None]
     label = float(np.mean(labels)) if labels else None
-    who = "+".join(sorted(v.labeller for v in votes))
-    return Answer(query_id, label, f"human:{who}", max(v.at for v in votes))
+    ordered = tuple(sorted(votes, key=lambda v: v.labeller))
+    who = "+".join(v.labeller for v in ordered)
+    return Answer(query_id, label, f"human:{who}", max(v.at for v in votes), ordered)
 
 
 class LabelQueue:

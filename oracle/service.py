@@ -113,6 +113,11 @@ def run_oracle(
                     bus.rejections.add("weights", f"reward v{weights.version}: {err}")
                 else:
                     take_in()
+                    if checkpoints.path is not None:
+                        # The reward service checkpointed its bank before publishing this
+                        # version: keeping the truth now means a run resumed from both can
+                        # label every episode that bank holds (else its next round is cut).
+                        checkpoint()
                     fields = core.recovery(model, cfg.reward.segment) | {"reward_version": weights.version}
                     bus.publish_metrics(weights.env_steps, weights.labels, fields)
                     if isinstance(core, HumanBackend):
@@ -130,6 +135,7 @@ def run_oracle(
                     {
                         "oracle/answered": len(answered),
                         "oracle/pending": len(core.pending()),
+                        "oracle/refused_answers": len(core.refused),
                         "oracle/backend": core.name,
                         **(page.metrics() if page else {}),
                         **checkpoints.fields("oracle"),
@@ -159,6 +165,16 @@ def answer_query(
     fresh = [q for q in queries if q.query_id not in answered]
     new_answers, missing = core.answer(fresh) if fresh else ([], [])
     for answer in new_answers:
+        try:
+            wire.check_answer(answer)
+        except wire.WireError as err:
+            # Never dropped: the backend keeps it (a person's votes are in the journal), the
+            # reward service hears why and keeps the query open, and it is asked again.
+            if answer.query_id not in core.refused:
+                log.warning("answer to %s refused by the wire, kept: %s", answer.query_id, err)
+            core.refused[answer.query_id] = str(err)
+            continue
+        core.refused.pop(answer.query_id, None)
         answered[answer.query_id] = answer
     while len(answered) > ANSWER_CACHE:
         answered.popitem(last=False)
@@ -167,5 +183,6 @@ def answer_query(
         answers=[answered[q.query_id] for q in queries if q.query_id in answered],
         pending=[q.query_id for q in queries if q.query_id in waiting],
         missing=[q.query_id for q in missing],
+        refused={q.query_id: core.refused[q.query_id] for q in queries if q.query_id in core.refused},
     )
     query.reply(bus.keys.oracle, wire.encode_answers(batch))

@@ -34,6 +34,7 @@ class PendingQuery:
     query: Query
     first_sa: np.ndarray
     second_sa: np.ndarray
+    asked_at_step: int  # env steps (the learner's count) when its round asked it
 
 
 class RewardCore:
@@ -71,6 +72,7 @@ class RewardCore:
         self.version = 0
         self.labels = 0
         self.round_answered = 0
+        self.round_step = 0  # env step the open round was asked at
         self.untrained = 0  # labels recorded since the last training
         # Held-out pairs: evaluation only (reward recovery); drawn with their own RNG so that
         # having them changes nothing about the training queries.
@@ -88,7 +90,15 @@ class RewardCore:
             self.pairs.add(stored.sa0, stored.sa1, stored.label)
         self.labels = len(stored.label)
         self.schedule.used = stored.queries
-        self.schedule.rounds = self.store.rounds()
+        # A round with answers but not closed was open when the service stopped: it goes on
+        # (asking only what it still lacks) rather than closing short.
+        self.schedule.rounds = self.store.closed_rounds()
+        self.schedule.carried = self.store.answered_in(self.schedule.rounds)
+        if self.schedule.carried and (
+            self.schedule.carried >= self.schedule.per_round or self.schedule.exhausted
+        ):
+            self.store.close_round(self.schedule.rounds, self.schedule.carried)
+            self.schedule.round_done(0)
         heldout = self.store.load("heldout")
         if len(heldout.label):
             self.heldout.add(heldout.sa0, heldout.sa1, heldout.label)
@@ -111,11 +121,13 @@ class RewardCore:
             return 0
         return self.schedule.due(env_steps)
 
-    def make_queries(self, count: int) -> list[Query]:
-        """Open a round of `count` pairs: uniform in the first round, by the configured scheme after."""
+    def make_queries(self, count: int, env_steps: int) -> list[Query]:
+        """Open a round of `count` pairs at env step `env_steps`: uniform in the first round, by
+        the configured scheme after."""
         if count <= 0:
             return []
         self.round_answered = 0
+        self.round_step = env_steps
         self.in_round = True
         # What a slow teacher still has queued counts against the round (and the budget).
         fresh = count - self.deferred_train
@@ -173,7 +185,7 @@ class RewardCore:
                 judge_offset=self._window,
                 judge_length=cfg.segment,
             )
-            self.pending[query.query_id] = PendingQuery(query, sa0[index], sa1[index])
+            self.pending[query.query_id] = PendingQuery(query, sa0[index], sa1[index], self.round_step)
             queries.append(query)
         return queries
 
@@ -193,7 +205,7 @@ class RewardCore:
                 self.cfg.segment,
                 "heldout",
             )
-            self.pending[query.query_id] = PendingQuery(query, sa0[i], sa1[i])
+            self.pending[query.query_id] = PendingQuery(query, sa0[i], sa1[i], self.round_step)
             queries.append(query)
         return queries
 
@@ -209,7 +221,9 @@ class RewardCore:
         if pending is None:
             return False
         purpose = pending.query.purpose
-        if not self.store.add(pending.query, answer, pending.first_sa, pending.second_sa, purpose):
+        if not self.store.add(
+            pending.query, answer, pending.first_sa, pending.second_sa, purpose, pending.asked_at_step
+        ):
             return False
         if purpose == "heldout":
             if answer.label is not None:
@@ -253,6 +267,7 @@ class RewardCore:
         new version) while there is no label at all to train on (a person has not answered)."""
         self.pending.clear()
         self.in_round = False
+        self.store.close_round(self.schedule.rounds, self.schedule.carried + self.round_answered)
         self.schedule.round_done(self.round_answered)
         return self._train() if len(self.pairs) else None
 
@@ -287,6 +302,7 @@ class RewardCore:
             "version": self.version,
             "deferred": self.deferred,
             "untrained": self.untrained,
+            "labels": self.labels,
             "unanswerable": self.unanswerable,
             "heldout_asked": self._heldout_asked,
             "rng": self.rng.bit_generator.state,
@@ -301,7 +317,8 @@ class RewardCore:
         self.version = int(state["version"])
         # Queries a slow teacher had queued: still open (their answers may be waiting).
         self.deferred = dict(state["deferred"])
-        self.untrained = int(state["untrained"])
+        # Labels stored after the checkpoint was taken have not been trained on either.
+        self.untrained = int(state["untrained"]) + max(0, self.labels - int(state.get("labels", self.labels)))
         self.unanswerable = set(state["unanswerable"])
         self._heldout_asked = self._heldout_asked or bool(state["heldout_asked"])
         self.rng.bit_generator.state = state["rng"]

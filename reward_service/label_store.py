@@ -1,7 +1,10 @@
 """Durable labels: every answer is committed to SQLite (WAL, synchronous=FULL) before it counts.
 
 Each row keeps the two segments' data as well as their references, so a restarted reward
-service retrains on every label even after the bank has forgotten those episodes.
+service retrains on every label even after the bank has forgotten those episodes; the env
+step its round was asked at; and, in `votes`, each person's vote behind it (several people
+may answer one query: its label is then their mean). `rounds` records each closed feedback
+round, so that a restart in the middle of a round finishes that round instead of skipping it.
 """
 
 from __future__ import annotations
@@ -13,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from zenpref.common.types import Answer, Query
+from zenpref.common.types import Answer, Query, Vote
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS labels (
@@ -31,7 +34,22 @@ CREATE TABLE IF NOT EXISTS labels (
     purpose      TEXT NOT NULL DEFAULT 'train',  -- 'train' or 'heldout' (never trained on)
     dim          INTEGER NOT NULL,
     first_sa     BLOB NOT NULL,     -- float32 [length, dim]: concat(obs, action)
-    second_sa    BLOB NOT NULL
+    second_sa    BLOB NOT NULL,
+    asked_at_step INTEGER           -- env step (the learner's count) when the query was asked
+);
+CREATE TABLE IF NOT EXISTS votes (
+    query_id     TEXT NOT NULL,
+    labeller     TEXT NOT NULL,
+    label        REAL,              -- NULL: this person skipped
+    answered_at  REAL NOT NULL,
+    PRIMARY KEY (query_id, labeller)
+);
+"""
+_ROUNDS = """
+CREATE TABLE rounds (
+    round        INTEGER PRIMARY KEY,
+    closed_at    REAL NOT NULL,
+    answered     INTEGER NOT NULL   -- training queries answered within the round
 );
 """
 
@@ -55,6 +73,20 @@ class LabelStore:
         self._db.execute("PRAGMA journal_mode=WAL")
         self._db.execute("PRAGMA synchronous=FULL")
         self._db.executescript(_SCHEMA)
+        self._migrate()
+
+    def _migrate(self) -> None:
+        """Files written before the step column and the rounds table: add them. Every round
+        such a file holds answers of had been closed (a restart then skipped the rest)."""
+        columns = {row[1] for row in self._db.execute("PRAGMA table_info(labels)")}
+        if "asked_at_step" not in columns:
+            self._db.execute("ALTER TABLE labels ADD COLUMN asked_at_step INTEGER")
+        if self._db.execute("SELECT 1 FROM sqlite_master WHERE name = 'rounds'").fetchone() is None:
+            self._db.executescript(_ROUNDS)
+            self._db.execute(
+                "INSERT INTO rounds SELECT round, MAX(stored_at), COUNT(*) FROM labels "
+                "WHERE purpose = 'train' GROUP BY round"
+            )
 
     def add(
         self,
@@ -63,33 +95,65 @@ class LabelStore:
         first_sa: np.ndarray,
         second_sa: np.ndarray,
         purpose: str = "train",
+        asked_at_step: int | None = None,
     ) -> bool:
-        """Commit one answer; False if this query was stored already (a duplicate answer)."""
+        """Commit one answer and its votes in one transaction; False if this query was stored
+        already (a duplicate answer)."""
         first_sa = np.ascontiguousarray(first_sa, dtype=np.float32)
         second_sa = np.ascontiguousarray(second_sa, dtype=np.float32)
         if first_sa.shape != second_sa.shape or first_sa.ndim != 2:
             raise ValueError(f"segment shapes {first_sa.shape} and {second_sa.shape} do not pair")
-        cursor = self._db.execute(
-            "INSERT OR IGNORE INTO labels VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?,?,?)",
-            (
-                query.query_id,
-                query.round,
-                query.first.episode_id,
-                query.first.start,
-                query.second.episode_id,
-                query.second.start,
-                first_sa.shape[0],
-                answer.label,
-                answer.teacher,
-                answer.answered_at,
-                time.time(),
-                purpose,
-                first_sa.shape[1],
-                first_sa.tobytes(),
-                second_sa.tobytes(),
-            ),
-        )
-        return cursor.rowcount == 1
+        with self._db:  # one transaction: the label and every vote behind it, or nothing
+            self._db.execute("BEGIN")
+            cursor = self._db.execute(
+                "INSERT OR IGNORE INTO labels VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?)",
+                (
+                    query.query_id,
+                    query.round,
+                    query.first.episode_id,
+                    query.first.start,
+                    query.second.episode_id,
+                    query.second.start,
+                    first_sa.shape[0],
+                    answer.label,
+                    answer.teacher,
+                    answer.answered_at,
+                    time.time(),
+                    purpose,
+                    first_sa.shape[1],
+                    first_sa.tobytes(),
+                    second_sa.tobytes(),
+                    asked_at_step,
+                ),
+            )
+            if cursor.rowcount != 1:
+                return False
+            self._db.executemany(
+                "INSERT INTO votes VALUES (?,?,?,?)",
+                [(query.query_id, v.labeller, v.label, v.at) for v in answer.votes],
+            )
+        return True
+
+    def votes(self, query_id: str) -> list[Vote]:
+        rows = self._db.execute(
+            "SELECT labeller, label, answered_at FROM votes WHERE query_id = ? ORDER BY labeller", (query_id,)
+        ).fetchall()
+        return [Vote(*row) for row in rows]
+
+    def close_round(self, round_: int, answered: int) -> None:
+        """Commit that training round `round_` is over (answered within it: `answered`)."""
+        self._db.execute("INSERT OR REPLACE INTO rounds VALUES (?,?,?)", (round_, time.time(), answered))
+
+    def closed_rounds(self) -> int:
+        """Rounds closed so far; a round with answers beyond them was open at a restart."""
+        return int(self._db.execute("SELECT COUNT(*) FROM rounds").fetchone()[0])
+
+    def answered_in(self, round_: int) -> int:
+        """Training queries answered in round `round_` (skips included)."""
+        row = self._db.execute(
+            "SELECT COUNT(*) FROM labels WHERE purpose = 'train' AND round = ?", (round_,)
+        ).fetchone()
+        return int(row[0])
 
     def count(self, purpose: str = "train") -> tuple[int, int]:
         """(answered queries, of which skipped) for `purpose`."""

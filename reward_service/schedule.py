@@ -11,7 +11,8 @@ class FeedbackSchedule:
 
     The first round comes right after the unsupervised phase; the last one is truncated to
     what is left of the budget. `used` counts answered queries, skips included, as B-Pref's
-    total_feedback does.
+    total_feedback does. `carried` is what the current round had answered before a restart
+    (labels.sqlite keeps it): the reopened round asks only the rest, so it ends whole.
     """
 
     first_at: int
@@ -20,6 +21,7 @@ class FeedbackSchedule:
     budget: int
     used: int = 0
     rounds: int = 0
+    carried: int = 0
 
     @property
     def next_at(self) -> int:
@@ -29,11 +31,12 @@ class FeedbackSchedule:
         """Queries to ask now: 0 when no round is due or the budget is spent."""
         if self.used >= self.budget or env_steps < self.next_at:
             return 0
-        return min(self.per_round, self.budget - self.used)
+        return max(0, min(self.per_round - self.carried, self.budget - self.used))
 
     def round_done(self, answered: int) -> None:
         self.rounds += 1
         self.used += answered
+        self.carried = 0
 
     @property
     def exhausted(self) -> bool:

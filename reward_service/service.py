@@ -58,18 +58,20 @@ def run_reward(cfg: ExperimentConfig, settings: BusSettings, run_dir: str | Path
     core = RewardCore(spec, cfg.reward, cfg.schedule, store, seed=cfg.seed + 3)
     checkpoints = Checkpointer(run_dir, "reward", cfg.to_json())
     saved = checkpoints.load()
+    # The run's env steps are the learner's count (its flow): one count for every role, which
+    # after a resume restarts from the learner's checkpoint, so the steps the actors take
+    # again are not counted twice and rounds come at the configured steps.
     env_steps = 0
     if saved is not None:
         core.load_state_dict(saved["core"])
-        env_steps = saved["env_steps"]
         log.info("resumed from %s: reward v%d, %d labels", checkpoints.path, core.version, core.labels)
     with Bus(settings, cfg.name, "reward", "reward") as bus:
         inbox = bus.inbox(bus.keys.traj_all, lambda p: wire.decode_experience(p, spec.obs_dim, spec.act_dim))
         weights_out = bus.serve_latest(bus.keys.reward_weights)
         feedback_out = bus.serve_latest(bus.keys.feedback)
         oracle = OracleClient(bus)
-        # The learner's flow keeps this service's counters from going back after a restart:
-        # its env-step count (or a due round would never come) and the reward version it holds.
+        # The learner's flow: the run's env-step count, and the reward version it holds (so a
+        # restarted service never republishes a version number already used).
         flow_in = bus.latest(bus.keys.flow, wire.decode_flow)
         published: wire.FeedbackState | None = None
 
@@ -90,6 +92,7 @@ def run_reward(cfg: ExperimentConfig, settings: BusSettings, run_dir: str | Path
         if saved is not None:
             vars(tracker).update(saved["tracker"])
         missing_since: dict[str, float] = {}
+        refused: dict[str, str] = {}  # query id -> why its answer could not be taken
         poll, heartbeat = Every(ORACLE_POLL_S), Every(2.0)
         top_ups = 0
         nonfinite_models = 0
@@ -103,7 +106,7 @@ def run_reward(cfg: ExperimentConfig, settings: BusSettings, run_dir: str | Path
 
         def checkpoint() -> None:
             tracker_state = {k: (dict(v) if isinstance(v, dict) else v) for k, v in vars(tracker).items()}
-            checkpoints.save({"core": core.state_dict(), "env_steps": env_steps, "tracker": tracker_state})
+            checkpoints.save({"core": core.state_dict(), "tracker": tracker_state})
 
         if core.version > 0:
             publish_weights()  # the resumed model, for a learner that has not got it yet
@@ -119,14 +122,12 @@ def run_reward(cfg: ExperimentConfig, settings: BusSettings, run_dir: str | Path
                     core.observe(exp)
                 except BankError as err:
                     bus.rejections.add("bank", str(err))
-                    continue
-                env_steps += exp.length
             if (flow := flow_in.poll()) is not None:
-                env_steps = max(env_steps, flow.received)
+                env_steps = flow.received
                 core.version = max(core.version, flow.reward_version)
 
             if not core.in_round and (count := core.queries_due(env_steps)):
-                asked = core.make_queries(count)
+                asked = core.make_queries(count, env_steps)
                 missing_since.clear()
                 top_ups = 0
                 log.info(
@@ -141,8 +142,16 @@ def run_reward(cfg: ExperimentConfig, settings: BusSettings, run_dir: str | Path
                 for batch in oracle.ask(core.open_queries()):
                     for answer in batch.answers:
                         core.record(answer)
+                        refused.pop(answer.query_id, None)
                     for query_id in batch.pending:
                         core.defer(query_id)  # a person has it queued: the round goes on
+                    for query_id, reason in batch.refused.items():
+                        # Answered, but not as the wire carries answers: the oracle keeps it;
+                        # here it stays open (asked again each poll) and is reported.
+                        core.defer(query_id)
+                        if query_id not in refused:
+                            log.warning("the oracle's answer to %s was refused: %s", query_id, reason)
+                        refused[query_id] = reason
                     dropped = 0
                     for query_id in batch.missing:
                         if now - missing_since.setdefault(query_id, now) > MISSING_TIMEOUT_S:
@@ -199,6 +208,7 @@ def run_reward(cfg: ExperimentConfig, settings: BusSettings, run_dir: str | Path
                         "reward/feedback_used": core.schedule.used,
                         "reward/pending_queries": len(core.pending),
                         "reward/deferred_queries": len(core.deferred),
+                        "reward/refused_answers": len(refused),
                         "reward/bank_episodes": len(core.bank),
                         "reward/seq_gaps": tracker.gaps,
                         "reward/skipped_nonfinite": core.trainer.skipped_nonfinite,

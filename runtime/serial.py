@@ -96,7 +96,7 @@ def run_serial(
 
             stats = None
             if reward is not None and oracle is not None and (count := reward.queries_due(steps)):
-                queries = reward.make_queries(count)
+                queries = reward.make_queries(count, steps)
                 answers, _missing = oracle.answer(queries)
                 for answer in answers:
                     reward.record(answer)

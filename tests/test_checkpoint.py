@@ -98,7 +98,7 @@ def test_a_restored_reward_service_keeps_its_model_bank_version_and_every_label(
     one_round(core, oracle)
     state = through_disk(core.state_dict(), tmp_path)
     # A label committed after the checkpoint (the service died between the two) is kept too.
-    queries = core.make_queries(core.queries_due(10**6))
+    queries = core.make_queries(core.queries_due(10**6), 10**6)
     answers, _ = oracle.answer(queries)
     core.record(answers[0])
     core.store.close()
@@ -119,7 +119,7 @@ def test_a_restored_oracle_answers_a_repeated_query_as_before(tmp_path):
         oracle.observe(chunk(exp, exp.obs[:, 0]))
     twin = OracleCore(teacher, episode_length=60, seed=0)
     twin.load_state_dict(through_disk(oracle.state_dict(), tmp_path))
-    queries = core.make_queries(4)
+    queries = core.make_queries(4, 10**6)
     first, _ = oracle.answer(queries)
     second, missing = twin.answer(queries)
     assert not missing and [a.label for a in first] == [a.label for a in second]

@@ -28,7 +28,7 @@ def fed(tmp_path):
 
 
 def one_round(core, oracle):
-    queries = core.make_queries(core.queries_due(10**6))
+    queries = core.make_queries(core.queries_due(10**6), 10**6)
     answers, missing = oracle.answer(queries)
     assert not missing
     for answer in answers:
@@ -55,7 +55,7 @@ def test_heldout_pairs_are_asked_once_and_never_trained_on_or_counted(tmp_path):
 
 def test_heldout_labels_are_the_true_preference_even_for_a_mistaken_teacher(tmp_path):
     core, oracle = fed(tmp_path)
-    queries = core.make_queries(core.queries_due(10**6))
+    queries = core.make_queries(core.queries_due(10**6), 10**6)
     answers, _ = oracle.answer(queries)
     by_id = {a.query_id: a for a in answers}
     for q in queries:

@@ -3,6 +3,7 @@ checkpoint) and of the whole run (`zenpref run --resume`). Labels acknowledged a
 
 import os
 import signal
+import sqlite3
 import subprocess
 import sys
 import time
@@ -18,6 +19,7 @@ from zenpref.runtime.launcher import launch
 pytestmark = pytest.mark.slow
 ZENPREF = str(Path(sys.executable).parent / "zenpref")
 EVERY = 1000  # checkpoint interval of the learner in these tests, env steps
+WHOLE_EVERY = 1300
 
 
 def labels_in(run_dir: Path) -> int:
@@ -94,7 +96,9 @@ def test_a_run_killed_whole_resumes_from_its_checkpoints(tmp_path):
         "--run-dir",
         str(run_dir),
     ]
-    cmd += ["--set", f"reliability.checkpoint_every_steps={EVERY}", "--name", "kill-all"]
+    # The learner's checkpoints (every 1300 steps) fall between the reward service's (after
+    # each round, every 1000): a resumed learner redoes steps the reward service had counted.
+    cmd += ["--set", f"reliability.checkpoint_every_steps={WHOLE_EVERY}", "--name", "kill-all"]
     proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     deadline = time.monotonic() + 300
     steps: list[int] = []
@@ -115,14 +119,38 @@ def test_a_run_killed_whole_resumes_from_its_checkpoints(tmp_path):
     records = read_metrics(run_dir / "metrics.jsonl")
     after = learner_steps(records)[len(steps) :]
     # Counters go on from the checkpoint: no restart from zero, at most one interval redone.
-    assert after[0] >= steps[-1] - EVERY - 1000, (steps[-1], after[:3])
+    assert after[0] >= steps[-1] - WHOLE_EVERY - 1000, (steps[-1], after[:3])
     assert after[-1] >= 6000
     cfg = resolve("smoke", "pebble", ["schedule.total_env_steps=6000"])
     labels_after = labels_in(run_dir)
+    # One env-step count for the run: no role counts the steps the actors took again twice.
+    most: dict[str, int] = {}
+    for r in records:
+        most[r["role"]] = max(most.get(r["role"], 0), r["env_steps"])
+    assert all(n <= 6000 for n in most.values()), f"env steps counted past the run's: {most}"
+    # Each round was asked at its scheduled step (the barrier holds the actors there; a chunk
+    # per actor may be in flight), and is whole.
+    asked = rounds_asked(run_dir)
+    first, every = cfg.schedule.seed_steps + cfg.schedule.unsup_steps, cfg.reward.num_interact
+    late = {r: (step, first + r * every) for r, (step, _n) in asked.items()
+            if not first + r * every <= step < first + r * every + cfg.actor.chunk_steps}  # fmt: skip
     print(
         f"\nFIGURES kill-all: killed_at_learner_steps={steps[-1]} resumed_at={after[0]} "
-        f"labels_before={labels_before} labels_after={labels_after} final_steps={after[-1]}"
+        f"labels_before={labels_before} labels_after={labels_after} final_steps={after[-1]} "
+        f"max_env_steps_per_role={most} rounds_asked_at={ {r: s for r, (s, _n) in asked.items()} }"
     )
-    # Every label acknowledged before the kill is kept. A round open at the kill, or one
-    # asked about episodes the restarted oracle never saw, may end short of its size.
+    assert not late, f"rounds not asked at their step (asked, scheduled): {late}"
+    # Every label acknowledged before the kill is kept, and every round is whole.
     assert labels_before <= labels_after <= cfg.reward.max_feedback
+    assert all(n == cfg.reward.queries_per_round for _s, n in asked.values()), asked
+    assert full_rounds_only(labels_after, cfg), labels_after
+
+
+def rounds_asked(run_dir: Path) -> dict[int, tuple[int, int]]:
+    """Round -> (the env step its training queries were asked at, the latest if a restart
+    asked the rest of the round later, and how many were answered)."""
+    with sqlite3.connect(f"file:{run_dir / 'labels.sqlite'}?mode=ro", uri=True) as db:
+        rows = db.execute(
+            "SELECT round, MAX(asked_at_step), COUNT(*) FROM labels WHERE purpose = 'train' GROUP BY round"
+        ).fetchall()
+    return {r: (step, n) for r, step, n in rows}

@@ -32,7 +32,7 @@ def answer(query_id: str, label: float | None = 1.0) -> Answer:
 
 def round_a_person_queues(core: RewardCore, env_steps: int) -> list:
     """A round whose every query the oracle reports pending (a person has it queued)."""
-    asked = core.make_queries(core.queries_due(env_steps))
+    asked = core.make_queries(core.queries_due(env_steps), env_steps)
     for q in asked:
         assert core.defer(q.query_id)
     core.finish_round()
@@ -41,7 +41,7 @@ def round_a_person_queues(core: RewardCore, env_steps: int) -> list:
 
 def test_a_round_a_person_has_queued_closes_at_once_without_a_version(tmp_path):
     core = core_with_episodes(tmp_path)
-    asked = core.make_queries(core.queries_due(60))
+    asked = core.make_queries(core.queries_due(60), 60)
     assert len(asked) == 6 and core.in_round
     for q in asked:
         assert core.defer(q.query_id)  # the oracle said: pending, a person will answer
@@ -77,7 +77,7 @@ def test_the_queue_holds_one_round_and_the_budget_counts_only_what_was_answered(
     assert len(round_a_person_queues(core, 60 + 100)) == 4 and len(core.open_queries()) == 6
     assert core.schedule.rounds == 2 and core.schedule.used == 4 and core.version == 1
     # A round while the queue is full asks nothing, and still closes (the learner goes on).
-    assert core.make_queries(core.queries_due(60 + 200)) == [] and core.in_round
+    assert core.make_queries(core.queries_due(60 + 200), 60 + 200) == [] and core.in_round
     core.finish_round()
     assert core.schedule.rounds == 3 and not core.in_round
     # Never more asked than the budget has left: answered + queued <= max_feedback.

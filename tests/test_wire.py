@@ -1,12 +1,14 @@
 """The codec: round trips, and a clear, counted rejection for each kind of bad message."""
 
+from dataclasses import replace
+
 import msgpack
 import numpy as np
 import pytest
 
 from tests.helpers import chunk, experience
 from zenpref.common import wire
-from zenpref.common.types import Answer, Query, SegmentRef
+from zenpref.common.types import Answer, Query, SegmentRef, Vote
 
 OBS, ACT = 3, 2
 
@@ -115,10 +117,28 @@ def test_queries_and_answers_round_trip_and_validate():
         [Answer("r1-0", 1.0, "scripted:oracle", 1.0), Answer("r1-2", None, "t", 2.0)], [], ["r1-1"]
     )
     assert wire.decode_answers(wire.encode_answers(batch)) == batch
-    wrong = tamper(wire.encode_answers(batch), ["answers", 0, "label"], 0.7)
-    with pytest.raises(wire.WireError) as err:
-        wire.decode_answers(wrong)
-    assert err.value.reason == "range"
+    for label in (1.7, -0.1, float("nan")):
+        wrong = tamper(wire.encode_answers(batch), ["answers", 0, "label"], label)
+        with pytest.raises(wire.WireError) as err:
+            wire.decode_answers(wrong)
+        assert err.value.reason == "range"
+
+
+def test_an_answer_of_several_people_is_their_mean_and_carries_each_vote():
+    votes = (Vote("a", 1.0, 3.0), Vote("b", 0.5, 4.0), Vote("c@lab", 1.0, 5.0))
+    answer = Answer("r2-7", 2.5 / 3, "human:a+b+c@lab", 5.0, votes)
+    batch = wire.AnswerBatch([answer], [], [], refused={"r2-8": "range: label 1.5"})
+    assert wire.decode_answers(wire.encode_answers(batch)) == batch
+    # The label must be the mean of the votes it carries, each vote a single person's 0, 0.5 or 1.
+    for path, value in ((["answers", 0, "label"], 0.5), (["answers", 0, "votes", 0, "label"], 0.7)):
+        with pytest.raises(wire.WireError) as err:
+            wire.decode_answers(tamper(wire.encode_answers(batch), path, value))
+        assert err.value.reason == "range"
+    twice = replace(answer, votes=(votes[0], votes[0]), label=1.0)
+    with pytest.raises(wire.WireError, match="two votes"):
+        wire.check_answer(twice)
+    with pytest.raises(wire.WireError, match="votes behind one answer"):
+        wire.check_answer(replace(answer, votes=tuple(Vote(f"p{i}", 1.0, 1.0) for i in range(21)), label=1.0))
 
 
 def test_flow_metrics_control_round_trip():

@@ -1,0 +1,74 @@
+"""A whole `zenpref run` as a subprocess for system tests: start it, wait on it, stop it."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+
+ZENPREF = str(Path(sys.executable).parent / "zenpref")
+
+
+def wait_for(predicate, timeout: float, what: str, step: float = 0.5):
+    """The first truthy value of `predicate()` within `timeout` seconds, else an AssertionError."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(step)
+    raise AssertionError(f"timed out after {timeout}s waiting for {what}")
+
+
+def http_json(url: str, data: dict | None = None, headers: dict | None = None) -> dict | None:
+    """GET (or POST `data` as JSON to) a URL on the labelling page; None if it does not answer."""
+    body = None if data is None else json.dumps(data).encode()
+    if data is not None:
+        headers = {"Content-Type": "application/json", "X-Zenpref": "1"} | (headers or {})
+    request = urllib.request.Request(url, data=body, headers=headers or {})
+    try:
+        with urllib.request.urlopen(request, timeout=60) as response:
+            return json.loads(response.read())
+    except OSError:
+        return None
+
+
+def progress(port: int) -> dict | None:
+    return http_json(f"http://127.0.0.1:{port}/api/progress")
+
+
+class LiveRun:
+    """`zenpref run ARGS` in its own process group, its output in `log_path`."""
+
+    def __init__(self, args: list[str], log_path: Path) -> None:
+        self.log_path = log_path
+        self._log = open(log_path, "w")  # noqa: SIM115 - closed in stop()
+        self.proc = subprocess.Popen(
+            [ZENPREF, "run", *args], stdout=self._log, stderr=subprocess.STDOUT, start_new_session=True
+        )
+
+    def stop(self, timeout: float = 60) -> int:
+        """Ctrl-C (the launcher stops its roles), SIGKILL of the group if that takes too long."""
+        if self.proc.poll() is None:
+            os.kill(self.proc.pid, signal.SIGINT)
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                os.killpg(self.proc.pid, signal.SIGKILL)
+                self.proc.wait()
+        self._log.close()
+        return self.proc.returncode
+
+    def kill_group(self) -> None:
+        """SIGKILL every process of the run at once (a machine losing power)."""
+        os.killpg(self.proc.pid, signal.SIGKILL)
+        self.proc.wait()
+        self._log.close()
+
+    def tail(self, chars: int = 3000) -> str:
+        return self.log_path.read_text()[-chars:]
