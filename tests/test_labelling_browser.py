@@ -5,47 +5,26 @@ loopback, MuJoCo clips rendered offscreen with EGL); only the person is played b
 Set ZENPREF_SCREENSHOT=PATH to keep the screenshot it takes (docs/img/labelling.png).
 """
 
-import json
 import os
 import shutil
 import signal
 import sqlite3
 import subprocess
-import sys
 import time
-import urllib.request
 from pathlib import Path
 
 import pytest
 
+from tests.live_run import ZENPREF, progress, wait_for
 from zenpref.common.metrics import read_metrics
 from zenpref.common.zenoh_config import free_port
 
 pytestmark = pytest.mark.slow
-ZENPREF = str(Path(sys.executable).parent / "zenpref")
 CHROMIUM, CHROMEDRIVER = "/usr/bin/chromium", "/usr/bin/chromedriver"
 WHO = "browser-test"
 # Keys pressed for the five queries, and the labels they must store (left clip = first segment).
 KEYS = [("ARROW_LEFT", 0.0), ("ARROW_RIGHT", 1.0), ("ARROW_DOWN", 0.5), ("ARROW_RIGHT", 1.0),
         ("ARROW_LEFT", 0.0)]  # fmt: skip
-
-
-def wait_for(predicate, timeout, what, step=0.5):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(step)
-    raise AssertionError(f"timed out after {timeout}s waiting for {what}")
-
-
-def progress(port):
-    try:
-        with urllib.request.urlopen(f"http://127.0.0.1:{port}/api/progress", timeout=5) as response:
-            return json.loads(response.read())
-    except OSError:
-        return None
 
 
 def chromium():
