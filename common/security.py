@@ -65,6 +65,10 @@ class Secure:
                 f"{self.directory} has no identity {self.identity!r} (missing {', '.join(missing)}); "
                 f"make it with `{how_to_make(self.directory, self.identity)}`"
             )
+        if router:  # every name there becomes an access-control subject and key chunks
+            for user in credential_users(self.directory):
+                if not _NAME.match(user):
+                    raise SecurityError(f"{Path(self.directory) / CREDENTIALS}: bad identity {user!r}")
 
     def password(self) -> str:
         return Path(self.file(".password")).read_text().strip()
