@@ -35,6 +35,13 @@ from zenpref.reward_service.training import RewardTrainer
 
 NOISE_LEVELS = (None, 1.0, 0.5, 0.2, 0.0)  # None: uniform random; then less and less noise
 VARIANTS = ("pebble", "triplet", "ad", "ours", "surf")
+# Readings of the action-distance loss (docs/losses.md): today's cap, and the paper's pairs
+# anywhere in the recent trajectories with the gap over T - 1, without and with D_h segments.
+AD_READINGS: dict[str, dict] = {
+    "capped": {"ad_variant": "capped"},
+    "paper": {"ad_variant": "paper", "ad_labelled_share": 0.0},
+    "paper+dh": {"ad_variant": "paper", "ad_labelled_share": 0.25},
+}
 
 
 def scripted(task: str) -> Callable[[np.ndarray], np.ndarray]:
@@ -69,16 +76,24 @@ def graded_bank(task: str, per_level: int, seed: int) -> tuple[TrajectoryBank, d
 def segments_with_truth(
     bank: TrajectoryBank, truth: dict[str, np.ndarray], count: int, length: int, rng: np.random.Generator
 ) -> tuple[np.ndarray, np.ndarray]:
-    refs, sa = bank.sample_segments(count, length, rng)
-    rewards = np.stack([truth[r.episode_id][r.start : r.start + r.length] for r in refs])
+    sa, rewards, _ = labelled_segments(bank, truth, count, length, rng)
     return sa, rewards
 
 
-def variant_config(base: RewardConfig, variant: str) -> RewardConfig:
+def labelled_segments(
+    bank: TrajectoryBank, truth: dict[str, np.ndarray], count: int, length: int, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray, list]:
+    refs, sa = bank.sample_segments(count, length, rng)
+    rewards = np.stack([truth[r.episode_id][r.start : r.start + r.length] for r in refs])
+    return sa, rewards, refs
+
+
+def variant_config(base: RewardConfig, variant: str, ad_reading: str = "capped") -> RewardConfig:
     weights = {"pebble": (0.0, 0.0), "triplet": (base.triplet_weight, 0.0), "ad": (0.0, base.ad_weight)}
     weights |= {"ours": (base.triplet_weight, base.ad_weight), "surf": (0.0, 0.0)}
     triplet, ad = weights[variant]
-    return dataclasses.replace(base, triplet_weight=triplet, ad_weight=ad, surf=variant == "surf")
+    cfg = dataclasses.replace(base, triplet_weight=triplet, ad_weight=ad, surf=variant == "surf")
+    return dataclasses.replace(cfg, **AD_READINGS[ad_reading])
 
 
 def train_and_score(
@@ -87,8 +102,11 @@ def train_and_score(
     rng = np.random.default_rng(seed)
     torch.manual_seed(seed)
     stored = cfg.segment + (2 * cfg.surf_crop_window if cfg.surf else 0)
-    sa0, r0 = segments_with_truth(bank, truth, labels, stored, rng)
-    sa1, r1 = segments_with_truth(bank, truth, labels, stored, rng)
+    sa0, r0, refs0 = labelled_segments(bank, truth, labels, stored, rng)
+    sa1, r1, refs1 = labelled_segments(bank, truth, labels, stored, rng)
+    bank.queried = {}  # the bank is shared by every run: only this run's queries are marked
+    for ref in refs0 + refs1:
+        bank.mark_queried(ref)
     window = slice(cfg.surf_crop_window, cfg.surf_crop_window + cfg.segment) if cfg.surf else slice(None)
     y = label_pairs(r0[:, window], r1[:, window], TEACHER_PRESETS["oracle"], 0.0, 0.0, rng).astype(np.float32)
     dim = bank.obs_dim + bank.act_dim
@@ -100,7 +118,7 @@ def train_and_score(
         _, u1 = bank.sample_segments(labels * cfg.surf_unlabeled_ratio, stored, rng)
         unlabeled.add(u0, u1, np.full(len(u0), np.nan))
     model = RewardEnsemble.from_config(bank.obs_dim, bank.act_dim, cfg)
-    RewardTrainer(model, cfg, rng).train(pairs, bank, unlabeled)
+    stats = RewardTrainer(model, cfg, rng).train(pairs, bank, unlabeled)
     h0, h1, hy, segments, returns = heldout
     p0, p1 = predicted_returns(model, h0), predicted_returns(model, h1)
     strict = hy != 0.5
@@ -109,7 +127,13 @@ def train_and_score(
         "accuracy": float(np.mean((p1 > p0)[strict] == (hy[strict] > 0.5))),
         "pearson": pearson,
         "spearman": spearman,
+        "train_accuracy": stats.accuracy,
+        "epochs": float(stats.epochs),
+        **{name: stats.losses.get(name, float("nan")) for name in LOSSES},
     }
+
+
+LOSSES = ("ce_loss", "triplet_loss", "ad_loss")
 
 
 def measure(
@@ -119,6 +143,7 @@ def measure(
     per_level: int = 6,
     variants: tuple[str, ...] = VARIANTS,
     say: Callable[[str], None] = lambda _m: None,
+    ad_readings: tuple[str, ...] = ("capped",),
 ) -> dict:
     torch.set_num_threads(2)
     base = resolve("sweep-into", "ours").reward
@@ -131,17 +156,21 @@ def measure(
     segments, segment_truth = segments_with_truth(test_bank, test_truth, 500, base.segment, rng)
     heldout = (h0, h1, hy, segments, segment_truth.sum(1))
     rows = []
-    for variant in variants:
-        cfg = variant_config(base, variant)
+    # A reading of the action-distance loss matters only to the variants that use it.
+    runs = [(v, r) for v in variants for r in (ad_readings if v in ("ad", "ours") else ad_readings[:1])]
+    for variant, reading in runs:
+        cfg = variant_config(base, variant, reading)
         for n in label_counts:
             scores = [train_and_score(cfg, bank, truth, heldout, n, seed) for seed in range(seeds)]
-            row = {"variant": variant, "labels": n, "seeds": seeds}
-            for key in ("accuracy", "pearson", "spearman"):
+            row = {"variant": variant, "ad_reading": reading, "labels": n, "seeds": seeds}
+            for key in ("accuracy", "pearson", "spearman", "train_accuracy", "epochs", *LOSSES):
                 values = [s[key] for s in scores if not np.isnan(s[key])]
                 row[f"{key}_mean"] = round(statistics.mean(values), 3) if values else None
                 row[f"{key}_std"] = round(statistics.stdev(values), 3) if len(values) > 1 else None
             rows.append(row)
-            say(f"{variant} {n}: accuracy {row['accuracy_mean']} spearman {row['spearman_mean']}")
+            say(f"{variant}/{reading} {n}: accuracy {row['accuracy_mean']} spearman {row['spearman_mean']} "
+                f"train accuracy {row['train_accuracy_mean']} epochs {row['epochs_mean']} "
+                f"losses {[row[f'{k}_mean'] for k in LOSSES]}")  # fmt: skip
     level_returns = {
         str(noise): round(float(np.mean([truth[f"graded/{lv}/{e}"].sum() for e in range(per_level)])), 1)
         for lv, noise in enumerate(NOISE_LEVELS)

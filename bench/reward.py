@@ -73,7 +73,7 @@ class PerMemberLoop:
                 neg = torch.where((y > 0.5).unsqueeze(-1), r0, r1)
                 loss = loss + cfg.triplet_weight * triplet_loss(ra, pos, neg, cfg.triplet_margin)
             if cfg.ad_weight > 0:
-                si, sj, gap = bank.sample_state_pairs(
+                si, sj, gap, _steps = bank.sample_state_pairs(
                     cfg.ad_batch, cfg.ad_recent_episodes, cfg.ad_max_gap, rng
                 )
                 embed = member[:-2]

@@ -17,6 +17,7 @@ from typing import Any
 MAX_PEOPLE_PER_QUERY = 20
 
 METHODS = ("sac-gt", "pebble", "triplet", "ad", "ours", "surf")
+AD_VARIANTS = ("capped", "paper")
 QUERY_SCHEMES = (
     "uniform",
     "disagreement",
@@ -140,10 +141,17 @@ class RewardConfig:
     """False: eq. 3 as printed (squared to the positive, plain to the negative)."""
     ad_recent_episodes: int = 10
     """Action-distance pairs come only from this many most recent episodes (the paper's k)."""
+    ad_variant: str = "capped"
+    """How eq. 4's pairs and targets are made (docs/losses.md): "capped", j - i <= ad_max_gap
+    with target (j - i) / ad_gap_scale; "paper", i < j anywhere in the trajectory with target
+    (j - i) / (T - 1)."""
     ad_max_gap: int = 50
-    """Largest step gap j - i of an action-distance pair."""
+    """Largest step gap j - i of an action-distance pair (the capped variant)."""
     ad_gap_scale: float = 50.0
-    """The regression target is (j - i) / ad_gap_scale (see docs/losses.md for why)."""
+    """The capped variant's target is (j - i) / ad_gap_scale (see docs/losses.md for why)."""
+    ad_labelled_share: float = 0.0
+    """Share of the action-distance batch drawn inside labelled segments (the paper's "also
+    include trajectories in D_h"); the rest comes from the recent episodes."""
     ad_batch: int = 128
     heldout_pairs: int = 100
     """Pairs labelled once, at the first round, for evaluation only (held-out accuracy):
@@ -385,6 +393,10 @@ def validate(cfg: ExperimentConfig) -> ExperimentConfig:
         problems.append("schedule.seed_steps and schedule.unsup_steps must be >= 0")
     if not cfg.reward.ad_max_gap > 0:
         problems.append("reward.ad_max_gap must be positive")
+    if cfg.reward.ad_variant not in AD_VARIANTS:
+        problems.append(f"reward.ad_variant {cfg.reward.ad_variant!r} not in {', '.join(AD_VARIANTS)}")
+    if not 0.0 <= cfg.reward.ad_labelled_share <= 1.0:
+        problems.append("reward.ad_labelled_share must be in [0, 1]")
     if problems:
         raise ConfigError("invalid config: " + "; ".join(problems))
     return cfg

@@ -24,7 +24,9 @@ class TrajectoryBank:
     """Assembles episodes from experience chunks and keeps the last `capacity` finished ones.
 
     Only finished episodes are sampled (as B-Pref does); episodes still running are held
-    separately until their last chunk arrives.
+    separately until their last chunk arrives. The windows asked about in queries are marked
+    (`mark_queried`), so that the triplet loss's anchors can be drawn from data that has not
+    been queried (the paper's Assumption 1).
     """
 
     def __init__(self, capacity: int, obs_dim: int, act_dim: int, max_open: int = 4096) -> None:
@@ -34,6 +36,7 @@ class TrajectoryBank:
         self._open_len: dict[str, int] = {}
         self._max_open = max_open
         self.steps_seen = 0
+        self.queried: dict[str, set[tuple[int, int]]] = {}  # episode id -> [start, end) windows
 
     def add(self, exp: Experience) -> Episode | None:
         """Add a chunk; returns the episode it finished, if any."""
@@ -52,8 +55,21 @@ class TrajectoryBank:
         parts = self._open.pop(exp.episode_id)
         self._open_len.pop(exp.episode_id)
         episode = Episode(exp.episode_id, np.concatenate(parts, axis=0))
+        if len(self.finished) == self.capacity:
+            self.queried.pop(self.finished[0].episode_id, None)  # about to fall out of the FIFO
         self.finished.append(episode)
         return episode
+
+    def mark_queried(self, ref: SegmentRef) -> None:
+        """Steps [start, start + length) of this episode were asked about in a query."""
+        self.queried.setdefault(ref.episode_id, set()).add((ref.start, ref.start + ref.length))
+
+    def _unqueried_starts(self, episode: Episode, length: int) -> np.ndarray:
+        """Starts of the windows of `length` steps that overlap no queried window."""
+        free = np.ones(episode.sa.shape[0] - length + 1, bool)
+        for lo, hi in self.queried.get(episode.episode_id, ()):
+            free[max(0, lo - length + 1) : max(0, hi)] = False  # s overlaps [lo, hi) iff lo-len < s < hi
+        return np.flatnonzero(free)
 
     def __len__(self) -> int:
         return len(self.finished)
@@ -82,13 +98,35 @@ class TrajectoryBank:
             out[row] = ep.sa[start : start + length]
         return refs, out
 
-    def sample_state_pairs(
-        self, count: int, recent: int, max_gap: int, rng: np.random.Generator
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """States i < j of one of the `recent` newest episodes, j - i <= max_gap (eq. 4's D_p).
+    def sample_unqueried_segments(self, count: int, length: int, rng: np.random.Generator) -> np.ndarray:
+        """`count` segments that overlap no queried window (the triplet loss's anchors): a
+        uniform episode among those with such a window, then a uniform such start. Empty
+        `[0, length, D]` when every window of every episode has been queried."""
+        choices = [(ep, self._unqueried_starts(ep, length)) for ep in self.eligible(length)]
+        choices = [(ep, starts) for ep, starts in choices if len(starts)]
+        out = np.empty((count if choices else 0, length, self.obs_dim + self.act_dim), np.float32)
+        if not choices:
+            return out
+        for row, index in enumerate(rng.integers(len(choices), size=count)):
+            ep, starts = choices[index]
+            start = int(starts[rng.integers(len(starts))])
+            out[row] = ep.sa[start : start + length]
+        return out
 
-        i is uniform over the steps that have a successor, then j - i is uniform in
-        [1, min(max_gap, T - 1 - i)]. Returns sa_i `[count, D]`, sa_j and the gaps `[count]`.
+    @property
+    def episode_length(self) -> int:
+        """The longest finished episode held (the task's episode length, once one has ended)."""
+        return max((ep.sa.shape[0] for ep in self.finished), default=0)
+
+    def sample_state_pairs(
+        self, count: int, recent: int, max_gap: int | None, rng: np.random.Generator
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """States i < j of one of the `recent` newest episodes (eq. 4's D_p).
+
+        `max_gap` None, the paper's reading: i < j anywhere in the trajectory, uniform over
+        the pairs. Else (the capped variant) i is uniform over the steps that have a
+        successor, then j - i uniform in [1, min(max_gap, T - 1 - i)]. Returns sa_i
+        `[count, D]`, sa_j, the gaps j - i `[count]` and each pair's episode length T.
         """
         episodes = [ep for ep in list(self.finished)[-recent:] if ep.sa.shape[0] >= 2]
         if not episodes:
@@ -96,10 +134,14 @@ class TrajectoryBank:
         which = rng.integers(len(episodes), size=count)
         dim = self.obs_dim + self.act_dim
         sa_i, sa_j = np.empty((count, dim), np.float32), np.empty((count, dim), np.float32)
-        gaps = np.empty(count, np.float32)
+        gaps, lengths = np.empty(count, np.float32), np.empty(count, np.float32)
         for row, index in enumerate(which):
             sa = episodes[index].sa
-            i = int(rng.integers(sa.shape[0] - 1))
-            gap = int(rng.integers(1, min(max_gap, sa.shape[0] - 1 - i) + 1))
-            sa_i[row], sa_j[row], gaps[row] = sa[i], sa[i + gap], gap
-        return sa_i, sa_j, gaps
+            steps = sa.shape[0]
+            if max_gap is None:
+                i, j = sorted(int(k) for k in rng.choice(steps, size=2, replace=False))
+            else:
+                i = int(rng.integers(steps - 1))
+                j = i + int(rng.integers(1, min(max_gap, steps - 1 - i) + 1))
+            sa_i[row], sa_j[row], gaps[row], lengths[row] = sa[i], sa[j], j - i, steps
+        return sa_i, sa_j, gaps, lengths

@@ -86,6 +86,7 @@ class RewardCore:
 
     def _reload_labels(self) -> None:
         stored = self.store.load()
+        self._mark_stored_queries()
         if len(stored.label):
             self.pairs.add(stored.sa0, stored.sa1, stored.label)
         self.labels = len(stored.label)
@@ -103,6 +104,11 @@ class RewardCore:
         if len(heldout.label):
             self.heldout.add(heldout.sa0, heldout.sa1, heldout.label)
         self._heldout_asked = heldout.queries > 0
+
+    def _mark_stored_queries(self) -> None:
+        """The bank learns which of its windows were queried (the triplet anchors avoid them)."""
+        for ref in self.store.queried_refs():
+            self.bank.mark_queried(ref)
 
     # --- data ---------------------------------------------------------------------------------
     def observe(self, exp: Experience) -> None:
@@ -186,6 +192,8 @@ class RewardCore:
                 judge_length=cfg.segment,
             )
             self.pending[query.query_id] = PendingQuery(query, sa0[index], sa1[index], self.round_step)
+            self.bank.mark_queried(query.first)
+            self.bank.mark_queried(query.second)
             queries.append(query)
         return queries
 
@@ -314,6 +322,9 @@ class RewardCore:
         self.model.load_state_dict(state["model"])
         self.trainer.opt.load_state_dict(state["opt"])
         self.bank, self.unlabeled = state["bank"], state["unlabeled"]
+        if not hasattr(self.bank, "queried"):  # a checkpoint from before windows were marked
+            self.bank.queried = {}
+        self._mark_stored_queries()  # queries asked after the checkpoint was taken
         self.version = int(state["version"])
         # Queries a slow teacher had queued: still open (their answers may be waiting).
         self.deferred = dict(state["deferred"])

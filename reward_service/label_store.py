@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from zenpref.common.types import Answer, Query, Vote
+from zenpref.common.types import Answer, Query, SegmentRef, Vote
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS labels (
@@ -133,6 +133,15 @@ class LabelStore:
                 [(query.query_id, v.labeller, v.label, v.at) for v in answer.votes],
             )
         return True
+
+    def queried_refs(self, purpose: str = "train") -> list[SegmentRef]:
+        """Both segments of every stored query of `purpose`."""
+        rows = self._db.execute(
+            "SELECT first_episode, first_start, second_episode, second_start, length FROM labels "
+            "WHERE purpose = ?",
+            (purpose,),
+        ).fetchall()
+        return [SegmentRef(e, s, n) for e0, s0, e1, s1, n in rows for e, s in ((e0, s0), (e1, s1))]
 
     def votes(self, query_id: str) -> list[Vote]:
         rows = self._db.execute(

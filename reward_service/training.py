@@ -50,6 +50,24 @@ class RoundStats:
         return out
 
 
+def labelled_state_pairs(
+    pairs: PairSet, count: int, max_gap: int | None, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`count` state pairs i < j inside labelled segments (either side of a pair, uniform):
+    uniform over the segment's pairs, or with j - i <= max_gap. Returns sa_i, sa_j, gaps."""
+    length = pairs.length
+    which, side = rng.integers(len(pairs), size=count), rng.integers(2, size=count)
+    if max_gap is None:
+        ij = np.sort(np.stack([rng.choice(length, size=2, replace=False) for _ in range(count)]), axis=1)
+        i, j = ij[:, 0], ij[:, 1]
+    else:
+        i = rng.integers(length - 1, size=count)
+        j = i + np.array([rng.integers(1, min(max_gap, length - 1 - k) + 1) for k in i])
+    segments = np.where(side[:, None, None] == 0, pairs.sa0[which], pairs.sa1[which])
+    rows = np.arange(count)
+    return segments[rows, i], segments[rows, j], (j - i).astype(np.float32)
+
+
 class RewardTrainer:
     def __init__(self, model: RewardEnsemble, cfg: RewardConfig, rng: np.random.Generator) -> None:
         self.model, self.cfg, self.rng = model, cfg, rng
@@ -57,6 +75,7 @@ class RewardTrainer:
         self.opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, fused=True)
         self.members = model.members
         self.skipped_nonfinite = 0  # steps refused because the loss was NaN or inf
+        self.no_anchor_steps = 0  # steps without a triplet term: no unqueried window was left
 
     def _tensor(self, array: np.ndarray) -> torch.Tensor:
         return torch.from_numpy(array).to(self.device, non_blocking=True)
@@ -69,7 +88,12 @@ class RewardTrainer:
 
     # --- the objective -------------------------------------------------------------------
     def loss_terms(
-        self, sa0: torch.Tensor, sa1: torch.Tensor, label: torch.Tensor, bank: TrajectoryBank
+        self,
+        sa0: torch.Tensor,
+        sa1: torch.Tensor,
+        label: torch.Tensor,
+        bank: TrajectoryBank,
+        pairs: PairSet | None = None,
     ) -> tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor]:
         """Each term of eq. 5, member-averaged, for per-member batches `[E, B, H, D]`.
 
@@ -79,33 +103,60 @@ class RewardTrainer:
         cfg = self.cfg
         members, batch, length, dim = sa0.shape
         inputs = [sa0.reshape(members, -1, dim), sa1.reshape(members, -1, dim)]
+        anchors = np.empty((0, length, dim), np.float32)
         if cfg.triplet_weight > 0:
-            # Anchors: unlabeled segments from the bank (assumption 1: the agent's own recent
-            # trajectories count as preferred); one per labelled pair, the same for all members.
-            _, anchors = bank.sample_segments(batch, length, self.rng)
-            inputs.append(self._tensor(anchors).reshape(1, -1, dim).expand(members, -1, -1))
+            # Anchors: unlabeled segments from the bank, windows no query has asked about
+            # (Assumption 1: what has not been queried counts as preferred); one per
+            # labelled pair, the same for all members.
+            anchors = bank.sample_unqueried_segments(batch, length, self.rng)
+            if len(anchors):
+                inputs.append(self._tensor(anchors).reshape(1, -1, dim).expand(members, -1, -1))
+            else:
+                self.no_anchor_steps += 1  # every window has been queried: CE and AD only
         if cfg.ad_weight > 0:
-            sa_i, sa_j, gap = bank.sample_state_pairs(
-                cfg.ad_batch, cfg.ad_recent_episodes, cfg.ad_max_gap, self.rng
-            )
-            pairs = self._tensor(np.concatenate([sa_i, sa_j]))
-            inputs.append(pairs.unsqueeze(0).expand(members, -1, -1))
+            sa_i, sa_j, target = self._action_distance_pairs(pairs, bank)
+            pairs_in = self._tensor(np.concatenate([sa_i, sa_j]))
+            inputs.append(pairs_in.unsqueeze(0).expand(members, -1, -1))
         with self.mixed():
             rewards, features = self.model.per_member(torch.cat(inputs, dim=1))
         segment_rows = batch * length
-        reward_rows = segment_rows * (3 if cfg.triplet_weight > 0 else 2)
+        reward_rows = segment_rows * (3 if len(anchors) else 2)
         segments = rewards[:, :reward_rows].float().reshape(members, -1, batch, length)
         r0, r1 = segments[:, 0], segments[:, 1]
         terms = {"ce_loss": preference_loss(r0, r1, label)}
-        if cfg.triplet_weight > 0:
+        if len(anchors):
             terms["triplet_loss"] = self._triplet(segments[:, 2], r0, r1, label)
         if cfg.ad_weight > 0:
             # (Splitting the features before the output layer, to skip the rewards of these
             # rows, measured slower: its backward copies non-contiguous gradients.)
             e_i, e_j = features[:, reward_rows:].float().split(cfg.ad_batch, dim=1)
-            target = self._tensor(gap / cfg.ad_gap_scale).expand(members, -1)
-            terms["ad_loss"] = action_distance_loss(e_i, e_j, target)
+            terms["ad_loss"] = action_distance_loss(e_i, e_j, self._tensor(target).expand(members, -1))
         return terms, r0, r1
+
+    def _action_distance_pairs(
+        self, pairs: PairSet | None, bank: TrajectoryBank
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Eq. 4's D_p for one step: state pairs (i < j of one trajectory) and their targets.
+
+        Most come from the k most recent episodes; `ad_labelled_share` of them from inside
+        labelled segments (D_h). The capped variant regresses (j - i) / ad_gap_scale with
+        j - i <= ad_max_gap; the paper variant (j - i) / (T - 1), T the length of the
+        episode the states came from (for a labelled segment: the bank's episode length).
+        """
+        cfg = self.cfg
+        paper = cfg.ad_variant == "paper"
+        max_gap = None if paper else cfg.ad_max_gap
+        labelled = round(cfg.ad_batch * cfg.ad_labelled_share) if pairs is not None and len(pairs) else 0
+        sa_i, sa_j, gap, steps = bank.sample_state_pairs(cfg.ad_batch - labelled, cfg.ad_recent_episodes,
+                                                         max_gap, self.rng)  # fmt: skip
+        if labelled:
+            li, lj, lgap = labelled_state_pairs(pairs, labelled, max_gap, self.rng)
+            episode = max(bank.episode_length, pairs.length)
+            sa_i, sa_j = np.concatenate([sa_i, li]), np.concatenate([sa_j, lj])
+            gap = np.concatenate([gap, lgap])
+            steps = np.concatenate([steps, np.full(labelled, episode, np.float32)])
+        target = gap / (steps - 1) if paper else gap / cfg.ad_gap_scale
+        return sa_i, sa_j, target.astype(np.float32)
 
     def _triplet(
         self, ra: torch.Tensor, r0: torch.Tensor, r1: torch.Tensor, label: torch.Tensor
@@ -166,7 +217,7 @@ class RewardTrainer:
             for idx in self._member_batches(len(pairs)):
                 label = self._tensor(pairs.label[idx])
                 terms, r0, r1 = self.loss_terms(
-                    self._tensor(pairs.sa0[idx]), self._tensor(pairs.sa1[idx]), label, bank
+                    self._tensor(pairs.sa0[idx]), self._tensor(pairs.sa1[idx]), label, bank, pairs
                 )
                 strict = float((label != 0.5).sum())
                 correct += float(preference_accuracy(r0.detach(), r1.detach(), label)) * strict

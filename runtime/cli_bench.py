@@ -190,12 +190,23 @@ def recovery(
     seeds: int = typer.Option(5, min=1),
     labels: list[int] = typer.Option([25, 50, 100, 200, 400], "--labels", help="Label counts (repeatable)."),
     per_level: int = typer.Option(6, help="Episodes per noise level in each bank."),
+    variants: list[str] = typer.Option(
+        ["pebble", "triplet", "ad", "ours", "surf"], "--variant", help="Loss variants (repeatable)."
+    ),
+    ad: list[str] = typer.Option(
+        ["capped"], "--ad", help="Readings of the action-distance loss: capped, paper, paper+dh (repeatable)."
+    ),
     json_out: bool = JsonOpt,
 ) -> None:
     """Reward recovery offline: accuracy and return correlation per loss variant and label count."""
-    from zenpref.bench.recovery import measure
+    from zenpref.bench.recovery import AD_READINGS, VARIANTS, measure
 
-    _emit(measure(label_counts=tuple(labels), seeds=seeds, per_level=per_level, say=typer.echo), json_out)
+    for name, known in (*((v, VARIANTS) for v in variants), *((a, tuple(AD_READINGS)) for a in ad)):
+        if name not in known:
+            raise typer.BadParameter(f"{name!r} is not one of {', '.join(known)}")
+    result = measure(label_counts=tuple(labels), seeds=seeds, per_level=per_level, variants=tuple(variants),
+                     say=typer.echo, ad_readings=tuple(ad))  # fmt: skip
+    _emit(result, json_out)
 
 
 @bench_app.command("e2e")

@@ -2,6 +2,7 @@ import numpy as np
 import pytest
 
 from tests.helpers import episode_chunks, experience
+from zenpref.common.types import SegmentRef
 from zenpref.reward_service.bank import BankError, TrajectoryBank
 
 
@@ -53,7 +54,7 @@ def test_segments_are_slices_of_finished_episodes():
 def test_state_pairs_come_from_recent_episodes_with_bounded_gaps():
     bank = filled_bank(episodes=6)
     rng = np.random.default_rng(0)
-    sa_i, sa_j, gaps = bank.sample_state_pairs(500, recent=2, max_gap=7, rng=rng)
+    sa_i, sa_j, gaps, lengths = bank.sample_state_pairs(500, recent=2, max_gap=7, rng=rng)
     assert gaps.min() >= 1 and gaps.max() <= 7
     recent = [ep.sa for ep in list(bank.finished)[-2:]]
     for a, b, g in zip(sa_i[:50], sa_j[:50], gaps[:50], strict=True):
@@ -68,3 +69,50 @@ def test_state_pairs_come_from_recent_episodes_with_bounded_gaps():
 def test_sampling_an_empty_bank_says_why():
     with pytest.raises(BankError, match="no finished episode"):
         TrajectoryBank(5, 3, 2).sample_segments(1, 10, np.random.default_rng(0))
+
+
+def indexed_bank(episodes: int, length: int = 60) -> TrajectoryBank:
+    """Episodes whose first observation feature is the step index, so a window shows its start."""
+    bank = TrajectoryBank(100, obs_dim=3, act_dim=2)
+    for e in range(episodes):
+        exp = experience(f"a/0/{e}", 0, length, end=True)
+        exp.obs[:, 0] = np.arange(length)
+        exp.obs[:, 1] = e
+        bank.add(exp)
+    return bank
+
+
+def test_triplet_anchors_overlap_no_queried_window():
+    bank = indexed_bank(episodes=2)
+    refs, _ = bank.sample_segments(6, 10, np.random.default_rng(0))
+    queried = {(r.episode_id, r.start) for r in refs}
+    for ref in refs:
+        bank.mark_queried(ref)
+    anchors = bank.sample_unqueried_segments(2000, 10, np.random.default_rng(1))
+    assert len(anchors) == 2000
+    for anchor in anchors:
+        episode, start = f"a/0/{int(anchor[0, 1])}", int(anchor[0, 0])
+        assert all(not (start < s + 10 and s < start + 10) for e, s in queried if e == episode), start
+    # Every window that overlaps nothing queried can be drawn.
+    free = {(e, s) for e in ("a/0/0", "a/0/1") for s in range(51)
+            if all(not (s < q + 10 and q < s + 10) for qe, q in queried if qe == e)}  # fmt: skip
+    drawn = {(f"a/0/{int(a[0, 1])}", int(a[0, 0])) for a in anchors}
+    assert drawn == free
+
+
+def test_with_every_window_queried_there_is_no_anchor():
+    bank = indexed_bank(episodes=1, length=20)
+    for start in (0, 10):
+        bank.mark_queried(SegmentRef("a/0/0", start, 10))
+    assert bank.sample_unqueried_segments(5, 10, np.random.default_rng(0)).shape == (0, 10, 5)
+
+
+def test_the_paper_reading_of_action_distance_draws_pairs_anywhere_in_the_trajectory():
+    bank = indexed_bank(episodes=3, length=100)
+    rng = np.random.default_rng(0)
+    sa_i, sa_j, gaps, lengths = bank.sample_state_pairs(20_000, recent=2, max_gap=None, rng=rng)
+    assert (sa_i[:, 1] >= 1).all(), "only the two most recent episodes"
+    assert np.array_equal(sa_j[:, 0] - sa_i[:, 0], gaps) and (gaps >= 1).all()
+    assert gaps.max() == 99 and (lengths == 100).all()
+    # Uniform over the pairs i < j: the gap g has probability (T - g) / (T (T - 1) / 2), mean (T + 1) / 3.
+    assert abs(gaps.mean() - 101 / 3) < 0.6

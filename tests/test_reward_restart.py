@@ -105,3 +105,20 @@ def test_a_soft_label_from_two_people_trains_and_keeps_both_votes(tmp_path):
     assert stats is not None and np.isfinite(stats.losses["ce_loss"])
     stored = rows(tmp_path, "SELECT label, teacher FROM labels WHERE label IS NOT NULL")
     assert stored == [(0.75, "human:a+b")]
+
+
+def test_every_queried_window_is_marked_so_no_triplet_anchor_overlaps_one_even_after_a_restart(tmp_path):
+    core = fresh_core(tmp_path)
+    asked = core.make_queries(core.queries_due(60), 60)
+    for q in asked:
+        core.record(scripted(q.query_id))
+    windows = {(r.episode_id, r.start, r.start + r.length) for q in asked for r in (q.first, q.second)}
+    marked = {(e, lo, hi) for e, spans in core.bank.queried.items() for lo, hi in spans}
+    assert marked == windows
+    state = core.state_dict()
+    state["bank"].queried = {}  # as a checkpoint taken before the queries were asked
+    core.store.close()
+    again = fresh_core(tmp_path)
+    again.load_state_dict(state)
+    marked = {(e, lo, hi) for e, spans in again.bank.queried.items() for lo, hi in spans}
+    assert marked == windows, "a restarted service forgot which windows were queried"

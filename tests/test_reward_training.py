@@ -140,3 +140,31 @@ def test_pseudo_labels_keep_only_confident_pairs():
     label, confident = pseudo_labels(r0, r1, threshold=0.85)
     assert label.tolist() == [1.0, 0.0, 1.0]
     assert confident.tolist() == [1.0, 1.0, 0.0]  # sigmoid(6)=0.998, sigmoid(2)=0.88, sigmoid(0.1)
+
+
+def test_the_paper_action_distance_targets_are_gaps_over_the_trajectory_length():
+    rng = np.random.default_rng(0)
+    bank, pairs = bank_and_pairs(40, rng)
+    cfg = RewardConfig(members=2, hidden=8, depth=2, segment=H, ad_batch=400, ad_variant="paper",
+                       ad_labelled_share=0.25, ad_recent_episodes=3)  # fmt: skip
+    trainer = RewardTrainer(RewardEnsemble.from_config(OBS, ACT, cfg), cfg, rng)
+    sa_i, sa_j, target = trainer._action_distance_pairs(pairs, bank)
+    assert sa_i.shape == (400, OBS + ACT) and target.shape == (400,)
+    # 300 pairs from the 3 newest 60-step episodes, anywhere: (j - i) / 59, up to 1.
+    recent = np.concatenate([ep.sa for ep in list(bank.finished)[-3:]])
+    from_recent = [(recent == row).all(1).any() for row in sa_i[:300]]
+    assert all(from_recent) and target[:300].max() == pytest.approx(1.0, abs=0.05)
+    assert np.allclose(target[:300] * 59, np.round(target[:300] * 59), atol=1e-4)
+    # 100 inside labelled segments (H = 10 steps): gaps of at most 9 over the same 59.
+    labelled = np.concatenate([pairs.sa0, pairs.sa1]).reshape(-1, OBS + ACT)
+    assert all((labelled == row).all(1).any() for row in sa_i[300:])
+    assert target[300:].max() <= 9 / 59 + 1e-6 and target[300:].min() >= 1 / 59 - 1e-6
+
+
+def test_the_capped_action_distance_keeps_todays_targets():
+    rng = np.random.default_rng(0)
+    bank, pairs = bank_and_pairs(10, rng)
+    cfg = RewardConfig(members=2, hidden=8, depth=2, segment=H, ad_batch=500, ad_max_gap=7, ad_gap_scale=7.0)
+    trainer = RewardTrainer(RewardEnsemble.from_config(OBS, ACT, cfg), cfg, rng)
+    _, _, target = trainer._action_distance_pairs(pairs, bank)
+    assert target.min() >= 1 / 7 - 1e-6 and target.max() == pytest.approx(1.0)
