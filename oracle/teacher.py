@@ -84,7 +84,9 @@ def label_pairs(
     r0, r1 = np.asarray(r0, np.float64), np.asarray(r1, np.float64)
     sum0, sum1 = r0.sum(-1), r1.sum(-1)
     skipped = np.zeros(len(sum0), bool)
-    if params.eps_skip > 0:
+    # As B-Pref: a threshold that is not positive turns skipping off (on tasks whose returns
+    # are negative, "both segments below it" would otherwise skip nearly every query).
+    if params.eps_skip > 0 and skip_threshold > 0:
         skipped = np.maximum(sum0, sum1) <= skip_threshold
     equal = np.abs(sum0 - sum1) < equal_threshold if params.eps_equal > 0 else np.zeros_like(skipped)
     g0, g1 = myopic_returns(r0, params.gamma), myopic_returns(r1, params.gamma)

@@ -63,6 +63,7 @@ class RewardCore:
             every=cfg.num_interact,
             per_round=cfg.queries_per_round,
             budget=cfg.max_feedback,
+            end=schedule.total_env_steps,
         )
         self.pending: dict[str, PendingQuery] = {}
         # Queued at a slow teacher, carried past the round that asked them (at most one

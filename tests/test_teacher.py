@@ -67,6 +67,16 @@ def test_skip_teacher_skips_when_both_returns_are_at_most_the_threshold():
     assert labels[0] == 0.0 and labels[2] == 0.0
 
 
+def test_skip_teacher_never_skips_when_its_threshold_is_not_positive_as_b_pref():
+    params = TEACHER_PRESETS["skip"]
+    skip, equal = thresholds(params, mean_episode_return=-800.0, segment=50, episode_length=200)
+    assert skip == pytest.approx(-20.0)
+    r0 = np.full((3, H), -1.0)  # returns -50: below the threshold, yet not skipped
+    r1 = np.full((3, H), -0.5)
+    labels = label_pairs(r0, r1, params, skip, equal, np.random.default_rng(0))
+    assert not np.isnan(labels).any() and (labels == 1.0).all()
+
+
 def test_equal_teacher_marks_close_returns_equal():
     params = TEACHER_PRESETS["equal"]
     _, equal = thresholds(params, mean_episode_return=1000.0, segment=50, episode_length=1000)
