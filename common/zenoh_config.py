@@ -11,6 +11,7 @@ import zenoh
 from zenpref.common.security import Secure, zenoh_settings
 
 MODES = ("peer", "client", "router")
+BLOCK_WAIT_BEFORE_CLOSE_US = 5_000_000
 
 
 @dataclass(frozen=True)
@@ -38,11 +39,16 @@ def zenoh_config(settings: BusSettings) -> zenoh.Config:
     conf = zenoh.Config.from_file(settings.config_file) if settings.config_file else zenoh.Config()
     conf.insert_json5("mode", json.dumps(settings.mode))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(settings.multicast_scouting))
-    # Under BLOCK, Zenoh closes a link whose queue has not drained for this long (default 5 s)
-    # and the messages in it are lost. A learner relabelling a million rows or a reward
-    # service training a round can keep a consumer busy for longer than that; a minute.
+    # Under BLOCK, a put waits at most this long for room in a link's queue (for all of a
+    # large message's fragments together), then Zenoh closes that link. Keep it well under
+    # the 10 s lease: a put blocked on a dead link (a cut cable) holds that queue's lock, and
+    # closing the link at lease expiry then holds Zenoh's one TX thread until the put gives
+    # up. With 60 s a router went silent on every link for a minute, its healthy peers'
+    # leases ran out, the learner stalled and a stop was lost (issue 12). A busy role never
+    # stalls its receive path this long (inboxes drain on their own thread, latest values
+    # only store a sample), and 5 s carries ~60 MB over 100 Mbit/s. Zenoh's default.
     block = "transport/link/tx/queue/congestion_control/block/wait_before_close"
-    conf.insert_json5(block, "60000000")  # microseconds
+    conf.insert_json5(block, str(BLOCK_WAIT_BEFORE_CLOSE_US))
     # Off unless asked for: with 8 or 16 actors flooding one learner, Zenoh's shared-memory
     # optimisation lost chunks (229 and 1468 sequence gaps in `zenpref bench transport`)
     # once a sender's 16 MB pool was held by the receiver's queue; over TCP on loopback,

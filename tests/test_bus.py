@@ -1,5 +1,6 @@
 """The service shell on real Zenoh sessions: reliable inboxes, rejection, late joiners, control."""
 
+import json
 import os
 import time
 
@@ -10,7 +11,7 @@ from tests.helpers import chunk, experience
 from tests.zenoh_peers import listening_and_connected, wait_until
 from zenpref.common import wire
 from zenpref.common.bus import Bus
-from zenpref.common.zenoh_config import BusSettings
+from zenpref.common.zenoh_config import BusSettings, zenoh_config
 
 
 def test_inbox_delivers_every_chunk_in_order_and_counts_malformed_ones():
@@ -90,3 +91,14 @@ def test_stop_reaches_every_role_and_liveliness_tracks_them():
     finally:
         b.close()
         a.close()
+
+
+def test_a_blocked_put_gives_up_well_inside_the_lease():
+    # A put blocked on a dead link stalls Zenoh's TX thread when that link is closed at lease
+    # expiry, until the put gives up: past the lease, every other link of the session goes
+    # silent long enough for its peers to drop it too (issue 12, measured at 60 s).
+    conf = zenoh_config(BusSettings())
+    block = "transport/link/tx/queue/congestion_control/block/wait_before_close"
+    wait_us = json.loads(conf.get_json(block))
+    lease_ms = json.loads(conf.get_json("transport/link/tx/lease"))
+    assert wait_us / 1000 <= lease_ms / 2, (wait_us, lease_ms)
