@@ -24,6 +24,9 @@ from zenpref.common.zenoh_config import BusSettings, zenoh_config
 T = TypeVar("T")
 log = logging.getLogger("zenpref.bus")
 
+STOP_POLL_S = 2.0
+"""How often a Bus asks for the run's stop (see `Bus._watch_stop`)."""
+
 
 class Rejections:
     """Counts rejected messages by reason, thread-safely; their totals go into the metrics."""
@@ -219,9 +222,13 @@ class Bus:
         )
         self.stop_reason: str | None = None
         self._latest: list[Latest] = []
+        self._stop_server: LatestServer | None = None
         # Decoded on arrival (it is tiny): a queue here could fill up in a role that is not
         # polling (or under a flood of junk) and stall the session's receive path.
         self._control = self.session.declare_subscriber(self.keys.control, self._on_control)
+        self._closing = threading.Event()
+        self._stop_watch = threading.Thread(target=self._watch_stop, name="zenpref-stop-watch", daemon=True)
+        self._stop_watch.start()
 
     def ready(self) -> None:
         """Announce this instance (liveliness) once its subscriptions are declared.
@@ -264,6 +271,26 @@ class Bus:
         return pub
 
     # --- control and metrics ------------------------------------------------------------------
+    def _watch_stop(self) -> None:
+        """Ask for the run's stop now and every STOP_POLL_S until it comes or the bus closes.
+
+        A put reaches only the sessions linked at that moment: a role that starts late, or
+        whose link was cut when the stop went out, would never hear it and would run on for
+        good. The sender keeps serving the stop as a latest value (`send_stop`), so asking
+        costs one query (answered at once while no stop exists) and learns it within
+        STOP_POLL_S of being linked again.
+        """
+        while self.stop_reason is None:
+            try:
+                for reply in self.session.get(self.keys.control, timeout=1.0):
+                    if reply.ok is not None:
+                        self._on_control(reply.ok)
+            except Exception as err:  # the session is closing (or closed): nothing to ask any more
+                log.debug("stop watch ends: %s", err)
+                return
+            if self._closing.wait(STOP_POLL_S):
+                return
+
     def _on_control(self, sample: zenoh.Sample) -> None:
         payload = sample.payload
         if len(payload) > wire.MAX_CONTROL_BYTES:
@@ -284,11 +311,14 @@ class Bus:
         return self.stop_reason is not None
 
     def send_stop(self, reason: str) -> None:
-        self.session.put(
-            self.keys.control,
-            wire.encode_control("stop", reason),
-            congestion_control=zenoh.CongestionControl.BLOCK,
-        )
+        """Stop the run: put the stop, and serve it to whoever asks later, while this bus lives.
+
+        The queryable is declared before the put, so no role can ask between the two and miss
+        it; roles that were unreachable at the put learn it from their stop watch.
+        """
+        if self._stop_server is None:
+            self._stop_server = self.serve_latest(self.keys.control)
+        self._stop_server.put(wire.encode_control("stop", reason))
 
     def publish_metrics(self, env_steps: int, labels: int, fields: dict[str, Any]) -> dict[str, Any]:
         # ru_maxrss is in KiB on Linux: the process's peak resident memory so far.
@@ -305,6 +335,7 @@ class Bus:
         return rec
 
     def close(self) -> None:
+        self._closing.set()
         for item in reversed(self._closables):
             try:
                 item.close() if hasattr(item, "close") else item.undeclare()
@@ -314,6 +345,7 @@ class Bus:
             self._token.undeclare()
         self._control.undeclare()
         self.session.close()
+        self._stop_watch.join(timeout=2.0)  # a query in flight ends with the session
 
     def __enter__(self) -> Bus:
         return self

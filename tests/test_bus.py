@@ -93,6 +93,35 @@ def test_stop_reaches_every_role_and_liveliness_tracks_them():
         a.close()
 
 
+def test_a_stop_sent_before_a_role_joined_reaches_it_when_it_joins():
+    # A put reaches only the sessions linked when it goes out: an actor that joins late, or
+    # comes back from a cut link, must still learn that the run is over (issue 12).
+    (launcher, early), endpoint = listening_and_connected("latestop", roles=("launcher", "learner"))
+    try:
+        launcher.send_stop("run finished")
+        assert wait_until(lambda: early.stop_requested)
+        late = Bus(BusSettings(connect=(endpoint,)), "latestop", "actor", "late-actor")
+        try:
+            assert wait_until(lambda: late.stop_requested, timeout=5)
+            assert late.stop_reason == "run finished"
+        finally:
+            late.close()
+    finally:
+        early.close()
+        launcher.close()
+
+
+def test_no_stop_is_learnt_while_none_was_sent():
+    (a, b), _ = listening_and_connected("nostop", roles=("launcher", "actor"))
+    try:
+        time.sleep(2.5)  # past one stop-watch period
+        assert not a.stop_requested and not b.stop_requested
+        assert a.rejections.total == 0 and b.rejections.total == 0
+    finally:
+        b.close()
+        a.close()
+
+
 def test_a_blocked_put_gives_up_well_inside_the_lease():
     # A put blocked on a dead link stalls Zenoh's TX thread when that link is closed at lease
     # expiry, until the put gives up: past the lease, every other link of the session goes
