@@ -23,6 +23,7 @@ log = logging.getLogger("zenpref.actor")
 
 
 LOST_AFTER_S = 5.0  # sent steps the learner has not counted after this long are presumed lost
+DONE_QUIET_S = 30.0  # a done learner's flow silent this long: the run is over, stop was missed
 
 
 def actor_seed(seed: int, actor_id: str) -> int:
@@ -80,6 +81,8 @@ def run_actor(
         heartbeat, checkpoint_due = Every(2.0), Every(cfg.reliability.checkpoint_every_s)
         learner_incarnation = None
         last_received, last_progress, lost_steps = -1, time.monotonic(), 0
+        last_flow_at = time.monotonic()
+        ended = ""
         bus.ready()
         rate_steps, rate_time = 0, time.monotonic()
         log.info("actor %s up: %s, %d envs", actor_id, spec.task, cfg.actor.envs)
@@ -97,6 +100,14 @@ def run_actor(
                 continue
             received_from_me = flow.per_actor.get(actor_id, 0)
             now = time.monotonic()
+            if fresh is not None:
+                last_flow_at = now
+            elif flow.done and not pending_evals and now - last_flow_at > DONE_QUIET_S:
+                # A done learner publishes its flow until it is stopped: silence this long means
+                # the run is over and its stop never came (the launcher, which serves it to late
+                # askers, is gone too). Nothing is left for this actor to do.
+                ended = f"the learner was done and its flow silent for {now - last_flow_at:.0f}s"
+                break
             if flow.learner_incarnation != learner_incarnation:
                 # A (re)started learner: what it never took in is not in flight any more.
                 learner_incarnation = flow.learner_incarnation
@@ -160,5 +171,5 @@ def run_actor(
                 )
         if checkpoints.path is not None:
             checkpoint()
-        log.info("actor %s stopping: %s", actor_id, bus.stop_reason)
+        log.info("actor %s stopping: %s", actor_id, bus.stop_reason or ended)
     core.close()

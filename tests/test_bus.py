@@ -2,6 +2,7 @@
 
 import json
 import os
+import threading
 import time
 
 import numpy as np
@@ -9,8 +10,10 @@ import zenoh
 
 from tests.helpers import chunk, experience
 from tests.zenoh_peers import listening_and_connected, wait_until
+from zenpref.actors import service as actor_service
 from zenpref.common import wire
 from zenpref.common.bus import Bus
+from zenpref.common.presets import resolve
 from zenpref.common.zenoh_config import BusSettings, zenoh_config
 
 
@@ -120,6 +123,31 @@ def test_no_stop_is_learnt_while_none_was_sent():
     finally:
         b.close()
         a.close()
+
+
+def test_an_actor_that_missed_the_stop_ends_once_a_done_learner_falls_silent(monkeypatch):
+    # The last resort when no stop can come any more (the launcher that serves it is gone):
+    # a done learner publishes its flow until it is stopped, so a long silence ends the run.
+    monkeypatch.setattr(actor_service, "DONE_QUIET_S", 1.0)
+    (learner,), endpoint = listening_and_connected("quiet", roles=("learner",))
+    cfg = resolve("smoke", "sac-gt", name="quiet")
+    flow = learner.serve_latest(learner.keys.flow)
+    done = wire.Flow(12_000, 12_000, 0, 0, 0, 0, True, {}, 1)
+    actor = threading.Thread(
+        target=actor_service.run_actor, args=(cfg, BusSettings(connect=(endpoint,)), "actor-q"), daemon=True
+    )
+    try:
+        actor.start()
+        for _ in range(100):  # 2 s of a done learner's flow: the actor waits, it does not end
+            flow.put(wire.encode_flow(done))
+            time.sleep(0.02)
+        assert actor.is_alive()
+        stopped_at = time.monotonic()
+        actor.join(timeout=15)  # the learner has gone silent
+        assert not actor.is_alive()
+        assert time.monotonic() - stopped_at < 10
+    finally:
+        learner.close()
 
 
 def test_a_blocked_put_gives_up_well_inside_the_lease():
