@@ -102,11 +102,16 @@ def test_an_actor_whose_link_is_cut_for_20s_reconnects_and_resumes_publishing(tw
     run = zenpref_on(ns_a, *run_cmd, "--timeout", "400")
     remote = None
 
-    def remote_steps() -> int:
+    def learner_records() -> list[dict]:
         if not (run_dir / "metrics.jsonl").exists():
-            return 0
-        learner = [r for r in read_metrics(run_dir / "metrics.jsonl") if r["role"] == "learner"]
-        return max((r.get("learner/steps_from/remote-1", 0) for r in learner), default=0)
+            return []
+        return [r for r in read_metrics(run_dir / "metrics.jsonl") if r["role"] == "learner"]
+
+    def steps_from(actor: str) -> int:
+        return max((r.get(f"learner/steps_from/{actor}", 0) for r in learner_records()), default=0)
+
+    def remote_steps() -> int:
+        return steps_from("remote-1")
 
     try:
         time.sleep(3)
@@ -118,30 +123,44 @@ def test_an_actor_whose_link_is_cut_for_20s_reconnects_and_resumes_publishing(tw
         if remote_steps() < 500:
             remote.kill()
             pytest.fail(f"the remote actor never got going: {remote.communicate(timeout=10)[0][-3000:]}")
+        local_before = steps_from("actor-0")
         sh("ip", "-n", ns_b, "link", "set", veth_b, "down")
-        time.sleep(3)
-        before = remote_steps()
-        time.sleep(17)
-        during = remote_steps()
+        cut = time.time()
+        time.sleep(20)
+        # Chunks that crossed just before the cut can still be counted a few seconds into it: a
+        # put toward the dead link holds the learner for up to the 5 s `wait_before_close`
+        # (common/zenoh_config.py), around the 10 s lease. Nothing may arrive after that.
+        late = [r for r in learner_records() if r["time"] >= cut + 15]
+        before = late[0].get("learner/steps_from/remote-1", 0) if late else None
+        during, local_during = remote_steps(), steps_from("actor-0")
         sh("ip", "-n", ns_b, "link", "set", veth_b, "up")
         deadline = time.monotonic() + 90
         while remote_steps() < during + 500 and time.monotonic() < deadline and run.poll() is None:
             time.sleep(1)
         after = remote_steps()
         out, _ = run.communicate(timeout=400)
+        ended = time.monotonic()
         assert run.returncode == 0, out
         try:
+            # The stop reaches a reconnected actor too (issue 12: it once did not, for good).
             remote_out, _ = remote.communicate(timeout=60)
         except subprocess.TimeoutExpired:
-            # Seen once under a loaded CI run: the run's stop did not reach the remote actor
-            # within 60 s after the partition (not diagnosed; docs/reliability.md). What this
-            # test is about, reconnecting and publishing again, is asserted below.
             remote.kill()
-            remote_out, _ = remote.communicate(timeout=10)
+            tail = remote.communicate(timeout=10)[0][-3000:]
+            pytest.fail(f"the remote actor was still running 60 s after the run ended: {tail}")
+        remote_stop_s = time.monotonic() - ended
     finally:
         for proc in (run, remote):
             if proc is not None and proc.poll() is None:
                 proc.kill()
-    print(f"\nFIGURES partition: remote steps before={before} during={during} after={after}")
+    print(
+        f"\nFIGURES partition: remote steps before={before} during={during} after={after}; "
+        f"local actor steps {local_before} -> {local_during} while cut; "
+        f"remote exited {remote_stop_s:.1f}s after the run"
+    )
+    # A cut link to one host must not hold up the rest of the run (issue 12: the learner once
+    # stalled for the 60 s a BLOCK put waited on the dead link, and the local actor for good).
+    assert before is not None, "the learner published nothing from 15 s into the cut on: held up"
+    assert local_during >= local_before + 500, (local_before, local_during)
     assert during == before, "steps arrived through a link that was down"
     assert after >= during + 500, (before, during, after, remote_out[-2000:])
