@@ -19,12 +19,15 @@ from zenpref.common.reward_model import RewardEnsemble
 from zenpref.reward_service.pairs import PairSet
 from zenpref.reward_service.training import RewardTrainer
 
-# name -> (ad_max_gap, ad_gap_scale); "episode" means the whole episode length, None no AD.
-AD_VARIANTS: dict[str, tuple[int | str, float] | None] = {
+CAPPED = {"ad_variant": "capped", "ad_labelled_share": 0.0}
+# name -> RewardConfig overrides; "episode" is the whole episode length less one, None no AD.
+AD_SETTINGS: dict[str, dict | None] = {
     "no AD term (CE + triplet)": None,
-    "raw gaps (eq. 4 as written)": ("episode", 1.0),
-    "gap <= 50, unscaled": (50, 1.0),
-    "gap <= 50, scaled by 1/50 (default)": (50, 50.0),
+    "raw gaps (eq. 4 as written)": {**CAPPED, "ad_max_gap": "episode", "ad_gap_scale": 1.0},
+    "gap <= 50, unscaled": {**CAPPED, "ad_max_gap": 50, "ad_gap_scale": 1.0},
+    "gap <= 50, scaled by 1/50 (capped)": {**CAPPED, "ad_max_gap": 50, "ad_gap_scale": 50.0},
+    "paper: i < j anywhere, (j - i) / (T - 1)": {"ad_variant": "paper", "ad_labelled_share": 0.0},
+    "paper + 25 % of pairs inside labelled segments": {"ad_variant": "paper", "ad_labelled_share": 0.25},
 }
 
 
@@ -44,13 +47,14 @@ def measure(
     h0, h1, hy = labelled_pairs(bank, truth, 500, cfg.segment, rng)
     episode_length = bank.finished[0].sa.shape[0]
     rows = []
-    for name, variant in AD_VARIANTS.items():
+    for name, variant in AD_SETTINGS.items():
         if variant is None:
             run_cfg = dataclasses.replace(cfg, ad_weight=0.0, max_epochs=1)
         else:
-            max_gap, scale = variant
-            gap = episode_length - 1 if max_gap == "episode" else int(max_gap)
-            run_cfg = dataclasses.replace(cfg, ad_max_gap=gap, ad_gap_scale=scale, max_epochs=1)
+            overrides = dict(variant)
+            if overrides.get("ad_max_gap") == "episode":
+                overrides["ad_max_gap"] = episode_length - 1
+            run_cfg = dataclasses.replace(cfg, max_epochs=1, **overrides)
         torch.manual_seed(seed)
         model = RewardEnsemble.from_config(bank.obs_dim, bank.act_dim, run_cfg)
         trainer = RewardTrainer(model, run_cfg, np.random.default_rng(seed))

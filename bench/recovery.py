@@ -38,7 +38,7 @@ VARIANTS = ("pebble", "triplet", "ad", "ours", "surf")
 # Readings of the action-distance loss (docs/losses.md): today's cap, and the paper's pairs
 # anywhere in the recent trajectories with the gap over T - 1, without and with D_h segments.
 AD_READINGS: dict[str, dict] = {
-    "capped": {"ad_variant": "capped"},
+    "capped": {"ad_variant": "capped", "ad_labelled_share": 0.0},
     "paper": {"ad_variant": "paper", "ad_labelled_share": 0.0},
     "paper+dh": {"ad_variant": "paper", "ad_labelled_share": 0.25},
 }

@@ -141,17 +141,17 @@ class RewardConfig:
     """False: eq. 3 as printed (squared to the positive, plain to the negative)."""
     ad_recent_episodes: int = 10
     """Action-distance pairs come only from this many most recent episodes (the paper's k)."""
-    ad_variant: str = "capped"
-    """How eq. 4's pairs and targets are made (docs/losses.md): "capped", j - i <= ad_max_gap
-    with target (j - i) / ad_gap_scale; "paper", i < j anywhere in the trajectory with target
-    (j - i) / (T - 1)."""
+    ad_variant: str = "paper"
+    """How eq. 4's pairs and targets are made (docs/losses.md): "paper", i < j anywhere in the
+    trajectory with target (j - i) / (T - 1); "capped", j - i <= ad_max_gap with target
+    (j - i) / ad_gap_scale. Chosen on `zenpref bench recovery`, where they did not differ."""
     ad_max_gap: int = 50
     """Largest step gap j - i of an action-distance pair (the capped variant)."""
     ad_gap_scale: float = 50.0
     """The capped variant's target is (j - i) / ad_gap_scale (see docs/losses.md for why)."""
-    ad_labelled_share: float = 0.0
+    ad_labelled_share: float = 0.25
     """Share of the action-distance batch drawn inside labelled segments (the paper's "also
-    include trajectories in D_h"); the rest comes from the recent episodes."""
+    include trajectories in D_h"; the share is ours); the rest from the recent episodes."""
     ad_batch: int = 128
     heldout_pairs: int = 100
     """Pairs labelled once, at the first round, for evaluation only (held-out accuracy):

@@ -133,8 +133,6 @@ PRESETS: dict[str, dict[str, Any]] = {
                 "max_feedback": 200,
                 "max_epochs": 20,
                 "batch_pairs": 64,
-                "ad_max_gap": 25,
-                "ad_gap_scale": 25.0,
                 "ad_recent_episodes": 5,
                 "ad_batch": 64,
             },

@@ -164,7 +164,8 @@ def test_the_paper_action_distance_targets_are_gaps_over_the_trajectory_length()
 def test_the_capped_action_distance_keeps_todays_targets():
     rng = np.random.default_rng(0)
     bank, pairs = bank_and_pairs(10, rng)
-    cfg = RewardConfig(members=2, hidden=8, depth=2, segment=H, ad_batch=500, ad_max_gap=7, ad_gap_scale=7.0)
+    cfg = RewardConfig(members=2, hidden=8, depth=2, segment=H, ad_batch=500, ad_variant="capped",
+                       ad_labelled_share=0.0, ad_max_gap=7, ad_gap_scale=7.0)  # fmt: skip
     trainer = RewardTrainer(RewardEnsemble.from_config(OBS, ACT, cfg), cfg, rng)
     _, _, target = trainer._action_distance_pairs(pairs, bank)
     assert target.min() >= 1 / 7 - 1e-6 and target.max() == pytest.approx(1.0)
