@@ -22,6 +22,7 @@ def sweep(
     actors: int = typer.Option(1, min=1),
     sets: list[str] = typer.Option([], "--set", help=SET_HELP),
     device: str = typer.Option(None, help="cpu or cuda for every run's learner and reward service."),
+    serial: bool = typer.Option(False, "--serial", help="Each cell through the serial driver (one process)."),
 ) -> None:
     """Run a methods x seeds grid; each cell a full distributed run. Re-run to resume."""
     from zenpref.runtime.sweep import sweep as run_sweep
@@ -34,7 +35,9 @@ def sweep(
     if unknown or preset not in PRESETS:
         fail(f"unknown method(s) {unknown} or preset {preset!r}")
     directory = out or Path("runs") / f"grid-{preset}"
-    dirs = run_sweep(preset, chosen, seeds, directory, parallel, list(sets), actors, say=typer.echo)
+    dirs = run_sweep(
+        preset, chosen, seeds, directory, parallel, list(sets), actors, say=typer.echo, serial=serial
+    )
     typer.echo(f"grid done: {len(dirs)} runs in {directory}")
     typer.echo(f"next: zenpref plot {directory}/*/ && zenpref report {directory}/*/")
 

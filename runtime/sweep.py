@@ -1,5 +1,6 @@
 """`zenpref sweep`: an experiment grid (methods x seeds), each cell a full distributed run with
-its own run directory and Zenoh key space, K at a time, resumable.
+its own run directory and Zenoh key space (or, with `serial`, the serial driver), K at a time,
+resumable.
 
 A cell is done when its directory holds `result.json` (written after the run finished); on a
 second call done cells are skipped and unfinished ones are cleared and run again.
@@ -41,11 +42,14 @@ def done(run_dir: Path) -> bool:
     return (run_dir / "result.json").exists()
 
 
-def command(cell: Cell, run_dir: Path, overrides: list[str], actors: int, tag: str) -> list[str]:
+def command(
+    cell: Cell, run_dir: Path, overrides: list[str], actors: int, tag: str, serial: bool = False
+) -> list[str]:
     zenpref = str(Path(sys.executable).parent / "zenpref")
     cmd = [zenpref, "run", "--preset", cell.preset, "--method", cell.method]
     cmd += ["--seed", str(cell.seed), "--name", f"{cell.name}-{tag}"]
-    cmd += ["--run-dir", str(run_dir), "--actors", str(actors)]
+    cmd += ["--run-dir", str(run_dir)]
+    cmd += ["--serial"] if serial else ["--actors", str(actors)]
     for override in overrides:
         cmd += ["--set", override]
     return cmd
@@ -60,6 +64,7 @@ def sweep(
     overrides: list[str] | None = None,
     actors: int = 1,
     say: Callable[[str], None] = print,
+    serial: bool = False,
 ) -> list[Path]:
     """Run every cell not done yet; returns the run directories of the whole grid."""
     overrides = overrides or []
@@ -75,7 +80,7 @@ def sweep(
             cell = todo.pop(0)
             shutil.rmtree(out / cell.name, ignore_errors=True)  # a half-done cell starts over
             log = (out / f"{cell.name}.log").open("w")
-            cmd = command(cell, out / cell.name, overrides, actors, tag)
+            cmd = command(cell, out / cell.name, overrides, actors, tag, serial)
             proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
             running.append((cell, proc, time.monotonic()))
         for item in list(running):
