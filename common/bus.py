@@ -71,8 +71,10 @@ class Inbox(Generic[T]):
         decode: Callable[[bytes], T],
         rejections: Rejections,
         capacity: int = 20_000,
+        check: Callable[[T, str], None] | None = None,
     ) -> None:
         self.key, self.capacity = key, capacity
+        self._check = check  # a check of the decoded item against its key (WireError: rejected)
         self.received = 0
         self._items: deque[T] = deque()
         self._cond = threading.Condition()
@@ -90,6 +92,8 @@ class Inbox(Generic[T]):
             self.received += 1
             try:
                 item = self._decode(sample.payload.to_bytes())
+                if self._check is not None:
+                    self._check(item, str(sample.key_expr))
             except wire.WireError as err:
                 self._rejections.add(err.reason, f"{sample.key_expr}: {err}")
                 continue
@@ -248,10 +252,20 @@ class Bus:
         return roles
 
     # --- declarations ------------------------------------------------------------------------
-    def inbox(self, key: str, decode: Callable[[bytes], T], capacity: int = 20_000) -> Inbox[T]:
-        box = Inbox(self.session, key, decode, self.rejections, capacity)
+    def inbox(
+        self,
+        key: str,
+        decode: Callable[[bytes], T],
+        capacity: int = 20_000,
+        check: Callable[[T, str], None] | None = None,
+    ) -> Inbox[T]:
+        box = Inbox(self.session, key, decode, self.rejections, capacity, check)
         self._closables.append(box)
         return box
+
+    def trajectories(self, decode: Callable[[bytes], T]) -> Inbox[T]:
+        """Every actor's trajectory chunks; one naming another actor than its key is refused."""
+        return self.inbox(self.keys.traj_all, decode, check=wire.check_sender)
 
     def latest(self, key: str, decode: Callable[[bytes], T]) -> Latest[T]:
         value = Latest(self.session, key, decode, self.rejections)

@@ -267,6 +267,17 @@ def _experience(msg: dict, obs_dim: int, act_dim: int) -> Experience:
     )
 
 
+def check_sender(item: Experience | TrajectoryChunk, key: str) -> None:
+    """Refuse a chunk that names another actor than the key it came on (`traj/<actor>`).
+
+    The router's access control lets actor X put on `traj/X` only; this makes the id inside
+    the message agree, so one actor cannot pass its data off as another's."""
+    exp = item.experience if isinstance(item, TrajectoryChunk) else item
+    sender = str(key).rsplit("/", 1)[-1]
+    if exp.actor_id != sender:
+        raise WireError("actor_mismatch", f"chunk of actor {exp.actor_id!r} put on traj/{sender[:64]}")
+
+
 def decode_trajectory(payload: bytes, obs_dim: int, act_dim: int) -> TrajectoryChunk:
     """A whole trajectory message, ground truth included: for the oracle and evaluation."""
     msg = _unpack(payload, "traj")

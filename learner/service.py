@@ -70,7 +70,7 @@ def run_learner(
     decode = wire.experience_decoder(cfg.learner.reward_source, spec.obs_dim, spec.act_dim)
     total = cfg.schedule.total_env_steps
     with Bus(settings, cfg.name, "learner", "learner") as bus:
-        inbox = bus.inbox(bus.keys.traj_all, decode)
+        inbox = bus.trajectories(decode)
         reward_in = bus.latest(bus.keys.reward_weights, lambda p: wire.decode_weights(p, "reward"))
         policy_out = bus.serve_latest(bus.keys.policy_weights)
         flow_out = bus.serve_latest(bus.keys.flow)

@@ -74,7 +74,7 @@ def run_oracle(
 
     # The page (and its GL context) goes down however the loop ends, a Ctrl-C included.
     with Bus(settings, cfg.name, "oracle", "oracle") as bus, page or contextlib.nullcontext():
-        inbox = bus.inbox(bus.keys.traj_all, lambda p: wire.decode_trajectory(p, spec.obs_dim, spec.act_dim))
+        inbox = bus.trajectories(lambda p: wire.decode_trajectory(p, spec.obs_dim, spec.act_dim))
         queryable = bus.session.declare_queryable(bus.keys.oracle, zenoh.handlers.FifoChannel(256))
         # Reward recovery needs the truth, so it is measured here: each new reward model is
         # scored against the true returns of recent segments.

@@ -66,7 +66,7 @@ def run_reward(cfg: ExperimentConfig, settings: BusSettings, run_dir: str | Path
         core.load_state_dict(saved["core"])
         log.info("resumed from %s: reward v%d, %d labels", checkpoints.path, core.version, core.labels)
     with Bus(settings, cfg.name, "reward", "reward") as bus:
-        inbox = bus.inbox(bus.keys.traj_all, lambda p: wire.decode_experience(p, spec.obs_dim, spec.act_dim))
+        inbox = bus.trajectories(lambda p: wire.decode_experience(p, spec.obs_dim, spec.act_dim))
         weights_out = bus.serve_latest(bus.keys.reward_weights)
         feedback_out = bus.serve_latest(bus.keys.feedback)
         oracle = OracleClient(bus)

@@ -43,6 +43,24 @@ def test_inbox_delivers_every_chunk_in_order_and_counts_malformed_ones():
         pub_bus.close()
 
 
+def test_a_chunk_that_names_another_actor_than_its_key_is_refused():
+    (pub_bus, sub_bus), _ = listening_and_connected("sender")
+    try:
+        inbox = sub_bus.trajectories(lambda p: wire.decode_experience(p, 3, 2))
+        time.sleep(0.3)
+        out = pub_bus.publisher(pub_bus.keys.traj("a"))
+        out.put(wire.encode_trajectory(chunk(experience(actor_id="b", seq=0))))  # a posing as b
+        out.put(wire.encode_trajectory(chunk(experience(actor_id="a", seq=1))))
+        got = []
+        assert wait_until(lambda: got.extend(inbox.drain()) or len(got) >= 1)
+        assert wait_until(lambda: sub_bus.rejections.total == 1)
+        assert [e.actor_id for e in got] == ["a"]
+        assert sub_bus.rejections.fields()["wire/rejected_actor_mismatch"] == 1
+    finally:
+        sub_bus.close()
+        pub_bus.close()
+
+
 def test_a_late_joiner_gets_the_latest_weights_at_once():
     (server_bus, _client), endpoint = listening_and_connected("late")
     _client.close()
