@@ -11,6 +11,8 @@ import time
 import urllib.request
 from pathlib import Path
 
+from zenpref.common.metrics import read_metrics
+
 ZENPREF = str(Path(sys.executable).parent / "zenpref")
 
 
@@ -36,6 +38,16 @@ def http_json(url: str, data: dict | None = None, headers: dict | None = None) -
             return json.loads(response.read())
     except OSError:
         return None
+
+
+def trained_record(run_dir: Path, labels: int) -> dict | None:
+    """The reward service's latest record of a version trained on at least `labels` labels."""
+    records = read_metrics(run_dir / "metrics.jsonl") if (run_dir / "metrics.jsonl").exists() else []
+    trained = [
+        r for r in records
+        if r["role"] == "reward" and r.get("reward/accuracy") is not None and r["labels"] >= labels
+    ]  # fmt: skip
+    return trained[-1] if trained else None
 
 
 def progress(port: int) -> dict | None:

@@ -7,8 +7,7 @@ import time
 
 import pytest
 
-from tests.live_run import LiveRun, http_json, progress, wait_for
-from zenpref.common.metrics import read_metrics
+from tests.live_run import LiveRun, http_json, progress, trained_record, wait_for
 from zenpref.common.zenoh_config import free_port
 
 pytestmark = pytest.mark.slow
@@ -78,16 +77,8 @@ def test_two_people_per_query_every_saved_vote_reaches_training(tmp_path):
         soft = [q for q in both if labels[q][1] not in (None, 0.0, 0.5, 1.0)]
         assert soft, "the choices were meant to give soft labels (e.g. 0.75)"
 
-        def trained():
-            records = read_metrics(run_dir / "metrics.jsonl")
-            done = [
-                r for r in records
-                if r["role"] == "reward" and r.get("reward/accuracy") is not None and r["labels"] >= 5
-            ]  # fmt: skip
-            return done[-1] if done else None
-
-        version = wait_for(trained, 120, "a reward version trained on two-person labels")["reward_version"]
-        assert version >= 1
+        trained = wait_for(lambda: trained_record(run_dir, 5), 120, "a reward version trained on them")
+        assert trained["reward_version"] >= 1
         page = progress(port)
         assert page["answered"] == len(both) and page["votes"] == sum(len(v) for v in votes.values())
         assert page["refused"] == {}

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.live_run import ZENPREF, progress, wait_for
+from tests.live_run import ZENPREF, progress, trained_record, wait_for
 from zenpref.common.metrics import read_metrics
 from zenpref.common.zenoh_config import free_port
 
@@ -128,15 +128,7 @@ def test_a_person_labels_five_queries_with_the_keyboard_and_a_new_reward_version
             assert started <= rows[query_id][3] <= time.time()
 
         # A new reward version trained on them followed, and reached the page too.
-        def new_version():
-            records = read_metrics(run_dir / "metrics.jsonl")
-            trained = [
-                r for r in records
-                if r["role"] == "reward" and r.get("reward/accuracy") is not None and r["labels"] >= 5
-            ]  # fmt: skip
-            return trained[-1] if trained else None
-
-        trained = wait_for(new_version, 120, "a reward version trained on the five labels")
+        trained = wait_for(lambda: trained_record(run_dir, 5), 120, "a version trained on the five labels")
         assert trained["reward_version"] >= 1
         page = wait_for(
             lambda: (p := progress(port)) and p["reward_version"] >= 1 and p, 30, "the version on the page"
