@@ -99,9 +99,15 @@ def test_a_live_run_rejects_and_counts_every_malformed_message_and_stays_up(tmp_
                 sent[name] = sent.get(name, 0) + 1
                 if i % 50 == 0:
                     time.sleep(0.01)  # a flood, but one the run keeps running under
+        # Replayed on actor-0's own key (on another key they would be refused as naming
+        # another actor): the sequence tracker is what must catch them.
+        replay_pub = session.declare_publisher(
+            keys.traj("actor-0"), congestion_control=zenoh.CongestionControl.BLOCK
+        )
         for payload in recorded[::-1][:100]:  # newest first: all at or below the last seq seen
-            pubs["traj"].put(payload)
+            replay_pub.put(payload)
             replays["sent"] += 1
+        replay_pub.undeclare()
         for _kind, payload in malformed(all_topics["queries"], PER_TOPIC, seed=3):
             for reply in session.get(keys.oracle, payload=payload, timeout=5.0):
                 state["oracle_errors"] = state.get("oracle_errors", 0) + (reply.err is not None)
