@@ -171,11 +171,6 @@ class LabelStore:
         ).fetchone()
         return int(row[0]), int(row[1] or 0)
 
-    def rounds(self, purpose: str = "train") -> int:
-        """Rounds that stored answers: the highest round number plus one."""
-        row = self._db.execute("SELECT MAX(round) FROM labels WHERE purpose = ?", (purpose,)).fetchone()
-        return 0 if row[0] is None else int(row[0]) + 1
-
     def has(self, query_id: str) -> bool:
         return self._db.execute("SELECT 1 FROM labels WHERE query_id = ?", (query_id,)).fetchone() is not None
 

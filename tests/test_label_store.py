@@ -28,7 +28,7 @@ def test_labels_survive_reopening_the_sqlite_file(tmp_path):
     assert loaded.queries == 3 and loaded.skipped == 1
     assert loaded.label.tolist() == [1.0, 0.5]
     assert np.array_equal(loaded.sa0[0], segs[0][0]) and np.array_equal(loaded.sa1[1], segs[2][1])
-    assert reopened.rounds() == 1
+    assert reopened.answered_in(0) == 3 and reopened.closed_rounds() == 0
     reopened.close()
 
     with sqlite3.connect(path) as db:
