@@ -2,6 +2,7 @@
 it and reports it with its reason; the reward service keeps the query open and asks again."""
 
 import threading
+import time
 from collections import OrderedDict
 
 import zenoh
@@ -37,15 +38,27 @@ class BrokenTeacher(OracleCore):
 
 
 def ask_once(client, queryable, queries, teacher, answered, oracle_bus) -> AnswerBatch:
-    """One poll: the reward side asks, the oracle side serves the query as its loop does."""
-    replies: list[AnswerBatch] = []
-    asker = threading.Thread(target=lambda: replies.extend(client.ask(queries)))
-    asker.start()
-    with queryable.recv() as query:
-        answer_query(query, teacher, answered, oracle_bus, lambda: None)
-    asker.join(10)
-    (batch,) = replies
-    return batch
+    """One poll: the reward side asks, the oracle side serves the query as its loop does.
+
+    Asked again while no reply came (a get sent before the queryable's declaration reached
+    the asking peer finds nobody), for at most 20 s."""
+    deadline = time.monotonic() + 20
+    while time.monotonic() < deadline:
+        replies: list[AnswerBatch] = []
+        asker = threading.Thread(target=lambda got=replies: got.extend(client.ask(queries)))
+        asker.start()
+        while asker.is_alive():
+            query = queryable.try_recv()
+            if query is None:
+                time.sleep(0.01)
+                continue
+            with query:
+                answer_query(query, teacher, answered, oracle_bus, lambda: None)
+        asker.join()
+        if replies:
+            (batch,) = replies
+            return batch
+    raise AssertionError("the oracle's queryable never answered")
 
 
 def test_a_refused_answer_is_reported_kept_open_and_asked_again(tmp_path):
