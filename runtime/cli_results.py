@@ -93,17 +93,17 @@ reproduce_app = typer.Typer(no_args_is_help=True, help="One command from nothing
 
 @reproduce_app.command("cpu")
 def reproduce_cpu(
-    seeds: int = typer.Option(10, min=1, max=10),
+    seeds: int = typer.Option(5, min=1, max=10),
     parallel: int = typer.Option(2, min=1),
-    recovery_seeds: int = typer.Option(5, min=1),
+    full: bool = typer.Option(False, "--full", help="Also triplet, ad and surf at every budget."),
     out: Path = typer.Option(Path("docs/results/cpu.md")),
-    grid: Path = typer.Option(Path("runs/grid-cpu"), help="Where the runs go (resumable)."),
+    grid: Path = typer.Option(Path("runs/cpu-study"), help="Where the runs go (resumable)."),
 ) -> None:
-    """All six methods x seeds on the smoke preset, figures, report, recovery bench -> cpu.md."""
+    """The CPU study: six methods x label budgets x seeds on cartpole-swingup -> cpu.md, cpu-study.json."""
     from zenpref.runtime.reproduce import cpu
 
     out.parent.mkdir(parents=True, exist_ok=True)
-    typer.echo(f"wrote {cpu(out, grid, seeds, parallel, recovery_seeds, say=typer.echo)}")
+    typer.echo(f"wrote {cpu(out, grid, seeds, parallel, full, say=typer.echo)}")
 
 
 @reproduce_app.command("gpu")

@@ -1,36 +1,25 @@
 """`zenpref reproduce cpu|gpu`: one command from nothing to a committed results page.
 
-cpu: all six methods x N seeds on the `smoke` preset (Pendulum), the figures, the report with
-the paper's ordering, and the offline recovery benchmark -> docs/results/cpu.md.
+cpu: the study of issue 13 -- six methods x three label budgets x five seeds on cartpole-swingup
+at smoke sizes, plus a Pendulum sanity row -> docs/results/cpu.md and cpu-study.json.
 gpu: pebble and ours on quadruped-walk at paper network sizes, reduced steps, several seeds
 in parallel on one GPU, sized for ten minutes of an H100 -> docs/results/gpu.md.
 """
 
 from __future__ import annotations
 
-import json
 import shlex
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 from zenpref.bench.common import machine
-from zenpref.common.config import METHODS
 from zenpref.common.presets import resolve
 from zenpref.runtime.analysis import load_runs
 from zenpref.runtime.plots import plot
 from zenpref.runtime.report import report
 from zenpref.runtime.sweep import sweep
-
-WHY_CPU = """\
-**Why this task.** The paper's tasks need a million environment steps per run — a day of CPU
-each at paper sizes (docs/performance.md) — so they cannot be run six methods × several
-seeds on two cores. The `smoke` preset is Pendulum-v1 with small networks: SAC on the true
-reward solves it in about 10 000 steps, its reward is dense, and one distributed run takes
-about a minute, so every method visibly learns within the 12 000-step budget and the whole
-grid fits the two-hour limit. It is the preset the test suite uses, left exactly as it was
-defined before this grid was run (it was not tuned to make any ordering appear). It uses
-200 labels: 10 rounds of 20 at steps 1000, 2000, …, 10 000."""
 
 GPU_OVERRIDES = (
     "schedule.total_env_steps=40000",
@@ -47,62 +36,23 @@ GPU_OVERRIDES = (
 )
 
 
-def recovery_table(result: dict) -> str:
-    lines = [
-        "| variant | labels | held-out accuracy | Pearson | Spearman |",
-        "|---|---|---|---|---|",
-    ]
-    for row in result["rows"]:
-        cells = [_mean_std(row, key) for key in ("accuracy", "pearson", "spearman")]
-        lines.append(f"| {row['variant']} | {row['labels']} | " + " | ".join(cells) + " |")
-    return "\n".join(lines)
+def cpu(out: Path, grid_dir: Path, seeds: int, parallel: int, full: bool, say=print) -> Path:  # noqa: ANN001
+    """The issue-13 study (runtime/study.py): every cell resumable, the page and the JSON
+    rewritten after each finished run, so a grid cut short still leaves its answer so far."""
+    from zenpref.runtime import study_page
+    from zenpref.runtime.study import CPU_STUDY, run_study
 
-
-def _mean_std(row: dict, key: str) -> str:
-    mean, std = row[f"{key}_mean"], row[f"{key}_std"]
-    return "—" if mean is None else f"{mean:.3f} ± {std or 0:.3f}"
-
-
-def cpu(out: Path, grid_dir: Path, seeds: int, parallel: int, recovery_seeds: int, say=print) -> Path:  # noqa: ANN001
-    from zenpref.bench import recovery
-
-    started = time.time()
+    study = replace(CPU_STUDY, seeds=seeds)
     command = "zenpref " + " ".join(shlex.quote(a) for a in sys.argv[1:])
-    dirs = sweep("smoke", list(METHODS), seeds, grid_dir, parallel, say=say)
-    grid_s = time.time() - started
-    runs = load_runs(dirs)
-    figures_dir = out.parent / (out.stem + "-figures")
-    figures = plot(runs, figures_dir)
-    table = report(runs, command)
-    say("recovery benchmark ...")
-    rec = recovery.measure(seeds=recovery_seeds, say=say)
-    (figures_dir / "recovery.json").write_text(json.dumps(rec, indent=1))
-    total_s = time.time() - started
-    m = machine()
-    lines = [
-        "# zenpref on two CPU cores: all six methods on the smoke preset",
-        "",
-        f"Made by `{command}` in {total_s / 60:.0f} minutes ({grid_s / 60:.0f} for the grid) on {m['cpu']}, "
-        f"{m['cpus']} cores, torch {m['torch']}. Every run is a full distributed run (one process per role "
-        "over loopback Zenoh); the grid's run directories are in the sweep's output directory.",
-        "",
-        WHY_CPU,
-        "",
-        *[f"![{p.stem}]({figures_dir.name}/{p.name})" for p in figures],
-        "",
-        table.replace("# Results:", "## Results:", 1),
-        "## Reward recovery offline (`zenpref bench recovery`)",
-        "",
-        recovery.__doc__.split("\n\n", 1)[1].strip(),
-        "",
-        "Bank episode returns by action-noise scale (None = uniform random): "
-        f"{rec['bank_episode_return_by_noise']}. Mean ± std over {recovery_seeds} seeds; "
-        "500 held-out pairs and 500 held-out segments from a second bank.",
-        "",
-        recovery_table(rec),
-        "",
-    ]
-    out.write_text("\n".join(lines))
+
+    def rewrite(_job) -> None:  # noqa: ANN001
+        try:
+            study_page.write(study, grid_dir, full, command, out, parallel)
+        except Exception as exc:  # noqa: BLE001 -- a page that fails to render must not stop the grid
+            say(f"  could not rewrite {out}: {exc!r}")
+
+    run_study(study, grid_dir, parallel, full, on_done=rewrite, say=say)
+    rewrite(None)
     return out
 
 

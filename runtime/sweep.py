@@ -55,6 +55,15 @@ def command(
     return cmd
 
 
+@dataclass(frozen=True)
+class Job:
+    """One cell to run: where it goes and the overrides it runs with."""
+
+    cell: Cell
+    run_dir: Path
+    overrides: tuple[str, ...] = ()
+
+
 def sweep(
     preset: str,
     methods: list[str],
@@ -67,34 +76,49 @@ def sweep(
     serial: bool = False,
 ) -> list[Path]:
     """Run every cell not done yet; returns the run directories of the whole grid."""
-    overrides = overrides or []
     out.mkdir(parents=True, exist_ok=True)
-    cells = grid(preset, methods, seeds)
-    todo = [c for c in cells if not done(out / c.name)]
-    finished = len(cells) - len(todo)
-    say(f"sweep {out}: {len(cells)} cells, {finished} done, {len(todo)} to run, {parallel} at a time")
+    jobs = [Job(c, out / c.name, tuple(overrides or [])) for c in grid(preset, methods, seeds)]
+    say(f"sweep {out}: {len(jobs)} cells, {sum(done(j.run_dir) for j in jobs)} done, {parallel} at a time")
+    run_jobs(jobs, parallel, actors, say, serial)
+    return [j.run_dir for j in jobs]
+
+
+def run_jobs(
+    jobs: list[Job],
+    parallel: int = 1,
+    actors: int = 1,
+    say: Callable[[str], None] = print,
+    serial: bool = False,
+    on_done: Callable[[Job], None] | None = None,
+) -> None:
+    """Run the jobs not done yet, `parallel` at a time, in the order given; `on_done` after each
+    success (so a caller can write its results as they come)."""
+    todo = [j for j in jobs if not done(j.run_dir)]
     tag = time.strftime("%H%M%S")  # a fresh Zenoh key space for every invocation
-    running: list[tuple[Cell, subprocess.Popen, float]] = []
+    running: list[tuple[Job, subprocess.Popen, float]] = []
     while todo or running:
         while todo and len(running) < parallel:
-            cell = todo.pop(0)
-            shutil.rmtree(out / cell.name, ignore_errors=True)  # a half-done cell starts over
-            log = (out / f"{cell.name}.log").open("w")
-            cmd = command(cell, out / cell.name, overrides, actors, tag, serial)
+            job = todo.pop(0)
+            shutil.rmtree(job.run_dir, ignore_errors=True)  # a half-done cell starts over
+            job.run_dir.parent.mkdir(parents=True, exist_ok=True)
+            log = job.run_dir.with_name(job.run_dir.name + ".log").open("w")
+            cmd = command(job.cell, job.run_dir, list(job.overrides), actors, tag, serial)
             proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
-            running.append((cell, proc, time.monotonic()))
+            running.append((job, proc, time.monotonic()))
         for item in list(running):
-            cell, proc, started = item
+            job, proc, started = item
             if proc.poll() is None:
                 continue
             running.remove(item)
             wall = time.monotonic() - started
+            cell = job.cell
             if proc.returncode == 0:
                 summary = {"preset": cell.preset, "method": cell.method, "seed": cell.seed}
                 summary["wall_s"] = round(wall, 1)
-                (out / cell.name / "result.json").write_text(json.dumps(summary))
-                say(f"  done {cell.name} in {wall:.0f}s")
+                (job.run_dir / "result.json").write_text(json.dumps(summary))
+                say(f"  done {job.run_dir} in {wall:.0f}s")
+                if on_done is not None:
+                    on_done(job)
             else:
-                say(f"  FAILED {cell.name} (exit {proc.returncode}); see {out / cell.name}.log")
+                say(f"  FAILED {job.run_dir} (exit {proc.returncode}); see {job.run_dir}.log")
         time.sleep(0.5)
-    return [out / c.name for c in cells]

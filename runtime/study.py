@@ -1,0 +1,128 @@
+"""The CPU study of issue 13 as data: which task, which label budgets, which methods at which
+budget, and the Pendulum sanity row; and the runner that turns it into resumable cells.
+
+The task and budgets come from the pilot (docs/results/pilot.md), chosen on `sac-gt` and
+`pebble` alone: on cartpole-swingup at smoke sizes pebble stays far short of sac-gt at 20, 40
+and 80 labels, so the labels are the bottleneck there and a method that uses them better can
+show it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+from zenpref.common.config import METHODS
+from zenpref.runtime.sweep import BPREF_SEEDS, Cell, Job, done, run_jobs
+
+
+@dataclass(frozen=True)
+class StudyTask:
+    """One task of the study: the preset, the overrides every cell shares, and its budgets."""
+
+    name: str  # the directory the task's cells go under
+    preset: str
+    overrides: tuple[str, ...]
+    budgets: tuple[int, ...]
+    rounds: int  # every budget is spent in this many equal rounds (same steps, only their size changes)
+
+
+@dataclass(frozen=True)
+class Study:
+    main: StudyTask
+    sanity: StudyTask
+    core_methods: tuple[str, ...]  # run at every budget
+    middle_methods: tuple[str, ...]  # run at the middle budget only, unless --full
+    sanity_methods: tuple[str, ...]
+    seeds: int
+
+
+CARTPOLE = StudyTask(
+    name="cartpole-swingup",
+    preset="smoke",
+    overrides=("env.task=dmc:cartpole-swingup", "schedule.total_env_steps=40000"),
+    budgets=(20, 40, 80),
+    rounds=10,
+)
+# Pendulum (the smoke preset's own task) at 40 labels: every method is expected near sac-gt.
+PENDULUM = StudyTask(name="pendulum", preset="smoke", overrides=(), budgets=(40,), rounds=10)
+
+CPU_STUDY = Study(
+    main=CARTPOLE,
+    sanity=PENDULUM,
+    core_methods=("pebble", "ours"),
+    middle_methods=("triplet", "ad", "surf"),
+    sanity_methods=("sac-gt", "pebble", "ours"),
+    seeds=5,
+)
+
+
+def middle(task: StudyTask) -> int:
+    return task.budgets[len(task.budgets) // 2]
+
+
+def budget_overrides(task: StudyTask, labels: int) -> tuple[str, ...]:
+    if labels % task.rounds:
+        raise ValueError(f"budget {labels} does not split into {task.rounds} equal rounds")
+    per_round = labels // task.rounds
+    return (*task.overrides, f"reward.max_feedback={labels}", f"reward.queries_per_round={per_round}")
+
+
+def cell_dir(grid: Path, task: StudyTask, labels: int) -> Path:
+    """sac-gt uses no labels; its cells live with the middle budget and serve every budget."""
+    return grid / task.name / f"labels-{labels}"
+
+
+def task_jobs(
+    grid: Path, task: StudyTask, methods_at: Callable[[int], tuple[str, ...]], seeds: int
+) -> list[Job]:
+    """Seed-major, so a grid cut short has every method at the first seeds."""
+    jobs = []
+    for seed in BPREF_SEEDS[:seeds]:
+        for labels in task.budgets:
+            for method in methods_at(labels):
+                cell = Cell(task.preset, method, seed)
+                directory = cell_dir(grid, task, labels) / cell.name
+                jobs.append(Job(cell, directory, budget_overrides(task, labels)))
+    return jobs
+
+
+def jobs(study: Study, grid: Path, full: bool) -> list[Job]:
+    """Main-task cells first (middle budget, then ours at the others, then the rest), the
+    sanity row last: the order in which a cut-short grid still answers the most."""
+    main = study.main
+
+    def main_methods(labels: int) -> tuple[str, ...]:
+        methods = study.core_methods
+        if labels == middle(main):
+            methods = ("sac-gt", *methods, *study.middle_methods)
+        elif full:
+            methods = (*methods, *study.middle_methods)
+        return methods
+
+    unknown = set(study.core_methods + study.middle_methods + study.sanity_methods) - set(METHODS)
+    if unknown:
+        raise ValueError(f"unknown methods {sorted(unknown)}")
+    ordered = task_jobs(grid, main, main_methods, study.seeds)
+    ordered.sort(key=lambda j: 0 if f"labels-{middle(main)}" in str(j.run_dir) else 1)
+    sanity = task_jobs(grid, study.sanity, lambda _: study.sanity_methods, study.seeds)
+    return ordered + sanity
+
+
+def labels_of(job_dir: Path) -> int:
+    return int(job_dir.parent.name.removeprefix("labels-"))
+
+
+def run_study(
+    study: Study,
+    grid: Path,
+    parallel: int,
+    full: bool,
+    on_done: Callable[[Job], None],
+    say: Callable[[str], None] = print,
+) -> list[Job]:
+    todo = jobs(study, grid, full)
+    say(f"study {grid}: {len(todo)} cells, {sum(done(j.run_dir) for j in todo)} done, {parallel} at a time")
+    run_jobs(todo, parallel, say=say, serial=True, on_done=on_done)
+    return todo

@@ -1,0 +1,118 @@
+"""The CPU study (issue 13): its cells, its verdicts, and the page and JSON it rewrites after
+every run, on metrics recorded from a real tiny grid (tests/data/grid)."""
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+
+from tests.test_results import GRID, clone_with_returns
+from zenpref.runtime import study_page
+from zenpref.runtime.analysis import load_runs
+from zenpref.runtime.study import CPU_STUDY, Study, StudyTask, budget_overrides, jobs
+from zenpref.runtime.study_verdicts import judge, plain_words, verdicts
+from zenpref.runtime.sweep import Job, run_jobs
+
+SMALL = Study(
+    main=StudyTask("toy", "smoke", ("schedule.total_env_steps=2000",), budgets=(20, 40, 80), rounds=10),
+    sanity=StudyTask("toy-sanity", "smoke", (), budgets=(40,), rounds=10),
+    core_methods=("pebble", "ours"),
+    middle_methods=("triplet", "ad", "surf"),
+    sanity_methods=("sac-gt", "pebble"),
+    seeds=2,
+)
+
+
+def test_the_reduced_grid_runs_six_methods_at_the_middle_budget_first_and_the_sanity_row_last(tmp_path):
+    reduced, full = jobs(CPU_STUDY, tmp_path, full=False), jobs(CPU_STUDY, tmp_path, full=True)
+    assert len(reduced) == 6 * 5 + 2 * 2 * 5 + 3 * 5 and len(full) == len(reduced) + 3 * 2 * 5
+    middle = reduced[:30]
+    assert {j.run_dir.parent.name for j in middle} == {"labels-40"}
+    assert [j.cell.seed for j in middle] == sorted(j.cell.seed for j in middle)  # seed-major
+    assert {j.cell.method for j in middle} == {"sac-gt", "pebble", "ours", "triplet", "ad", "surf"}
+    others = {(j.run_dir.parent.name, j.cell.method) for j in reduced[30:50]}
+    assert others == {(f"labels-{b}", m) for b in (20, 80) for m in ("pebble", "ours")}
+    assert all("pendulum" in str(j.run_dir) for j in reduced[50:])
+    sac = [j for j in full if j.cell.method == "sac-gt" and "cartpole" in str(j.run_dir)]
+    assert len(sac) == 5 and all(j.run_dir.parent.name == "labels-40" for j in sac)
+    by_dir = {j.run_dir: j for j in full}
+    assert len(by_dir) == len(full)  # no two cells share a directory
+
+
+def test_each_budget_is_spent_in_the_same_rounds_only_their_size_changes():
+    task = CPU_STUDY.main
+    assert budget_overrides(task, 20)[-2:] == ("reward.max_feedback=20", "reward.queries_per_round=2")
+    assert budget_overrides(task, 80)[-2:] == ("reward.max_feedback=80", "reward.queries_per_round=8")
+    assert "env.task=dmc:cartpole-swingup" in budget_overrides(task, 40)
+    with pytest.raises(ValueError, match="equal rounds"):
+        budget_overrides(task, 25)
+
+
+def test_done_cells_are_not_run_again(tmp_path):
+    job = jobs(SMALL, tmp_path, full=False)[0]
+    job.run_dir.mkdir(parents=True)
+    (job.run_dir / "result.json").write_text("{}")
+    called: list[Job] = []
+    run_jobs([job], parallel=2, say=lambda _: None, on_done=called.append)
+    assert called == [] and not job.run_dir.with_name(job.run_dir.name + ".log").exists()
+
+
+def _groups(tmp_path: Path, finals: dict[tuple[str, int], float]) -> dict:
+    src = GRID / "smoke-ours-s12345"
+    at: dict[int, dict] = {}
+    for (method, labels), final in finals.items():
+        dirs = []
+        for seed in range(5):
+            d = tmp_path / f"{labels}" / f"{method}-{seed}"
+            clone_with_returns(src, d, method, seed, final + 10 * seed)
+            dirs.append(d)
+        at.setdefault(labels, {})[method] = load_runs(dirs)
+    return at
+
+
+def test_claims_hold_fail_or_stay_unresolved_by_their_bootstrap_interval(tmp_path):
+    at = _groups(
+        tmp_path,
+        {("pebble", 20): -900.0, ("ours", 20): -300.0, ("surf", 20): -100.0,
+         ("pebble", 40): -600.0, ("ours", 40): -590.0},
+    )  # fmt: skip
+    found = {(v.labels, v.claim): v.verdict for v in verdicts(at)}
+    assert found[(20, "ours > pebble")] == "holds"
+    assert found[(20, "ours ≥ surf")] == "fails"  # surf clearly better: "matches or beats" refuted
+    assert found[(40, "ours > pebble")] == "not resolved"  # 10 apart with 10-wide seed spread
+    assert found[(40, "ours at 20 labels ≥ pebble at 40")] == "holds"  # -300 against -600
+    assert (20, "triplet > pebble") not in found  # a side that did not run is not judged
+    words = "\n".join(plain_words(verdicts(at)))
+    assert "**20 labels** — holds: ours > pebble" in words and "fails: ours ≥ surf" in words
+    assert judge(">", -1.0, -0.5) == "reversed" and judge(">=", -1.0, -0.5) == "fails"
+
+
+def test_the_page_and_the_json_list_every_finished_run_once(tmp_path):
+    grid, out = tmp_path / "grid", tmp_path / "docs" / "cpu.md"
+    out.parent.mkdir()
+    finals = {"sac-gt": -150.0, "pebble": -900.0, "ours": -300.0}
+    planned = jobs(SMALL, grid, full=False)
+    finished = [j for j in planned if j.cell.method in finals and "sanity" not in str(j.run_dir)]
+    for j in finished:
+        method, seed = j.cell.method, j.cell.seed
+        clone_with_returns(GRID / "smoke-ours-s12345", j.run_dir, method, seed, finals[method])
+        (j.run_dir / "result.json").write_text(json.dumps({"wall_s": 12.5}))
+    study_page.write(SMALL, grid, False, "zenpref reproduce cpu", out, parallel=2)
+    data = json.loads((tmp_path / "docs" / "cpu-study.json").read_text())
+    assert data["budgets"] == [20, 40, 80] and data["grid"] == "reduced"
+    assert len(data["runs"]) == len(finished)  # sac-gt once, though it serves every budget
+    keys = {"method", "labels", "seed", "final_return", "mean_return"}
+    keys |= {"heldout_accuracy", "pearson", "spearman"}
+    assert all(keys <= set(r) for r in data["runs"])
+    assert {r["labels"] for r in data["runs"] if r["method"] == "sac-gt"} == {0}
+    assert {r["final_return"] for r in data["runs"] if r["method"] == "ours"} == {-300.0}
+    text = out.read_text()
+    assert f"{len(finished)} of {len(planned)} planned runs finished" in text
+    assert "| 20 | ours > pebble |" in text and "| 80 | ours at 40 labels ≥ pebble at 80 |" in text
+    assert (tmp_path / "docs" / "cpu-figures" / "final_return_vs_labels.png").stat().st_size > 10_000
+    assert data["sanity"]["runs"] == []
+
+
+def test_a_study_of_other_seeds_is_the_same_study_with_more_cells(tmp_path):
+    assert len(jobs(replace(SMALL, seeds=3), tmp_path, False)) == len(jobs(SMALL, tmp_path, False)) * 3 // 2
