@@ -108,13 +108,33 @@ def reproduce_cpu(
 
 @reproduce_app.command("gpu")
 def reproduce_gpu(
+    task: str = typer.Option("quadruped-walk", help="quadruped-walk (1000 labels) or sweep-into (10 000)."),
+    seeds: int = typer.Option(5, min=1, max=10),
+    parallel: int = typer.Option(4, min=1, help="Runs sharing the GPU at once."),
+    full: bool = typer.Option(False, "--full", help="Also triplet, ad and surf at every budget."),
+    out: Path = typer.Option(None, help="Default docs/results/gpu-TASK.md."),
+    grid: Path = typer.Option(Path("runs/gpu-study")),
+) -> None:
+    """The CPU study's grid at paper scale on a GPU: half, the paper's and twice its labels."""
+    from zenpref.runtime.reproduce import paper
+    from zenpref.runtime.study import GPU_STUDIES
+
+    if task not in GPU_STUDIES:
+        fail(f"--task must be one of {', '.join(GPU_STUDIES)}")
+    out = out or Path("docs/results") / f"gpu-{task}.md"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    typer.echo(f"wrote {paper(task, out, grid, seeds, parallel, full, say=typer.echo)}")
+
+
+@reproduce_app.command("gpu-10min")
+def reproduce_gpu_10min(
     seeds: int = typer.Option(3, min=1, max=10),
     parallel: int = typer.Option(6, min=1, help="Runs sharing the GPU at once."),
     out: Path = typer.Option(Path("docs/results/gpu.md")),
     grid: Path = typer.Option(Path("runs/grid-gpu")),
 ) -> None:
     """pebble and ours on quadruped-walk (paper sizes, 40k steps), sized for ten H100 minutes."""
-    from zenpref.runtime.reproduce import gpu
+    from zenpref.runtime.reproduce import gpu_10min
 
     out.parent.mkdir(parents=True, exist_ok=True)
-    typer.echo(f"wrote {gpu(out, grid, seeds, parallel, say=typer.echo)}")
+    typer.echo(f"wrote {gpu_10min(out, grid, seeds, parallel, say=typer.echo)}")

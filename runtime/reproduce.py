@@ -2,8 +2,9 @@
 
 cpu: the study of issue 13 -- six methods x three label budgets x five seeds on cartpole-swingup
 at smoke sizes, plus a Pendulum sanity row -> docs/results/cpu.md and cpu-study.json.
-gpu: pebble and ours on quadruped-walk at paper network sizes, reduced steps, several seeds
-in parallel on one GPU, sized for ten minutes of an H100 -> docs/results/gpu.md.
+gpu: the same study at paper scale on one GPU (quadruped-walk or sweep-into) -> gpu-TASK.md.
+gpu-10min: pebble and ours on quadruped-walk at paper network sizes, reduced steps, several
+seeds in parallel on one GPU, sized for ten minutes of an H100 -> docs/results/gpu.md.
 """
 
 from __future__ import annotations
@@ -37,12 +38,27 @@ GPU_OVERRIDES = (
 
 
 def cpu(out: Path, grid_dir: Path, seeds: int, parallel: int, full: bool, say=print) -> Path:  # noqa: ANN001
-    """The issue-13 study (runtime/study.py): every cell resumable, the page and the JSON
-    rewritten after each finished run, so a grid cut short still leaves its answer so far."""
-    from zenpref.runtime import study_page
-    from zenpref.runtime.study import CPU_STUDY, run_study
+    """The issue-13 study (runtime/study.py) on two CPU cores."""
+    from zenpref.runtime.study import CPU_STUDY
 
-    study = replace(CPU_STUDY, seeds=seeds)
+    return run_and_write(replace(CPU_STUDY, seeds=seeds), out, grid_dir, parallel, full, say)
+
+
+def paper(task: str, out: Path, grid_dir: Path, seeds: int, parallel: int, full: bool, say=print) -> Path:  # noqa: ANN001
+    """The same grid at paper scale on a GPU (quadruped-walk or sweep-into)."""
+    from zenpref.runtime.study import GPU_STUDIES
+
+    study = replace(GPU_STUDIES[task], seeds=seeds)
+    resolve(study.main.preset, "ours", list(study.main.overrides))  # fail early on a bad override
+    return run_and_write(study, out, grid_dir, parallel, full, say)
+
+
+def run_and_write(study, out: Path, grid_dir: Path, parallel: int, full: bool, say) -> Path:  # noqa: ANN001
+    """Every cell resumable; the page and the JSON rewritten after each finished run, so a grid
+    cut short still leaves its answer so far."""
+    from zenpref.runtime import study_page
+    from zenpref.runtime.study import run_study
+
     command = "zenpref " + " ".join(shlex.quote(a) for a in sys.argv[1:])
 
     def rewrite(_job) -> None:  # noqa: ANN001
@@ -60,7 +76,7 @@ def gpu_preset_overrides() -> list[str]:
     return list(GPU_OVERRIDES)
 
 
-def gpu(out: Path, grid_dir: Path, seeds: int, parallel: int, say=print) -> Path:  # noqa: ANN001
+def gpu_10min(out: Path, grid_dir: Path, seeds: int, parallel: int, say=print) -> Path:  # noqa: ANN001
     started = time.time()
     command = "zenpref " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     resolve("quadruped-walk", "ours", list(GPU_OVERRIDES))  # fail early on a bad override

@@ -31,11 +31,13 @@ class StudyTask:
 @dataclass(frozen=True)
 class Study:
     main: StudyTask
-    sanity: StudyTask
+    sanity: StudyTask | None
     core_methods: tuple[str, ...]  # run at every budget
     middle_methods: tuple[str, ...]  # run at the middle budget only, unless --full
     sanity_methods: tuple[str, ...]
     seeds: int
+    why: str = ""  # the page's paragraph on why this task and these budgets
+    sizing: str = ""  # the page's paragraph on why the grid has the shape it has
 
 
 CARTPOLE = StudyTask(
@@ -48,6 +50,22 @@ CARTPOLE = StudyTask(
 # Pendulum (the smoke preset's own task) at 40 labels: every method is expected near sac-gt.
 PENDULUM = StudyTask(name="pendulum", preset="smoke", overrides=(), budgets=(40,), rounds=10)
 
+CPU_WHY = """\
+**Why this task.** On Pendulum (the smoke preset's own task) every method reaches SAC on the true
+reward with 40 labels, so nothing can be told apart there. The pilot (docs/results/pilot.md)
+looked for a task where the labels are the bottleneck, choosing on `sac-gt` and `pebble` alone:
+on `dmc:cartpole-swingup` at smoke sizes (SAC 64×2, reward ensemble 3 × (64×3), 25-step
+segments), 40 000 env steps, the 95 % bootstrap interval of sac-gt − pebble lies far above 0 at
+20, 40 and 80 labels. Each budget is spent in 10 equal rounds at steps 1 000 … 10 000, so only
+the round size changes between budgets. Every run goes through the serial driver (one process,
+the same role cores and drivers as the distributed run), two at a time on the two cores."""
+
+CPU_SIZING = """\
+Six methods × three budgets × five seeds is 80 runs (sac-gt once) at ~4 min, two at a time
+≈ 2.7 h, and with the Pendulum row over the 3 h the study may take; so, by the issue's rule, the
+triplet-only, AD-only and SURF runs are at the middle budget only and `--full` adds them at the
+others."""
+
 CPU_STUDY = Study(
     main=CARTPOLE,
     sanity=PENDULUM,
@@ -55,7 +73,43 @@ CPU_STUDY = Study(
     middle_methods=("triplet", "ad", "surf"),
     sanity_methods=("sac-gt", "pebble", "ours"),
     seeds=5,
+    why=CPU_WHY,
+    sizing=CPU_SIZING,
 )
+
+# The same grid at paper scale, for a GPU: B-Pref's networks and schedules, the paper's budget
+# in the middle. Quadruped spends its budget in 10 rounds (B-Pref: 100 a round, every 30 000
+# steps), sweep-into in 200 (50 a round, every 5 000 steps).
+GPU = ("learner.device=cuda", "reward.device=cuda", "learner.precision=bf16", "reward.precision=bf16")
+PAPER_WHY = """\
+**Paper scale.** B-Pref's networks and schedules (the preset, unchanged), one million env steps,
+the paper's label budget in the middle of the three and half and twice it either side, learner
+and reward service on the GPU in bf16."""
+PAPER_SIZING = """\
+A run is most of a day of one GPU shared by a few runs; `--full` adds the single-loss and SURF
+runs at every budget."""
+GPU_STUDIES = {
+    "quadruped-walk": Study(
+        main=StudyTask("quadruped-walk", "quadruped-walk", GPU, budgets=(500, 1000, 2000), rounds=10),
+        sanity=None,
+        core_methods=("pebble", "ours"),
+        middle_methods=("triplet", "ad", "surf"),
+        sanity_methods=(),
+        seeds=5,
+        why=PAPER_WHY,
+        sizing=PAPER_SIZING,
+    ),
+    "sweep-into": Study(
+        main=StudyTask("sweep-into", "sweep-into", GPU, budgets=(5000, 10_000, 20_000), rounds=200),
+        sanity=None,
+        core_methods=("pebble", "ours"),
+        middle_methods=("triplet", "ad", "surf"),
+        sanity_methods=(),
+        seeds=5,
+        why=PAPER_WHY,
+        sizing=PAPER_SIZING,
+    ),
+}
 
 
 def middle(task: StudyTask) -> int:
@@ -106,8 +160,9 @@ def jobs(study: Study, grid: Path, full: bool) -> list[Job]:
         raise ValueError(f"unknown methods {sorted(unknown)}")
     ordered = task_jobs(grid, main, main_methods, study.seeds)
     ordered.sort(key=lambda j: 0 if f"labels-{middle(main)}" in str(j.run_dir) else 1)
-    sanity = task_jobs(grid, study.sanity, lambda _: study.sanity_methods, study.seeds)
-    return ordered + sanity
+    if study.sanity is None:
+        return ordered
+    return ordered + task_jobs(grid, study.sanity, lambda _: study.sanity_methods, study.seeds)
 
 
 def labels_of(job_dir: Path) -> int:
@@ -121,8 +176,9 @@ def run_study(
     full: bool,
     on_done: Callable[[Job], None],
     say: Callable[[str], None] = print,
+    serial: bool = True,
 ) -> list[Job]:
     todo = jobs(study, grid, full)
     say(f"study {grid}: {len(todo)} cells, {sum(done(j.run_dir) for j in todo)} done, {parallel} at a time")
-    run_jobs(todo, parallel, say=say, serial=True, on_done=on_done)
+    run_jobs(todo, parallel, say=say, serial=serial, on_done=on_done)
     return todo

@@ -23,16 +23,6 @@ from zenpref.runtime.study_verdicts import plain_words, table, verdicts  # noqa:
 
 Grouped = dict[int, dict[str, list[Run]]]  # labels -> method -> runs
 
-WHY = """\
-**Why this task.** On Pendulum (the smoke preset's own task) every method reaches SAC on the true
-reward with 40 labels, so nothing can be told apart there. The pilot (docs/results/pilot.md)
-looked for a task where the labels are the bottleneck, choosing on `sac-gt` and `pebble` alone:
-on `dmc:cartpole-swingup` at smoke sizes (SAC 64×2, reward ensemble 3 × (64×3), 25-step
-segments), 40 000 env steps, the 95 % bootstrap interval of sac-gt − pebble lies far above 0 at
-20, 40 and 80 labels. Each budget is spent in 10 equal rounds at steps 1 000 … 10 000, so only
-the round size changes between budgets. Every run goes through the serial driver (one process,
-the same role cores and drivers as the distributed run), two at a time on the two cores."""
-
 
 def _clean(value: float) -> float | None:
     return None if value is None or math.isnan(value) else round(float(value), 4)
@@ -166,10 +156,12 @@ def figures(task: StudyTask, at: Grouped, out: Path) -> list[Path]:
 
 
 def results_table(at: Grouped) -> list[str]:
+    runs = [r for groups in at.values() for group in groups.values() for r in group]
+    metaworld = bool(runs) and runs[0].task.startswith("metaworld:")
     lines = [
         "| labels | method | seeds | final return (95 % CI) | mean return over training "
-        "| held-out accuracy | Pearson | Spearman |",
-        "|---|---|---|---|---|---|---|---|",
+        "| held-out accuracy | Pearson | Spearman |" + (" final success |" if metaworld else ""),
+        "|---|---|---|---|---|---|---|---|" + ("---|" if metaworld else ""),
     ]
     for labels, groups in sorted(at.items()):
         for method in _methods(at):
@@ -182,6 +174,8 @@ def results_table(at: Grouped) -> list[str]:
             for attr in ("heldout_accuracy", "pearson", "spearman"):
                 values = [v for r in group if not math.isnan(v := getattr(r, attr))]
                 cells.append(f"{np.mean(values):.2f}" if values else "—")
+            if metaworld:
+                cells.append(f"{np.mean([r.success[-1] for r in group]):.2f}")
             lines.append("| " + " | ".join(cells) + " |")
     return lines
 
@@ -220,9 +214,10 @@ def coverage(study: Study, grid: Path, full: bool) -> tuple[int, int, float]:
 
 def write(study: Study, grid: Path, full: bool, command: str, out: Path, parallel: int) -> None:
     main = finished(study, grid, study.main, full)
-    sanity = finished(study, grid, study.sanity, full)
+    sanity = finished(study, grid, study.sanity, full) if study.sanity is not None else None
     data = task_json(study.main, main)
-    data["sanity"] = task_json(study.sanity, sanity)
+    if sanity is not None:
+        data["sanity"] = task_json(study.sanity, sanity)
     data["grid"] = "full" if full else "reduced"
     out.with_suffix(".json").with_stem(out.stem + "-study").write_text(json.dumps(data, indent=1) + "\n")
     if not any(main.values()):
@@ -231,7 +226,8 @@ def write(study: Study, grid: Path, full: bool, command: str, out: Path, paralle
     paths = figures(study.main, main, figures_dir)
     found = verdicts(main)
     done_count, planned, run_seconds = coverage(study, grid, full)
-    rand = random_policy_return(data["task"], episodes=10, seed=0)
+    first = next(r for groups in main.values() for group in groups.values() for r in group)
+    rand = random_policy_return(first.task, episodes=10, seed=0, metaworld_mode=first.metaworld_mode)
     m = machine()
     shape = (
         f"all six methods at {middle(study.main)} labels, and {', '.join(study.core_methods)} "
@@ -244,14 +240,11 @@ def write(study: Study, grid: Path, full: bool, command: str, out: Path, paralle
         f"{done_count} of {planned} planned runs finished ({run_seconds / 3600:.1f} h of run time, "
         f"{parallel} at a time); this page and `{out.stem}-study.json` are rewritten after each one.",
         "",
-        WHY,
+        study.why,
         "",
         f"**The grid.** Label budgets {list(study.main.budgets)}, {study.seeds} seeds (B-Pref's first), "
-        f"{shape}. Six methods × three budgets × five seeds is 80 runs at ~4 min, two at a time "
-        "≈ 2.7 h, and with the Pendulum row over the 3 h the study may take, so by the issue's rule "
-        "the triplet-only, AD-only and SURF runs are at the middle budget only; `--full` adds them at "
-        "the others. sac-gt uses no labels: its five runs serve every budget. "
-        f"Random-policy return: {rand:.1f}.",
+        f"{shape}. {' '.join(study.sizing.split())} sac-gt uses no labels: its runs serve every "
+        f"budget. Random-policy return: {rand:.1f}.",
         "",
         "## Are the labels the bottleneck? (the pilot's test, on the grid's own runs)",
         "",
@@ -277,9 +270,12 @@ def write(study: Study, grid: Path, full: bool, command: str, out: Path, paralle
         "",
         *plain_words(found),
         "",
-        f"## Sanity row: `{_task_id(study.sanity, sanity)}` at {middle(study.sanity)} labels",
-        "",
-        *results_table(sanity),
-        "",
     ]
+    if sanity is not None:
+        lines += [
+            f"## Sanity row: `{_task_id(study.sanity, sanity)}` at {middle(study.sanity)} labels",
+            "",
+            *results_table(sanity),
+            "",
+        ]
     out.write_text("\n".join(lines))
