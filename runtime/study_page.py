@@ -6,6 +6,7 @@ from __future__ import annotations
 import contextlib
 import json
 import math
+import subprocess
 from pathlib import Path
 
 import matplotlib
@@ -212,6 +213,18 @@ def coverage(study: Study, grid: Path, full: bool) -> tuple[int, int, float]:
     return len(walls), len(planned), float(sum(walls))
 
 
+def code_version() -> str:
+    """The commit the study's code came from (a grid is only one study if it ran one version)."""
+    here = Path(__file__).resolve().parent
+    try:
+        out = subprocess.run(
+            ["git", "-C", str(here), "rev-parse", "--short", "HEAD"], capture_output=True, text=True
+        )
+    except OSError:
+        return "unknown"
+    return out.stdout.strip() or "unknown"
+
+
 def write(study: Study, grid: Path, full: bool, command: str, out: Path, parallel: int) -> None:
     main = finished(study, grid, study.main, full)
     sanity = finished(study, grid, study.sanity, full) if study.sanity is not None else None
@@ -236,7 +249,8 @@ def write(study: Study, grid: Path, full: bool, command: str, out: Path, paralle
     lines = [
         f"# zenpref on two CPU cores: where unlabeled data pays, on `{data['task']}`",
         "",
-        f"Made by `{command}` on {m['cpu']}, {m['cpus']} cores, torch {m['torch']}. "
+        f"Made by `{command}` on {m['cpu']}, {m['cpus']} cores, torch {m['torch']}, code at commit "
+        f"`{code_version()}`. "
         f"{done_count} of {planned} planned runs finished ({run_seconds / 3600:.1f} h of run time, "
         f"{parallel} at a time); this page and `{out.stem}-study.json` are rewritten after each one.",
         "",
