@@ -1,8 +1,13 @@
-"""Checks on incoming trajectory chunks that need memory across messages: sequence numbers."""
+"""Incoming trajectory chunks: the checks that need memory across messages (sequence numbers),
+and the ingest loop every role that takes chunks shares."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Protocol
+
+from zenpref.common.types import Experience
 
 
 @dataclass
@@ -31,3 +36,57 @@ class SequenceTracker:
         self.gaps += seq - current[1] - 1
         self.last[actor_id] = (incarnation, seq)
         return True
+
+
+class Rejections(Protocol):
+    def add(self, reason: str, detail: str) -> None: ...
+
+
+class Inbox(Protocol):
+    def drain(self, limit: int) -> list[Experience]: ...
+
+
+class Ingest:
+    """Trajectory chunks in, written once for every role that takes them: drain the inbox,
+    refuse replays, hand the rest to `observe`, and count what `observe` refuses.
+
+    `refuse` are the exceptions `observe` raises for a chunk it will not take (e.g. a bank
+    that refuses an episode): counted under their `reason`, never fatal to the role.
+    """
+
+    def __init__(
+        self,
+        inbox: Inbox,
+        observe: Callable[[Experience], None],
+        rejections: Rejections,
+        refuse: tuple[type[Exception], ...] = (),
+        reason: str = "observe",
+    ) -> None:
+        self.inbox, self.observe, self.rejections = inbox, observe, rejections
+        self.refuse, self.reason = refuse, reason
+        self.tracker = SequenceTracker()
+
+    def pump(self, limit: int = 5000) -> int:
+        """Take what has arrived (at most `limit` chunks); returns how many were observed."""
+        taken = 0
+        for exp in self.inbox.drain(limit):
+            if not self.tracker.accept(exp.actor_id, exp.incarnation, exp.seq):
+                self.rejections.add("replay", f"{exp.actor_id} seq {exp.seq}")
+                continue
+            try:
+                self.observe(exp)
+            except self.refuse as err:
+                self.rejections.add(self.reason, str(err))
+                continue
+            taken += 1
+        return taken
+
+    @property
+    def gaps(self) -> int:
+        return self.tracker.gaps
+
+    def state_dict(self) -> dict:
+        return {k: (dict(v) if isinstance(v, dict) else v) for k, v in vars(self.tracker).items()}
+
+    def load_state_dict(self, state: dict) -> None:
+        vars(self.tracker).update(state)

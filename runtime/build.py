@@ -1,0 +1,58 @@
+"""One builder: from the config to each role's core, owning the seeds and sub-configs, used by
+the role services and serial mode alike (so the two cannot seed or size a core differently)."""
+
+from __future__ import annotations
+
+import time
+import zlib
+from pathlib import Path
+
+from zenpref.actors.core import ActorCore
+from zenpref.common.config import ExperimentConfig
+from zenpref.common.envs import EnvSpec
+from zenpref.learner.core import LearnerCore
+from zenpref.oracle.core import OracleBackend, OracleCore
+from zenpref.reward_service.core import RewardCore
+from zenpref.reward_service.label_store import LabelStore
+
+# Each role's random streams start from the run's seed plus its own offset.
+LEARNER_SEED, REWARD_SEED, ORACLE_SEED = 2, 3, 4
+
+
+def actor_seed(seed: int, actor_id: str) -> int:
+    """Each actor's streams differ, and the same actor id reproduces its own."""
+    return (seed * 1_000_003 + zlib.crc32(actor_id.encode())) % 2**31
+
+
+def actor(cfg: ExperimentConfig, actor_id: str, incarnation: int | None = None) -> ActorCore:
+    return ActorCore(
+        actor_id,
+        cfg.env,
+        cfg.actor,
+        cfg.learner.sac,
+        actor_seed(cfg.seed, actor_id),
+        incarnation=time.time_ns() if incarnation is None else incarnation,
+        # A person labels from clips rendered of these states; a script needs none.
+        record_physics=cfg.oracle.backend == "human",
+    )
+
+
+def learner(cfg: ExperimentConfig, spec: EnvSpec) -> LearnerCore:
+    return LearnerCore(spec, cfg.learner, cfg.schedule, cfg.reward, seed=cfg.seed + LEARNER_SEED)
+
+
+def reward(cfg: ExperimentConfig, spec: EnvSpec, run_dir: str | Path) -> RewardCore:
+    store = LabelStore(Path(run_dir) / "labels.sqlite")
+    return RewardCore(spec, cfg.reward, cfg.schedule, store, seed=cfg.seed + REWARD_SEED)
+
+
+def oracle(cfg: ExperimentConfig, episode_length: int, run_dir: str | Path | None) -> OracleBackend:
+    if cfg.oracle.backend == "scripted":
+        return OracleCore(cfg.oracle, episode_length, seed=cfg.seed + ORACLE_SEED)
+    if cfg.oracle.backend == "human":
+        from zenpref.oracle.human import HumanBackend
+        from zenpref.oracle.journal import VoteJournal
+
+        journal = VoteJournal(Path(run_dir or ".") / "human_votes.sqlite")
+        return HumanBackend(cfg.oracle, episode_length, seed=cfg.seed + ORACLE_SEED, journal=journal)
+    raise ValueError(f"unknown oracle backend {cfg.oracle.backend!r}; available: scripted, human")
