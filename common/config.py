@@ -242,6 +242,16 @@ class ExperimentConfig:
     def to_json(self) -> str:
         return json.dumps(self.to_dict(), indent=2, sort_keys=True)
 
+    @classmethod
+    def from_json(cls, text: str | bytes) -> ExperimentConfig:
+        """The config that `to_json` wrote, rebuilt and validated: JSON comes from files and the
+        bus, so every site that reads one back must refuse what a fresh config would refuse."""
+        try:
+            data = json.loads(text)
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise ConfigError(f"config is not valid JSON: {exc}") from exc
+        return validate(from_dict(cls, data))
+
 
 def _field_types(cls: type) -> dict[str, Any]:
     return typing.get_type_hints(cls)

@@ -9,7 +9,6 @@ final evaluation is in.
 from __future__ import annotations
 
 import dataclasses
-import json
 import logging
 import multiprocessing as mp
 import time
@@ -21,7 +20,7 @@ import zenoh
 
 from zenpref.common import wire
 from zenpref.common.bus import Bus, Every
-from zenpref.common.config import ExperimentConfig, from_dict
+from zenpref.common.config import ExperimentConfig
 from zenpref.common.security import Secure, check_actors
 from zenpref.common.zenoh_config import BusSettings, free_port
 from zenpref.oracle.web_settings import WebSettings
@@ -134,7 +133,7 @@ def launch(
         saved = run_dir / "config.json"
         if not saved.exists():
             raise FileNotFoundError(f"{run_dir} has no config.json: not a run directory to resume")
-        if from_dict(ExperimentConfig, json.loads(saved.read_text())).to_json() != config_json:
+        if ExperimentConfig.from_json(saved.read_text()).to_json() != config_json:
             raise ValueError(f"the config differs from {saved}; resume with the run's own config")
     elif run_dir.exists() and any(run_dir.iterdir()):
         raise FileExistsError(f"run directory {run_dir} is not empty; choose a new one (or --resume it)")

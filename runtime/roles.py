@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 import faulthandler
-import json
 import logging
 import signal
 import sys
 from pathlib import Path
 
-from zenpref.common.config import ExperimentConfig, from_dict
+from zenpref.common.config import ExperimentConfig
 from zenpref.common.zenoh_config import BusSettings
 from zenpref.runtime.topology import RoleSpec
 
@@ -56,7 +55,7 @@ def role_process_main(spec: RoleSpec, config_json: str, settings: BusSettings, r
     setup_logging(log_file)
     # A role that has to be terminated leaves its threads' stacks in its log: why it hung.
     faulthandler.register(signal.SIGTERM, file=open(log_file, "a"), all_threads=True, chain=True)  # noqa: SIM115
-    cfg = from_dict(ExperimentConfig, json.loads(config_json))
+    cfg = ExperimentConfig.from_json(config_json)
     try:
         run_role(spec, cfg, settings, run_dir)
     except Exception:
