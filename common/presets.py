@@ -166,13 +166,12 @@ def resolve(
 
 def load_config(path: str) -> ExperimentConfig:
     """Read a config.json written by a run (or by hand), with the same strict checks."""
-    import json
-
     try:
         with open(path) as handle:
-            data = json.load(handle)
+            text = handle.read()
     except FileNotFoundError as err:
         raise ConfigError(f"config file {path} does not exist") from err
-    except json.JSONDecodeError as err:
-        raise ConfigError(f"config file {path} is not valid JSON: {err}") from err
-    return validate(from_dict(ExperimentConfig, data))
+    try:
+        return ExperimentConfig.from_json(text)
+    except ConfigError as err:
+        raise ConfigError(f"config file {path}: {err}") from err

@@ -157,15 +157,11 @@ def run(
 
 def run_config(run_dir: Path) -> ExperimentConfig:
     """The config of an existing run directory, or a clear error."""
-    import json
-
-    from zenpref.common.config import from_dict
-
     config_file = run_dir / "config.json"
     if not config_file.exists():
         fail(f"{run_dir} is not a run directory: it has no config.json")
     try:
-        return from_dict(ExperimentConfig, json.loads(config_file.read_text()))
+        return ExperimentConfig.from_json(config_file.read_text())
     except (ConfigError, ValueError) as err:
         fail(f"{config_file}: {err}")
         raise  # unreachable: fail() exits

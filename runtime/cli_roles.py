@@ -45,20 +45,16 @@ CheckpointDir = typer.Option(
 
 def fetch_config(settings: BusSettings, run: str, wait_s: float = 30.0) -> ExperimentConfig:
     """The run's config, from the learner's queryable; retried while the learner comes up."""
-    import json
-
-    from zenpref.common.config import from_dict
-
     keys = wire.Keys(run)
     deadline = time.monotonic() + wait_s
     with zenoh.open(zenoh_config(settings)) as session:
         while time.monotonic() < deadline:
             for reply in session.get(keys.config, timeout=2.0):
                 if reply.ok is not None:
-                    return from_dict(
-                        ExperimentConfig,
-                        json.loads(wire.decode_config(reply.ok.payload.to_bytes())),
-                    )
+                    try:
+                        return ExperimentConfig.from_json(wire.decode_config(reply.ok.payload.to_bytes()))
+                    except ConfigError as err:  # a learner of another version: say so, not a traceback
+                        fail(f"the config that run {run!r} published is not usable here: {err}")
             time.sleep(0.5)
     fail(f"no learner of run {run!r} answered within {wait_s:.0f}s (check --connect and --run)")
 
