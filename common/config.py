@@ -11,23 +11,36 @@ import dataclasses
 import json
 import typing
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 # People who may vote on one query: the votes one answer carries on the wire (wire.MAX_VOTES).
 MAX_PEOPLE_PER_QUERY = 20
 
-METHODS = ("sac-gt", "pebble", "triplet", "ad", "ours", "surf")
-AD_VARIANTS = ("capped", "paper")
-QUERY_SCHEMES = (
+# Each string choice is defined once, as a Literal type: the fields below use it, `validate`
+# checks every Literal field against it (by its type, so no field can be forgotten), and the
+# tuples are for code that lists or checks the choices outside a config (CLI help, benches).
+Method = Literal["sac-gt", "pebble", "triplet", "ad", "ours", "surf"]
+AdVariant = Literal["capped", "paper"]
+QueryScheme = Literal[
     "uniform",
     "disagreement",
     "entropy",
     "kcenter",
     "kcenter_disagreement",
     "kcenter_entropy",
-)
+]
+OracleBackend = Literal["scripted", "human"]
+Precision = Literal["fp32", "bf16"]
+MetaWorldMode = Literal["bpref", "mt1"]
+RewardSource = Literal["model", "env"]
 
-ORACLE_BACKENDS = ("scripted", "human")
+METHODS: tuple[Method, ...] = typing.get_args(Method)
+AD_VARIANTS: tuple[AdVariant, ...] = typing.get_args(AdVariant)
+QUERY_SCHEMES: tuple[QueryScheme, ...] = typing.get_args(QueryScheme)
+ORACLE_BACKENDS: tuple[OracleBackend, ...] = typing.get_args(OracleBackend)
+PRECISIONS: tuple[Precision, ...] = typing.get_args(Precision)
+METAWORLD_MODES: tuple[MetaWorldMode, ...] = typing.get_args(MetaWorldMode)
+REWARD_SOURCES: tuple[RewardSource, ...] = typing.get_args(RewardSource)
 RENDERABLE_FAMILIES = ("dmc:", "metaworld:")  # tasks whose actors can record MuJoCo states
 
 
@@ -39,7 +52,7 @@ class ConfigError(ValueError):
 class EnvConfig:
     task: str = "dmc:quadruped-walk"
     """Task id: dmc:DOMAIN-TASK, metaworld:NAME or gym:ID."""
-    metaworld_mode: str = "bpref"
+    metaworld_mode: MetaWorldMode = "bpref"
     """Meta-World only: bpref (random object/goal per reset, goal hidden) or mt1."""
 
 
@@ -64,7 +77,7 @@ class ActorConfig:
     """Transitions per published trajectory chunk (an episode end also closes a chunk)."""
     max_policy_lag: int = 0
     """Wait for newer weights when this many policy versions behind the learner (0: never)."""
-    precision: str = "fp32"
+    precision: Precision = "fp32"
     """Policy inference in fp32, or bf16 (AMX on CPU: about half the time for 16 envs)."""
 
 
@@ -103,10 +116,10 @@ class LearnerConfig:
     """Hold the actors at a due feedback round until its reward model is out, as the serial
     loop does; False lets them run on under the old reward while the round trains."""
     relabel_chunk: int = 16384
-    reward_source: str = "model"
+    reward_source: RewardSource = "model"
     """model: the learned reward; env: the environment's reward (the sac-gt baseline only)."""
     device: str = "cpu"
-    precision: str = "fp32"
+    precision: Precision = "fp32"
     """fp32, or bf16: mixed precision (bf16 matmuls, fp32 weights, optimiser state and losses)."""
 
 
@@ -129,7 +142,7 @@ class RewardConfig:
     """Epochs over all labels per round (B-Pref's reward_update)."""
     early_stop_accuracy: float = 0.97
     batch_pairs: int = 128
-    query_scheme: str = "disagreement"
+    query_scheme: QueryScheme = "disagreement"
     """Scheme after the first round, which is always uniform."""
     candidate_factor: int = 10
     """Candidates drawn per query for the informed schemes (B-Pref's large_batch)."""
@@ -141,7 +154,7 @@ class RewardConfig:
     """False: eq. 3 as printed (squared to the positive, plain to the negative)."""
     ad_recent_episodes: int = 10
     """Action-distance pairs come only from this many most recent episodes (the paper's k)."""
-    ad_variant: str = "paper"
+    ad_variant: AdVariant = "paper"
     """How eq. 4's pairs and targets are made (docs/losses.md): "paper", i < j anywhere in the
     trajectory with target (j - i) / (T - 1); "capped", j - i <= ad_max_gap with target
     (j - i) / ad_gap_scale. Chosen on `zenpref bench recovery`, where they did not differ."""
@@ -169,7 +182,7 @@ class RewardConfig:
     """... or once this long has passed since the last training with at least one new label."""
     surf_unlabeled_capacity: int = 20_000
     device: str = "cpu"
-    precision: str = "fp32"
+    precision: Precision = "fp32"
     """fp32, or bf16: mixed precision for the ensemble's passes (fp32 weights and losses)."""
 
 
@@ -184,7 +197,10 @@ class OracleConfig:
     eps_equal: float | None = None
     truth_episodes: int = 400
     """Episodes of ground truth the oracle keeps for answering (more than the bank holds)."""
-    backend: str = "scripted"
+    answer_delay_s: float = 0.0
+    """The scripted teacher answers each query this many seconds after it is first asked (like
+    a slow person: the query is `pending` until then), so that deferral can be run without one."""
+    backend: OracleBackend = "scripted"
     """Who answers: scripted (a B-Pref teacher from the true reward) or human (a web page,
     `zenpref oracle --http`; the actors then record physics states for rendering clips)."""
     human_lease_s: float = 300.0
@@ -220,7 +236,7 @@ class ReliabilityConfig:
 class ExperimentConfig:
     name: str = "zenpref"
     preset: str = "quadruped-walk"
-    method: str = "ours"
+    method: Method = "ours"
     seed: int = 12345
     threads: int = 0
     """torch threads per role process; 0 = share the machine's cores between roles."""
@@ -282,6 +298,10 @@ def _coerce(typ: Any, value: Any, where: str) -> Any:
     args = [a for a in typing.get_args(typ) if a is not type(None)]
     optional = type(None) in typing.get_args(typ)
     base = args[0] if optional else typ
+    if typing.get_origin(base) is Literal:
+        # A Literal's choices are checked in `validate`, which sees every config, also those
+        # built in code or by `dataclasses.replace`; here it only has to be a string.
+        base = str
     if value is None or (optional and value in ("none", "null", "None")):
         if optional:
             return None
@@ -348,22 +368,23 @@ def parse_override(text: str) -> dict[str, Any]:
     return nested
 
 
+def _choice_problems(obj: Any, where: str = "") -> list[str]:
+    """Every Literal-typed field, at any depth, whose value is not one of its choices."""
+    problems = []
+    types = _field_types(type(obj))
+    for f in dataclasses.fields(obj):
+        value, typ = getattr(obj, f.name), types[f.name]
+        path = f"{where}.{f.name}" if where else f.name
+        if dataclasses.is_dataclass(value):
+            problems += _choice_problems(value, path)
+        elif typing.get_origin(typ) is Literal and value not in typing.get_args(typ):
+            problems.append(f"{path} must be one of {', '.join(typing.get_args(typ))}, got {value!r}")
+    return problems
+
+
 def validate(cfg: ExperimentConfig) -> ExperimentConfig:
     """Cross-field checks that a dataclass alone cannot express."""
-    problems = []
-    if cfg.method not in METHODS:
-        problems.append(f"method {cfg.method!r} not in {', '.join(METHODS)}")
-    if cfg.reward.query_scheme not in QUERY_SCHEMES:
-        problems.append(f"reward.query_scheme {cfg.reward.query_scheme!r} not in {QUERY_SCHEMES}")
-    for name, value in (
-        ("learner.precision", cfg.learner.precision),
-        ("reward.precision", cfg.reward.precision),
-        ("actor.precision", cfg.actor.precision),
-    ):
-        if value not in ("fp32", "bf16"):
-            problems.append(f"{name} must be fp32 or bf16, got {value!r}")
-    if cfg.oracle.backend not in ORACLE_BACKENDS:
-        problems.append(f"oracle.backend {cfg.oracle.backend!r} not in {', '.join(ORACLE_BACKENDS)}")
+    problems = _choice_problems(cfg)
     if cfg.oracle.backend == "human" and not cfg.env.task.startswith(RENDERABLE_FAMILIES):
         problems.append(
             f"oracle.backend=human shows clips rendered from MuJoCo physics: {cfg.env.task} has none "
@@ -376,8 +397,6 @@ def validate(cfg: ExperimentConfig) -> ExperimentConfig:
         )
     if cfg.reward.partial_train_labels < 1:
         problems.append("reward.partial_train_labels must be >= 1")
-    if cfg.learner.reward_source not in ("model", "env"):
-        problems.append("learner.reward_source must be model or env")
     if cfg.learner.reward_source == "env" and cfg.method != "sac-gt":
         problems.append("learner.reward_source=env is the sac-gt baseline only")
     positive = {
@@ -403,8 +422,6 @@ def validate(cfg: ExperimentConfig) -> ExperimentConfig:
         problems.append("schedule.seed_steps and schedule.unsup_steps must be >= 0")
     if not cfg.reward.ad_max_gap > 0:
         problems.append("reward.ad_max_gap must be positive")
-    if cfg.reward.ad_variant not in AD_VARIANTS:
-        problems.append(f"reward.ad_variant {cfg.reward.ad_variant!r} not in {', '.join(AD_VARIANTS)}")
     if not 0.0 <= cfg.reward.ad_labelled_share <= 1.0:
         problems.append("reward.ad_labelled_share must be in [0, 1]")
     if problems:

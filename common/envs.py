@@ -13,12 +13,13 @@ from typing import Protocol
 
 import numpy as np
 
+from zenpref.common.config import METAWORLD_MODES, MetaWorldMode
+
 # Training needs no rendering; without this dm_control and Meta-World warn about a missing
 # display. A renderer (the human oracle) sets MUJOCO_GL itself before importing them.
 os.environ.setdefault("MUJOCO_GL", "disabled")
 
 FAMILIES = ("dmc", "metaworld", "gym")
-METAWORLD_MODES = ("bpref", "mt1")
 
 
 @dataclass(frozen=True)
@@ -79,7 +80,7 @@ def parse_task(task: str) -> tuple[str, str]:
     return family, name
 
 
-def make_env(task: str, seed: int, metaworld_mode: str = "bpref") -> Env:
+def make_env(task: str, seed: int, metaworld_mode: MetaWorldMode = "bpref") -> Env:
     """Build an environment from a task id; `seed` fixes all of its randomness."""
     family, name = parse_task(task)
     if family == "dmc":
@@ -89,7 +90,7 @@ def make_env(task: str, seed: int, metaworld_mode: str = "bpref") -> Env:
     if family == "metaworld":
         from zenpref.common.env_metaworld import MetaWorldEnv
 
-        if metaworld_mode not in METAWORLD_MODES:
+        if metaworld_mode not in METAWORLD_MODES:  # benches call this without a validated config
             raise ValueError(f"metaworld mode {metaworld_mode!r} not in {METAWORLD_MODES}")
         return MetaWorldEnv(name, seed, metaworld_mode)
     from zenpref.common.env_gym import GymEnv
@@ -97,7 +98,7 @@ def make_env(task: str, seed: int, metaworld_mode: str = "bpref") -> Env:
     return GymEnv(name, seed)
 
 
-def probe_spec(task: str, metaworld_mode: str = "bpref") -> EnvSpec:
+def probe_spec(task: str, metaworld_mode: MetaWorldMode = "bpref") -> EnvSpec:
     """The spec of a task, from a throwaway instance."""
     env = make_env(task, seed=0, metaworld_mode=metaworld_mode)
     try:

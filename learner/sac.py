@@ -9,12 +9,10 @@ import math
 import torch
 from torch import nn
 
-from zenpref.common.config import SACConfig
+from zenpref.common.config import PRECISIONS, Precision, SACConfig
 from zenpref.common.nets import EnsembleMLP, orthogonal_init
 from zenpref.common.policy import SquashedGaussianActor
 from zenpref.learner.replay import TransitionBatch
-
-PRECISIONS = ("fp32", "bf16")
 
 
 def make_critic(obs_dim: int, act_dim: int, cfg: SACConfig) -> EnsembleMLP:
@@ -29,12 +27,12 @@ def adam(params: list[torch.Tensor] | object, lr: float) -> torch.optim.Adam:
     return torch.optim.Adam(params, lr=lr, fused=True)
 
 
-def precision_context(precision: str, device: torch.device) -> contextlib.AbstractContextManager:
+def precision_context(precision: Precision, device: torch.device) -> contextlib.AbstractContextManager:
     """Mixed precision for the network passes: bf16 matmuls (AMX on CPU), fp32 weights and
     optimiser state, fp32 losses. fp32 changes nothing."""
     if precision == "bf16":
         return torch.autocast(device.type, dtype=torch.bfloat16)
-    if precision != "fp32":
+    if precision != "fp32":  # benches build agents without a validated config
         raise ValueError(f"precision {precision!r} not in {PRECISIONS}")
     return contextlib.nullcontext()
 
@@ -48,7 +46,7 @@ class SACAgent:
         act_dim: int,
         cfg: SACConfig,
         device: torch.device,
-        precision: str = "fp32",
+        precision: Precision = "fp32",
     ) -> None:
         self.cfg, self.device, self.precision = cfg, device, precision
         self.obs_dim, self.act_dim = obs_dim, act_dim

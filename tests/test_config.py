@@ -1,8 +1,9 @@
+import dataclasses
 import json
 
 import pytest
 
-from zenpref.common.config import ConfigError, ExperimentConfig, from_dict
+from zenpref.common.config import ConfigError, ExperimentConfig, from_dict, validate
 from zenpref.common.presets import PRESETS, load_config, resolve
 
 
@@ -89,3 +90,50 @@ def test_malformed_config_files_give_clear_errors(tmp_path):
     bad.write_text(json.dumps({"reward": {"segment": "long"}}))
     with pytest.raises(ConfigError, match="reward.segment must be an integer"):
         load_config(str(bad))
+
+
+@pytest.mark.parametrize("preset", sorted(PRESETS))
+def test_from_json_rebuilds_a_resolved_preset(preset):
+    cfg = resolve(preset, "ours", ["learner.precision=bf16", "reward.query_scheme=entropy"])
+    assert ExperimentConfig.from_json(cfg.to_json()) == cfg
+    assert ExperimentConfig.from_json(cfg.to_json().encode()) == cfg  # as bytes off the bus
+
+
+def test_from_json_refuses_what_a_fresh_config_would_refuse():
+    good = json.loads(resolve("smoke", "ours").to_json())
+    with pytest.raises(ConfigError, match="not valid JSON"):
+        ExperimentConfig.from_json("{not json")
+    with pytest.raises(ConfigError, match="config must be a mapping"):
+        ExperimentConfig.from_json("[1, 2]")
+    with pytest.raises(ConfigError, match=r"unknown key\(s\) segmnt in reward; known: .*segment"):
+        ExperimentConfig.from_json(json.dumps(good | {"reward": good["reward"] | {"segmnt": 5}}))
+    with pytest.raises(ConfigError, match="actor.precision must be one of fp32, bf16, got 'fp16'"):
+        ExperimentConfig.from_json(json.dumps(good | {"actor": good["actor"] | {"precision": "fp16"}}))
+    # validate() runs too: a value of the right type that no run may use.
+    with pytest.raises(ConfigError, match="reward.segment must be positive"):
+        ExperimentConfig.from_json(json.dumps(good | {"reward": good["reward"] | {"segment": 0}}))
+
+
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        ("method=bogus", "method must be one of sac-gt, pebble, triplet, ad, ours, surf, got 'bogus'"),
+        ("learner.precision=fp16", "learner.precision must be one of fp32, bf16"),
+        ("reward.precision=fp16", "reward.precision must be one of fp32, bf16"),
+        ("actor.precision=fp16", "actor.precision must be one of fp32, bf16"),
+        ("oracle.backend=robot", "oracle.backend must be one of scripted, human"),
+        ("reward.ad_variant=wide", "reward.ad_variant must be one of capped, paper"),
+        ("reward.query_scheme=random", "reward.query_scheme must be one of uniform, disagreement"),
+        ("env.metaworld_mode=mt10", "env.metaworld_mode must be one of bpref, mt1"),
+        ("learner.reward_source=oracle", "learner.reward_source must be one of model, env"),
+    ],
+)
+def test_every_choice_is_checked_against_its_one_definition(override, message):
+    with pytest.raises(ConfigError, match=message):
+        resolve("smoke", "ours", [override])
+
+
+def test_choices_are_checked_on_configs_built_in_code():
+    cfg = resolve("smoke", "ours")
+    with pytest.raises(ConfigError, match="learner.precision must be one of fp32, bf16"):
+        validate(dataclasses.replace(cfg, learner=dataclasses.replace(cfg.learner, precision="fp16")))
