@@ -41,6 +41,8 @@ ORACLE_BACKENDS: tuple[OracleBackend, ...] = typing.get_args(OracleBackend)
 PRECISIONS: tuple[Precision, ...] = typing.get_args(Precision)
 METAWORLD_MODES: tuple[MetaWorldMode, ...] = typing.get_args(MetaWorldMode)
 REWARD_SOURCES: tuple[RewardSource, ...] = typing.get_args(RewardSource)
+# Not a Literal: torch also takes an index (cuda:1), which a fixed set of strings cannot list.
+DEVICES = ("cpu", "cuda")
 RENDERABLE_FAMILIES = ("dmc:", "metaworld:")  # tasks whose actors can record MuJoCo states
 
 
@@ -119,6 +121,7 @@ class LearnerConfig:
     reward_source: RewardSource = "model"
     """model: the learned reward; env: the environment's reward (the sac-gt baseline only)."""
     device: str = "cpu"
+    """cpu or cuda (cuda:N: one GPU of several)."""
     precision: Precision = "fp32"
     """fp32, or bf16: mixed precision (bf16 matmuls, fp32 weights, optimiser state and losses)."""
 
@@ -182,6 +185,7 @@ class RewardConfig:
     """... or once this long has passed since the last training with at least one new label."""
     surf_unlabeled_capacity: int = 20_000
     device: str = "cpu"
+    """cpu or cuda (cuda:N: one GPU of several)."""
     precision: Precision = "fp32"
     """fp32, or bf16: mixed precision for the ensemble's passes (fp32 weights and losses)."""
 
@@ -385,6 +389,10 @@ def _choice_problems(obj: Any, where: str = "") -> list[str]:
 def validate(cfg: ExperimentConfig) -> ExperimentConfig:
     """Cross-field checks that a dataclass alone cannot express."""
     problems = _choice_problems(cfg)
+    for name, device in (("learner.device", cfg.learner.device), ("reward.device", cfg.reward.device)):
+        kind, colon, index = device.partition(":")
+        if kind not in DEVICES or (colon and not index.isdigit()):
+            problems.append(f"{name} must be one of {', '.join(DEVICES)} (:N optional), got {device!r}")
     if cfg.oracle.backend == "human" and not cfg.env.task.startswith(RENDERABLE_FAMILIES):
         problems.append(
             f"oracle.backend=human shows clips rendered from MuJoCo physics: {cfg.env.task} has none "

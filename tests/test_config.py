@@ -126,6 +126,8 @@ def test_from_json_refuses_what_a_fresh_config_would_refuse():
         ("reward.query_scheme=random", "reward.query_scheme must be one of uniform, disagreement"),
         ("env.metaworld_mode=mt10", "env.metaworld_mode must be one of bpref, mt1"),
         ("learner.reward_source=oracle", "learner.reward_source must be one of model, env"),
+        ("learner.device=gpu", "learner.device must be one of cpu, cuda \\(:N optional\\), got 'gpu'"),
+        ("reward.device=cuda:one", "reward.device must be one of cpu, cuda"),
     ],
 )
 def test_every_choice_is_checked_against_its_one_definition(override, message):
@@ -134,6 +136,6 @@ def test_every_choice_is_checked_against_its_one_definition(override, message):
 
 
 def test_choices_are_checked_on_configs_built_in_code():
-    cfg = resolve("smoke", "ours")
+    cfg = resolve("smoke", "ours", ["learner.device=cuda:1", "reward.device=cuda"])
     with pytest.raises(ConfigError, match="learner.precision must be one of fp32, bf16"):
         validate(dataclasses.replace(cfg, learner=dataclasses.replace(cfg.learner, precision="fp16")))
