@@ -90,11 +90,3 @@ class Checkpointer:
 
     def fields(self, role: str) -> dict[str, float]:
         return {f"{role}/checkpoints": self.saves, f"{role}/checkpoint_s": round(self.last_save_s, 3)}
-
-
-def rng_state() -> dict[str, Any]:
-    return {"torch": torch.get_rng_state()}
-
-
-def set_rng_state(state: dict[str, Any]) -> None:
-    torch.set_rng_state(state["torch"])
