@@ -1,0 +1,227 @@
+"""The actor's driver: every protocol decision of an actor, with no bus and no environment.
+
+The shell hands it what arrived (the learner's flow, the policy version its core holds, the
+chunks it sent) and the time; it answers what to do next (step, wait, evaluate or stop) and
+keeps what those answers rest on: the steps in flight, those presumed lost, the evaluations
+done. So each decision can be tested by feeding it flows and clocks, without Zenoh.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from typing import Any
+
+from zenpref.common.config import ActorConfig, ScheduleConfig
+from zenpref.common.flow import may_send
+from zenpref.common.wire import Flow
+
+log = logging.getLogger("zenpref.actor")
+
+LOST_AFTER_S = 5.0  # sent steps the learner has not counted after this long are presumed lost
+DONE_QUIET_S = 30.0  # a done learner's flow silent this long: the run is over, stop was missed
+NO_FLOW_WAIT_S = 0.01  # the learner is not up yet: nothing to pace against
+PACE_WAIT_S = 0.002  # held back: look again soon, so that the actor sends as soon as it may
+
+
+@dataclass(frozen=True)
+class Step:
+    """Step the core once and send its chunks, telling the driver of each (`chunk_sent`)."""
+
+
+@dataclass(frozen=True)
+class Wait:
+    seconds: float
+
+
+@dataclass(frozen=True)
+class Evaluate:
+    """Evaluate now, and file the result at `step_mark` (then call `evaluated`)."""
+
+    step_mark: int
+    episodes: int
+    labels: int  # of the learner's flow the evaluation was decided on, for its metrics record
+    reward_version: int
+
+
+@dataclass(frozen=True)
+class Stop:
+    reason: str
+
+
+Action = Step | Wait | Evaluate | Stop
+
+
+@dataclass(frozen=True)
+class Counters:
+    """The core's counters that a resumed actor goes on from."""
+
+    env_steps: int = 0
+    episodes_done: int = 0
+
+
+@dataclass(frozen=True)
+class Report:
+    """A heartbeat's metrics record: filed at the learner's count, with these fields."""
+
+    env_steps: int
+    labels: int
+    fields: dict[str, Any]
+
+
+def eval_steps(schedule: ScheduleConfig) -> list[int]:
+    every, total = schedule.eval_every, schedule.total_env_steps
+    return list(range(every, total + 1, every))
+
+
+class ActorDriver:
+    """One actor's protocol: pacing against the learner, lost steps, evaluations, the quiet stop.
+
+    `evaluator`: this actor runs the run's evaluations (one actor does). `now` is the
+    shell's monotonic clock at start; every later `now` must come from the same clock.
+    """
+
+    def __init__(
+        self,
+        actor_id: str,
+        schedule: ScheduleConfig,
+        cfg: ActorConfig,
+        evaluator: bool,
+        now: float,
+        lost_after_s: float = LOST_AFTER_S,
+        done_quiet_s: float = DONE_QUIET_S,
+    ) -> None:
+        self.actor_id, self.schedule, self.cfg, self.evaluator = actor_id, schedule, cfg, evaluator
+        self.lost_after_s, self.done_quiet_s = lost_after_s, done_quiet_s
+        self.pending_evals = eval_steps(schedule) if evaluator else []
+        self.evals_done: list[int] = []
+        self.flow: Flow | None = None  # the newest flow; a silent learner's last one still paces
+        self.sent_steps = 0  # env steps sent, counted from what the current learner had taken in
+        self.chunks_sent = 0
+        self.lost_steps = 0
+        self.waited_s = 0.0
+        self._learner_incarnation: int | None = None
+        self._last_received, self._last_progress = -1, now
+        self._last_flow_at = now
+        self._rate_from = (0, now)
+
+    @property
+    def received_from_me(self) -> int:
+        return self.flow.per_actor.get(self.actor_id, 0) if self.flow is not None else 0
+
+    @property
+    def in_flight(self) -> int:
+        return max(0, self.sent_steps - self.received_from_me)
+
+    def tick(self, now: float, fresh: Flow | None, policy_version: int) -> Action:
+        """What to do next, given the flow that arrived since the last tick (None: nothing new)
+        and the policy version the core now holds."""
+        if fresh is not None:
+            self.flow, self._last_flow_at = fresh, now
+        flow = self.flow
+        if flow is None:
+            return Wait(NO_FLOW_WAIT_S)
+        if (
+            fresh is None
+            and flow.done
+            and not self.pending_evals
+            and now - self._last_flow_at > self.done_quiet_s
+        ):
+            # A done learner publishes its flow until it is stopped: silence this long means
+            # the run is over and its stop never came (the launcher, which serves it to late
+            # askers, is gone too). Nothing is left for this actor to do.
+            return Stop(f"the learner was done and its flow silent for {now - self._last_flow_at:.0f}s")
+        self._track_in_flight(now, flow, fresh is not None)
+        if self._eval_due(flow):
+            step_mark = self.pending_evals.pop(0)
+            return Evaluate(step_mark, self.schedule.eval_episodes, flow.labels, flow.reward_version)
+        if self._held_back(flow, policy_version):
+            self.waited_s += PACE_WAIT_S
+            return Wait(PACE_WAIT_S)
+        return Step()
+
+    def _track_in_flight(self, now: float, flow: Flow, fresh: bool) -> None:
+        received_from_me = flow.per_actor.get(self.actor_id, 0)
+        if flow.learner_incarnation != self._learner_incarnation:
+            # A (re)started learner: what it never took in is not in flight any more.
+            self._learner_incarnation = flow.learner_incarnation
+            self.sent_steps = received_from_me
+        if received_from_me != self._last_received or self.sent_steps <= received_from_me:
+            self._last_received, self._last_progress = received_from_me, now
+        elif fresh and now - self._last_progress > self.lost_after_s:
+            # The learner is reachable (its flow is fresh) yet has not counted what this
+            # actor sent for a while: those chunks were lost (a link that was cut and
+            # closed). Counting them in flight for ever would hold this actor back for
+            # good. While no flow arrives (a partition) nothing is presumed: the actor
+            # waits, its unsent chunks queued, rather than send into the void.
+            lost = self.sent_steps - received_from_me
+            log.warning("%d env steps sent but never received: presumed lost", lost)
+            self.lost_steps += lost
+            self.sent_steps = received_from_me
+
+    def _eval_due(self, flow: Flow) -> bool:
+        # The last evaluation (at the run's total) waits for the learner's final policy.
+        return bool(self.pending_evals) and (
+            flow.received >= self.pending_evals[0]
+            and (self.pending_evals[0] < self.schedule.total_env_steps or flow.done)
+        )
+
+    def _held_back(self, flow: Flow, policy_version: int) -> bool:
+        lag = self.cfg.max_policy_lag
+        lagging = lag > 0 and flow.policy_version - policy_version > lag
+        received_from_me = flow.per_actor.get(self.actor_id, 0)
+        return (
+            flow.done
+            or lagging
+            or not may_send(flow.received, flow.allowance, self.sent_steps, received_from_me)
+        )
+
+    def chunk_sent(self, steps: int) -> None:
+        self.sent_steps += steps
+        self.chunks_sent += 1
+
+    def evaluated(self, step_mark: int) -> None:
+        """The evaluation at `step_mark` is filed: it is never run again, even after a resume."""
+        self.evals_done.append(step_mark)
+
+    def heartbeat(self, now: float, counters: Counters, policy_version: int) -> Report:
+        if self.flow is None:
+            raise RuntimeError("a heartbeat before any flow: heartbeats follow steps, which need one")
+        steps_from, time_from = self._rate_from
+        rate = (counters.env_steps - steps_from) / max(now - time_from, 1e-9)
+        self._rate_from = (counters.env_steps, now)
+        fields = {
+            "actor/env_steps": counters.env_steps,
+            "actor/env_steps_per_s": rate,
+            "actor/chunks_sent": self.chunks_sent,
+            "actor/episodes": counters.episodes_done,
+            "actor/waiting_s": self.waited_s,
+            "actor/lost_steps": self.lost_steps,
+            "policy_version": policy_version,
+            "reward_version": self.flow.reward_version,
+        }
+        return Report(self.flow.received, self.flow.labels, fields)
+
+    def state_dict(self, counters: Counters) -> dict[str, Any]:
+        """The checkpoint: the core's counters and the evaluations done (keys as before)."""
+        return {
+            "env_steps": counters.env_steps,
+            "episodes_done": counters.episodes_done,
+            "evals_done": list(self.evals_done),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> Counters:
+        """Resume: evaluations done are not run again; returns the counters the core goes on from.
+
+        The episodes in progress are not kept (a restarted actor starts fresh ones, under a new
+        incarnation, so no sequence number is reused); nor is what was in flight, which the
+        learner's flow tells anew.
+        """
+        done = set(state["evals_done"])
+        schedule = eval_steps(self.schedule) if self.evaluator else []
+        self.pending_evals = [s for s in schedule if s not in done]
+        self.evals_done = [s for s in schedule if s in done]
+        counters = Counters(state["env_steps"], state["episodes_done"])
+        # The steps before the restart were not taken at this run's rate.
+        self._rate_from = (counters.env_steps, self._rate_from[1])
+        return counters
