@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Any, Protocol
 
 from zenpref.common.types import Experience
 
@@ -43,7 +43,7 @@ class Rejections(Protocol):
 
 
 class Inbox(Protocol):
-    def drain(self, limit: int) -> list[Experience]: ...
+    def drain(self, limit: int) -> list: ...
 
 
 class Ingest:
@@ -51,30 +51,34 @@ class Ingest:
     refuse replays, hand the rest to `observe`, and count what `observe` refuses.
 
     `refuse` are the exceptions `observe` raises for a chunk it will not take (e.g. a bank
-    that refuses an episode): counted under their `reason`, never fatal to the role.
+    that refuses an episode): counted under their `reason`, never fatal to the role. `unwrap`
+    finds the sequence fields in what the inbox holds (the oracle's chunks carry true rewards
+    around their experience).
     """
 
     def __init__(
         self,
         inbox: Inbox,
-        observe: Callable[[Experience], None],
+        observe: Callable[[Any], None],
         rejections: Rejections,
         refuse: tuple[type[Exception], ...] = (),
         reason: str = "observe",
+        unwrap: Callable[[Any], Experience] = lambda item: item,
     ) -> None:
         self.inbox, self.observe, self.rejections = inbox, observe, rejections
-        self.refuse, self.reason = refuse, reason
+        self.refuse, self.reason, self.unwrap = refuse, reason, unwrap
         self.tracker = SequenceTracker()
 
     def pump(self, limit: int = 5000) -> int:
         """Take what has arrived (at most `limit` chunks); returns how many were observed."""
         taken = 0
-        for exp in self.inbox.drain(limit):
+        for item in self.inbox.drain(limit):
+            exp = self.unwrap(item)
             if not self.tracker.accept(exp.actor_id, exp.incarnation, exp.seq):
                 self.rejections.add("replay", f"{exp.actor_id} seq {exp.seq}")
                 continue
             try:
-                self.observe(exp)
+                self.observe(item)
             except self.refuse as err:
                 self.rejections.add(self.reason, str(err))
                 continue

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from typing import Protocol
 
 import numpy as np
@@ -54,8 +55,12 @@ class OracleBackend(Protocol):
 class OracleCore:
     """The scripted teacher as an oracle backend: labels at once from the true rewards."""
 
-    def __init__(self, cfg: OracleConfig, episode_length: int, seed: int) -> None:
+    def __init__(
+        self, cfg: OracleConfig, episode_length: int, seed: int, clock: Callable[[], float] = time.monotonic
+    ) -> None:
         self.refused: dict[str, str] = {}
+        self.delay_s, self.clock = cfg.answer_delay_s, clock
+        self.first_asked: dict[str, float] = {}  # query id -> when it was first asked (with a delay)
         self.params: TeacherParams = teacher_params(cfg)
         self.name = f"scripted:{cfg.teacher}"
         self.truth = TruthStore(cfg.truth_episodes)
@@ -80,7 +85,18 @@ class OracleCore:
             setattr(self, key, state[key])
 
     def pending(self) -> list[str]:
-        return []  # a script never keeps anyone waiting
+        """Queries asked less than `answer_delay_s` ago (none without a delay)."""
+        return list(self.first_asked)
+
+    def _due(self, queries: list[Query]) -> list[Query]:
+        """With a delay, the queries asked at least `answer_delay_s` ago; the rest wait."""
+        if self.delay_s <= 0:
+            return queries
+        now = self.clock()
+        due = [q for q in queries if now - self.first_asked.setdefault(q.query_id, now) >= self.delay_s]
+        for query in due:
+            del self.first_asked[query.query_id]
+        return due
 
     def recovery(self, model: RewardEnsemble, segment: int, count: int = 256) -> dict[str, float]:
         """Pearson and Spearman correlation of predicted and true returns of `count` random
@@ -109,6 +125,7 @@ class OracleCore:
         Held-out (evaluation) queries get the perfectly rational label of the true reward,
         whatever the teacher, so that held-out accuracy measures recovery of the true reward.
         """
+        queries = self._due(queries)
         train = [q for q in queries if q.purpose != "heldout"]
         heldout = [q for q in queries if q.purpose == "heldout"]
         answers, missing = self._answer(train, self.params, self.rng, self.name)
