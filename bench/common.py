@@ -1,4 +1,5 @@
-"""Shared helpers for the benchmarks: timing with medians, and a description of the machine."""
+"""Shared helpers for the benchmarks: timing with medians, a description of the machine, and
+the shapes of the run entry points that the whole-run benchmarks are handed."""
 
 from __future__ import annotations
 
@@ -7,8 +8,28 @@ import platform
 import statistics
 import time
 from collections.abc import Callable
+from pathlib import Path
+from typing import Any, Protocol
 
 import torch
+
+from zenpref.common.config import ExperimentConfig
+
+
+# runtime/ imports bench/ (`zenpref bench`, the study pages), so bench/ never imports runtime/:
+# the benchmarks that time whole runs are handed the entry points by runtime/cli_bench.py.
+class RunSerial(Protocol):
+    """`zenpref.runtime.serial.run_serial`: every role's core in one process."""
+
+    def __call__(self, cfg: ExperimentConfig, run_dir: str | Path) -> Any: ...
+
+
+class Launch(Protocol):
+    """`zenpref.runtime.launcher.launch`: one process per role on one Zenoh bus."""
+
+    def __call__(
+        self, cfg: ExperimentConfig, run_dir: str | Path, *, actors: int = 1, timeout_s: float | None = None
+    ) -> Any: ...
 
 
 def machine() -> dict:

@@ -6,12 +6,13 @@ import statistics
 import tempfile
 from pathlib import Path
 
+from zenpref.bench.common import Launch, RunSerial
 from zenpref.common.presets import resolve
-from zenpref.runtime.launcher import launch
-from zenpref.runtime.serial import run_serial
 
 
 def measure(
+    run_serial: RunSerial,
+    launch: Launch,
     preset: str = "smoke",
     method: str = "ours",
     seeds: tuple[int, ...] = (1, 2, 3),
@@ -28,11 +29,9 @@ def measure(
                 {
                     "seed": seed,
                     "serial_wall_s": round(serial.wall_s, 1),
-                    "serial_final_return": round(serial.evals[-1].true_return, 1),
+                    "serial_final_return": round(serial.final_return, 1),
                     "distributed_wall_s": round(dist.wall_s, 1),
-                    "distributed_final_return": round(dist.evals[-1]["eval/true_return"], 1)
-                    if dist.evals
-                    else None,
+                    "distributed_final_return": round(dist.final_return, 1) if dist.evals else None,
                     "distributed_finished": dist.finished,
                     "labels_serial": serial.labels,
                     "labels_distributed": dist.labels,

@@ -13,13 +13,12 @@ from __future__ import annotations
 import tempfile
 from pathlib import Path
 
-from zenpref.bench.common import machine
+from zenpref.bench.common import Launch, machine
 from zenpref.common.metrics import read_metrics
 from zenpref.common.presets import resolve
-from zenpref.runtime.launcher import launch
 
 
-def measure(actors: int = 16, seconds: float = 120.0, preset: str = "smoke") -> dict:
+def measure(launch: Launch, actors: int = 16, seconds: float = 120.0, preset: str = "smoke") -> dict:
     # Enough steps that the run cannot finish inside the window: the load holds throughout.
     cfg = resolve(preset, "sac-gt", ["schedule.total_env_steps=5000000", "schedule.eval_every=5000000"])
     with tempfile.TemporaryDirectory(prefix="zenpref-load-") as tmp:

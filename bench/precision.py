@@ -6,12 +6,13 @@ from __future__ import annotations
 import statistics
 import tempfile
 from concurrent.futures import ProcessPoolExecutor
+from functools import partial
 
+from zenpref.bench.common import RunSerial
 from zenpref.common.presets import resolve
-from zenpref.runtime.serial import run_serial
 
 
-def _one(job: tuple[str, str, int, str]) -> dict:
+def _one(run_serial: RunSerial, job: tuple[str, str, int, str]) -> dict:
     preset, method, seed, precision = job
     sets = [f"{role}.precision={precision}" for role in ("learner", "reward", "actor")]
     cfg = resolve(preset, method, sets, seed=seed)
@@ -20,16 +21,18 @@ def _one(job: tuple[str, str, int, str]) -> dict:
     return {
         "seed": seed,
         "precision": precision,
-        "env_steps": [e.env_steps for e in result.evals],
-        "returns": [round(e.true_return, 1) for e in result.evals],
+        "env_steps": [e["env_steps"] for e in result.evals],
+        "returns": [round(e["eval/true_return"], 1) for e in result.evals],
         "wall_s": round(result.wall_s, 1),
     }
 
 
-def measure(preset: str = "pendulum", method: str = "ours", seeds: int = 3, parallel: int = 2) -> dict:
+def measure(
+    run_serial: RunSerial, preset: str = "pendulum", method: str = "ours", seeds: int = 3, parallel: int = 2
+) -> dict:
     jobs = [(preset, method, seed, p) for seed in range(1, seeds + 1) for p in ("fp32", "bf16")]
-    with ProcessPoolExecutor(parallel) as pool:
-        runs = list(pool.map(_one, jobs))
+    with ProcessPoolExecutor(parallel) as pool:  # run_serial is a module-level function: it pickles
+        runs = list(pool.map(partial(_one, run_serial), jobs))
     summary = {}
     for precision in ("fp32", "bf16"):
         mine = [r for r in runs if r["precision"] == precision]

@@ -181,8 +181,9 @@ def precision_(
 ) -> None:
     """Learning curves with fp32 and with bf16 on the same preset and seeds (serial runs)."""
     from zenpref.bench.precision import measure
+    from zenpref.runtime.serial import run_serial
 
-    _emit(measure(preset, method, seeds), json_out)
+    _emit(measure(run_serial, preset, method, seeds), json_out)
 
 
 @bench_app.command("recovery")
@@ -220,8 +221,10 @@ def e2e(
 ) -> None:
     """Wall time and final return of the same budget, serial driver vs distributed run."""
     from zenpref.bench.e2e import measure
+    from zenpref.runtime.launcher import launch
+    from zenpref.runtime.serial import run_serial
 
-    result = measure(preset, method, tuple(range(1, seeds + 1)), actors, tuple(sets))
+    result = measure(run_serial, launch, preset, method, tuple(range(1, seeds + 1)), actors, tuple(sets))
     if json_out:
         typer.echo(json.dumps(result, indent=2))
         return
@@ -237,8 +240,9 @@ def load_(
 ) -> None:
     """Many actors on a tiny task for a bounded time: throughput, sequence gaps, peak memory."""
     from zenpref.bench.load import measure
+    from zenpref.runtime.launcher import launch
 
-    _emit(measure(actors, seconds), json_out)
+    _emit(measure(launch, actors, seconds), json_out)
 
 
 def register(app: typer.Typer) -> None:
