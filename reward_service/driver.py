@@ -72,9 +72,13 @@ class RewardDriver:
 
     # -- inputs --------------------------------------------------------------------------
     def on_flow(self, flow: wire.Flow) -> None:
-        self.env_steps = flow.received
+        self.counted(flow.received, flow.reward_version)
+
+    def counted(self, env_steps: int, learner_reward_version: int) -> None:
+        """The learner's count of env steps, and the reward version it holds."""
+        self.env_steps = env_steps
         # Never republish a version number the learner already holds (a restarted service).
-        self.core.version = max(self.core.version, flow.reward_version)
+        self.core.version = max(self.core.version, learner_reward_version)
 
     def tick(self, now: float, teacher: Teacher) -> RewardOutgoing:
         out = RewardOutgoing()

@@ -112,13 +112,11 @@ def run(
     typer.echo(f"zenpref: {cfg.method} on {cfg.env.task}, {steps_text}, {how}")
     if cfg.oracle.backend == "human" and cfg.uses_reward_model and not serial:
         typer.echo(f"labelling page: http://{web.host}:{web.port}/ (the run goes on while people label)")
-    finished = True
     try:
         if serial:
             from zenpref.runtime.serial import run_serial
 
             result = run_serial(cfg, directory, progress=typer.echo)
-            final = result.evals[-1].true_return if result.evals else float("nan")
         else:
             from zenpref.runtime.launcher import launch
 
@@ -133,8 +131,6 @@ def run(
                 secure_dir=secure,
                 http=web,
             )
-            final = result.evals[-1]["eval/true_return"] if result.evals else float("nan")
-            finished = result.finished
             if result.restarts:
                 typer.echo(f"restarted roles: {result.restarts}")
     except (FileExistsError, FileNotFoundError, ValueError) as err:
@@ -142,15 +138,15 @@ def run(
     from zenpref.runtime.curves import plot_learning_curve
 
     figure = plot_learning_curve(Path(directory), f"{cfg.method} on {cfg.env.task}")
-    outcome = "done" if finished else "stopped"
+    outcome = "done" if result.finished else "stopped"
     typer.echo(
         f"{outcome} in {result.wall_s:.0f}s: {result.env_steps:,} env steps, {result.updates:,} "
-        f"updates, {result.labels} labels, final eval return {final:.1f}"
+        f"updates, {result.labels} labels, final eval return {result.final_return:.1f}"
     )
     typer.echo(f"run directory: {directory}")
     if figure is not None:
         typer.echo(f"learning curve: {figure}")
-    if not finished:
+    if not result.finished:
         typer.echo(f"the run did not finish; the role logs are in {Path(directory) / 'logs'}", err=True)
         raise typer.Exit(1)
 

@@ -13,7 +13,6 @@ import logging
 import multiprocessing as mp
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import zenoh
@@ -25,31 +24,11 @@ from zenpref.common.security import Secure, check_actors
 from zenpref.common.zenoh_config import BusSettings, free_port
 from zenpref.oracle.web_settings import WebSettings
 from zenpref.runtime.recorder import Recorder
+from zenpref.runtime.result import RunResult
 from zenpref.runtime.roles import role_process_main
 from zenpref.runtime.topology import RoleSpec, topology
 
 log = logging.getLogger("zenpref.launcher")
-
-
-@dataclass
-class LaunchResult:
-    run_dir: Path
-    evals: list[dict] = field(default_factory=list)
-    env_steps: int = 0
-    labels: int = 0
-    updates: int = 0
-    policy_version: int = 0
-    reward_version: int = 0
-    joined: list[str] = field(default_factory=list)
-    left: list[str] = field(default_factory=list)
-    exit_codes: dict[str, int | None] = field(default_factory=dict)
-    finished: bool = False
-    wall_s: float = 0.0
-    endpoint: str = ""
-    restarts: dict[str, int] = field(default_factory=dict)
-    gave_up: list[str] = field(default_factory=list)
-    resumed: bool = False
-    rejected: dict[str, int] = field(default_factory=dict)  # malformed messages the launcher refused
 
 
 class Supervisor:
@@ -65,7 +44,7 @@ class Supervisor:
         self,
         spawn: Callable[[RoleSpec], mp.Process],
         specs: list[RoleSpec],
-        result: LaunchResult,
+        result: RunResult,
         max_restarts: int,
         backoff_s: float,
         say: Callable[[str], None],
@@ -115,11 +94,11 @@ def launch(
     listen: str | None = None,
     progress: Callable[[str], None] | None = None,
     timeout_s: float | None = None,
-    on_tick: Callable[[LaunchResult, dict[str, mp.Process]], None] | None = None,
+    on_tick: Callable[[RunResult, dict[str, mp.Process]], None] | None = None,
     resume: bool = False,
     secure_dir: str | Path | None = None,
     http: WebSettings | None = None,
-) -> LaunchResult:
+) -> RunResult:
     """Run `cfg` in `run_dir` (new and empty; or, with `resume`, a killed run's directory,
     whose roles go on from their checkpoints)."""
     run_dir = Path(run_dir)
@@ -149,7 +128,7 @@ def launch(
         connect=(endpoint.replace("0.0.0.0", "127.0.0.1"),),
         secure=secure,
     )
-    result = LaunchResult(run_dir, endpoint=endpoint, resumed=resume)
+    result = RunResult(run_dir, endpoint=endpoint, resumed=resume)
     started = time.monotonic()
     ctx = mp.get_context("spawn")  # Zenoh sessions do not survive fork()
     recorder = Recorder(run_dir)
@@ -236,7 +215,7 @@ def identity(spec: RoleSpec) -> str:
     return spec.instance if spec.role == "actor" else spec.role
 
 
-def _liveliness(alive: zenoh.Subscriber, result: LaunchResult, say: Callable[[str], None]) -> None:
+def _liveliness(alive: zenoh.Subscriber, result: RunResult, say: Callable[[str], None]) -> None:
     sample = alive.try_recv()
     while sample is not None:
         parsed = wire.parse_alive_key(str(sample.key_expr))
@@ -250,7 +229,7 @@ def _liveliness(alive: zenoh.Subscriber, result: LaunchResult, say: Callable[[st
         sample = alive.try_recv()
 
 
-def _update(result: LaunchResult, recorder: Recorder) -> None:
+def _update(result: RunResult, recorder: Recorder) -> None:
     result.env_steps = int(recorder.value("learner", "env_steps", 0))
     result.updates = int(recorder.value("learner", "learner/updates", 0))
     result.policy_version = int(recorder.value("learner", "policy_version", 0))
@@ -258,7 +237,7 @@ def _update(result: LaunchResult, recorder: Recorder) -> None:
     result.labels = int(recorder.value("reward", "labels", 0) or 0)
 
 
-def _status_line(cfg: ExperimentConfig, result: LaunchResult, recorder: Recorder) -> str:
+def _status_line(cfg: ExperimentConfig, result: RunResult, recorder: Recorder) -> str:
     last_eval = f"{recorder.evals[-1]['eval/true_return']:.1f}" if recorder.evals else "-"
     labels = (
         f" | labels {result.labels}/{cfg.reward.max_feedback} | reward v{result.reward_version}"
@@ -271,7 +250,7 @@ def _status_line(cfg: ExperimentConfig, result: LaunchResult, recorder: Recorder
     )
 
 
-def _join(procs: dict[str, mp.Process], result: LaunchResult, grace_s: float = 20.0) -> None:
+def _join(procs: dict[str, mp.Process], result: RunResult, grace_s: float = 20.0) -> None:
     deadline = time.monotonic() + grace_s
     for proc in procs.values():
         proc.join(timeout=max(0.1, deadline - time.monotonic()))

@@ -1,43 +1,31 @@
-"""The serial driver: every role's core in one process, in lock-step, deterministic for a seed.
+"""Serial mode: every role's core and driver in one process, in lock-step.
 
-It is B-Pref's training loop expressed over zenpref's cores: one env step, feed the
-learner, the bank and the oracle, run a feedback round when due, then the SAC updates owed.
-It serves debugging and tests, and is the baseline the distributed run is measured against.
+The same builder, chunks, seeds and drivers as a distributed run, on a bus that is a function
+call: one actor step, its chunks to the learner, the reward service and the oracle, a tick of
+the reward driver (which asks the teacher through the oracle's own answering code), then the
+SAC updates owed. Without a teacher delay it is deterministic for a seed; with one
+(`oracle.answer_delay_s`) queries are deferred and answered late, as a person would.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import time
+from collections import OrderedDict
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
 
-from zenpref.actors.core import ActorCore
+from zenpref.common import wire
 from zenpref.common.config import ExperimentConfig
 from zenpref.common.metrics import MetricsFile, eval_fields, record
-from zenpref.common.types import EvalResult, with_env_reward
+from zenpref.common.types import Query, with_env_reward
 from zenpref.learner.core import LearnerCore
-from zenpref.oracle.core import OracleCore
-from zenpref.reward_service.core import RewardCore
-from zenpref.reward_service.label_store import LabelStore
-
-
-@dataclass
-class SerialResult:
-    run_dir: Path
-    evals: list[EvalResult] = field(default_factory=list)
-    env_steps: int = 0
-    updates: int = 0
-    labels: int = 0
-    feedback_used: int = 0
-    reward_version: int = 0
-    policy_version: int = 0
-    wall_s: float = 0.0
-
+from zenpref.oracle.answers import answer_batch
+from zenpref.reward_service.driver import RewardDriver
+from zenpref.runtime import build
+from zenpref.runtime.result import RunResult
 
 LEARNER_LOG_EVERY = 1000
 
@@ -52,11 +40,7 @@ def learner_fields(learner: LearnerCore, update_metrics: dict[str, float]) -> di
     }
 
 
-def run_serial(
-    cfg: ExperimentConfig,
-    run_dir: str | Path,
-    progress: Callable[[str], None] | None = None,
-) -> SerialResult:
+def prepare(cfg: ExperimentConfig, run_dir: str | Path) -> Path:
     if cfg.oracle.backend != "scripted":
         raise ValueError("--serial answers with the scripted teacher; a person labels in a distributed run")
     run_dir = Path(run_dir)
@@ -64,84 +48,113 @@ def run_serial(
         raise FileExistsError(f"run directory {run_dir} is not empty; choose a new one")
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "config.json").write_text(cfg.to_json())
+    return run_dir
+
+
+class SerialRun:
+    """The roles of one run, wired by function calls instead of Zenoh."""
+
+    def __init__(self, cfg: ExperimentConfig, run_dir: Path, say: Callable[[str], None]) -> None:
+        self.cfg, self.say = cfg, say
+        self.actor = build.actor(cfg, "actor-0", incarnation=0)
+        spec = self.actor.spec
+        self.learner = build.learner(cfg, spec)
+        self.driver = self.oracle = None
+        if cfg.uses_reward_model:
+            core = build.reward(cfg, spec, run_dir)
+            # Asked at every tick (not every 0.2 s of wall time), so a run is a function of its seed.
+            self.driver = RewardDriver(core, cfg.reward, now=time.monotonic(), poll_s=0.0)
+            self.oracle = build.oracle(cfg, spec.max_episode_steps, run_dir)
+        self.answered: OrderedDict = OrderedDict()
+        self.metrics = MetricsFile(run_dir / "metrics.jsonl")
+        self.result = RunResult(run_dir)
+        self.next_eval = cfg.schedule.eval_every
+
+    @property
+    def labels(self) -> int:
+        return self.driver.core.labels if self.driver else 0
+
+    def teacher(self, queries: list[Query]) -> list[wire.AnswerBatch]:
+        return [answer_batch(queries, self.oracle, self.answered)]
+
+    def run(self) -> RunResult:
+        learner = self.learner
+        try:
+            while learner.env_steps < self.cfg.schedule.total_env_steps:
+                for chunk in self.actor.step():
+                    learner.observe(chunk.experience if self.driver else with_env_reward(chunk))
+                    if self.driver is not None:
+                        self.driver.core.observe(chunk.experience)
+                        self.oracle.observe(chunk)
+                if self.driver is not None:
+                    self.driver.counted(learner.env_steps, learner.reward_version)
+                    self.reward_tick()
+                self.updates()
+                self.evaluate()
+        finally:
+            self.close()
+        return self.finish()
+
+    def reward_tick(self) -> None:
+        out = self.driver.tick(time.monotonic(), self.teacher)
+        if out.weights is None or out.metrics is None:
+            return
+        steps, core = self.learner.env_steps, self.driver.core
+        # The oracle scores each new model as it arrives, as in a distributed run.
+        fields = out.metrics | self.oracle.recovery(core.model, self.cfg.reward.segment)
+        fields |= self.learner.set_reward_weights(out.weights.arrays, out.weights.version)
+        self.metrics.write(record("reward", steps, self.labels, fields))
+        accuracy = out.stats.accuracy if out.stats else float("nan")
+        self.say(
+            f"step {steps}: feedback round {core.schedule.rounds}, labels {self.labels}, "
+            f"accuracy {accuracy:.2f}, reward v{core.version}"
+        )
+
+    def updates(self) -> None:
+        learner = self.learner
+        for _ in range(learner.updates_owed()):
+            update_metrics = learner.update()
+            if learner.publish_due() and (weights := learner.policy_weights()) is not None:
+                self.actor.set_policy(*weights)
+            if learner.updates % LEARNER_LOG_EVERY == 0:
+                fields = learner_fields(learner, update_metrics)
+                self.metrics.write(record("learner", learner.env_steps, self.labels, fields))
+
+    def evaluate(self) -> None:
+        if self.learner.env_steps < self.next_eval:
+            return
+        evaluation = self.actor.evaluate(self.cfg.schedule.eval_episodes, self.next_eval)
+        rec = record(
+            "actor", self.next_eval, self.labels, eval_fields(evaluation, self.learner.reward_version)
+        )
+        self.metrics.write(rec)
+        self.result.evals.append(rec)
+        self.say(f"step {self.next_eval}: eval return {evaluation.true_return:.1f}")
+        self.next_eval += self.cfg.schedule.eval_every
+
+    def close(self) -> None:
+        self.metrics.close()
+        self.actor.close()
+        if self.driver is not None:
+            self.driver.core.store.close()
+
+    def finish(self) -> RunResult:
+        result, learner = self.result, self.learner
+        result.env_steps, result.updates = learner.env_steps, learner.updates
+        result.labels = self.labels
+        result.feedback_used = self.driver.core.schedule.used if self.driver else 0
+        result.reward_version = self.driver.core.version if self.driver else 0
+        result.policy_version = learner.policy_version
+        result.finished = result.env_steps >= self.cfg.schedule.total_env_steps
+        return result
+
+
+def run_serial(
+    cfg: ExperimentConfig, run_dir: str | Path, progress: Callable[[str], None] | None = None
+) -> RunResult:
+    run_dir = prepare(cfg, run_dir)
     torch.set_num_threads(cfg.threads or os.cpu_count() or 1)
-    say = progress or (lambda _msg: None)
     started = time.time()
-
-    # One transition per chunk: the learner and the bank see each step as B-Pref's loop does.
-    actor_cfg = dataclasses.replace(cfg.actor, chunk_steps=1)
-    actor = ActorCore("actor-0", cfg.env, actor_cfg, cfg.learner.sac, seed=cfg.seed + 1)
-    spec = actor.spec
-    learner = LearnerCore(spec, cfg.learner, cfg.schedule, cfg.reward, seed=cfg.seed + 2)
-    reward = oracle = store = None
-    if cfg.uses_reward_model:
-        store = LabelStore(run_dir / "labels.sqlite")
-        reward = RewardCore(spec, cfg.reward, cfg.schedule, store, seed=cfg.seed + 3)
-        oracle = OracleCore(cfg.oracle, spec.max_episode_steps, seed=cfg.seed + 4)
-    metrics = MetricsFile(run_dir / "metrics.jsonl")
-    result = SerialResult(run_dir)
-    next_eval = cfg.schedule.eval_every
-
-    def labels() -> int:
-        return reward.labels if reward else 0
-
-    try:
-        while learner.env_steps < cfg.schedule.total_env_steps:
-            for chunk in actor.step():
-                learner.observe(chunk.experience if reward else with_env_reward(chunk))
-                if reward is not None and oracle is not None:
-                    reward.observe(chunk.experience)
-                    oracle.observe(chunk)
-            steps = learner.env_steps
-
-            stats = None
-            if reward is not None and oracle is not None and (count := reward.queries_due(steps)):
-                queries = reward.make_queries(count, steps)
-                answers, _missing = oracle.answer(queries)
-                for answer in answers:
-                    reward.record(answer)
-                stats = reward.finish_round()  # None only if no label at all has come yet
-            if reward is not None and oracle is not None and stats is not None:
-                fields = stats.metrics() | {
-                    "reward/version": reward.version,
-                    "reward_version": reward.version,
-                    "reward/feedback_used": reward.schedule.used,
-                    "reward/round": reward.schedule.rounds,
-                }
-                fields |= oracle.recovery(reward.model, cfg.reward.segment)
-                fields |= learner.set_reward_weights(reward.weights(), reward.version)
-                metrics.write(record("reward", steps, labels(), fields))
-                say(
-                    f"step {steps}: feedback round {reward.schedule.rounds}, labels {labels()}, "
-                    f"accuracy {stats.accuracy:.2f}, reward v{reward.version}"
-                )
-
-            for _ in range(learner.updates_owed()):
-                update_metrics = learner.update()
-                if learner.publish_due() and (weights := learner.policy_weights()) is not None:
-                    actor.set_policy(*weights)
-                if learner.updates % LEARNER_LOG_EVERY == 0:
-                    fields = learner_fields(learner, update_metrics)
-                    metrics.write(record("learner", steps, labels(), fields))
-
-            if steps >= next_eval:
-                evaluation = actor.evaluate(cfg.schedule.eval_episodes, next_eval)
-                result.evals.append(evaluation)
-                fields = eval_fields(evaluation, learner.reward_version)
-                metrics.write(record("actor", next_eval, labels(), fields))
-                say(f"step {next_eval}: eval return {evaluation.true_return:.1f}")
-                next_eval += cfg.schedule.eval_every
-    finally:
-        metrics.close()
-        actor.close()
-        if store is not None:
-            store.close()
-
-    result.env_steps = learner.env_steps
-    result.updates = learner.updates
-    result.labels = labels()
-    result.feedback_used = reward.schedule.used if reward else 0
-    result.reward_version = reward.version if reward else 0
-    result.policy_version = learner.policy_version
+    result = SerialRun(cfg, run_dir, progress or (lambda _msg: None)).run()
     result.wall_s = time.time() - started
     return result

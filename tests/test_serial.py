@@ -14,7 +14,7 @@ def test_same_seed_gives_the_same_run(tmp_path):
     cfg = resolve("smoke", "ours", ["schedule.total_env_steps=2200", "schedule.eval_every=1100"])
     a = run_serial(cfg, tmp_path / "a")
     b = run_serial(cfg, tmp_path / "b")
-    assert [e.returns for e in a.evals] == [e.returns for e in b.evals]
+    assert [e["eval/true_return"] for e in a.evals] == [e["eval/true_return"] for e in b.evals]
     assert a.labels == b.labels > 0 and a.reward_version == b.reward_version >= 2
 
     def timeless(run_dir):
@@ -42,7 +42,7 @@ def test_smoke_preset_learns_from_scripted_preferences(tmp_path):
     cfg = resolve("smoke", "ours")
     result = run_serial(cfg, tmp_path / "run")
     baseline = random_policy_return(cfg.env.task, episodes=20, seed=99)
-    final = result.evals[-1].true_return
+    final = result.final_return
     assert result.labels == cfg.reward.max_feedback
     assert result.reward_version == cfg.reward.max_feedback // cfg.reward.queries_per_round
     assert final > baseline + 500, (final, baseline)
