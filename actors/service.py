@@ -24,17 +24,16 @@ from zenpref.actors.driver import (
     Wait,
 )
 from zenpref.common import wire
-from zenpref.common.bus import Bus, Every
+from zenpref.common.bus import Bus
 from zenpref.common.checkpoint import Checkpointer
 from zenpref.common.config import ExperimentConfig
 from zenpref.common.metrics import eval_fields
+from zenpref.common.shell import RoleShell
 from zenpref.common.weights import WeightsError
 from zenpref.common.zenoh_config import BusSettings
 from zenpref.runtime import build
 
 log = logging.getLogger("zenpref.actor")
-
-HEARTBEAT_S = 2.0
 
 
 def run_actor(
@@ -57,43 +56,42 @@ def run_actor(
         core.env_steps, core.episodes_done = resumed.env_steps, resumed.episodes_done
         log.info("actor %s resumed: %d env steps, %d episodes", actor_id, core.env_steps, core.episodes_done)
     with Bus(settings, cfg.name, "actor", actor_id) as bus:
-        shell = _ActorShell(cfg, core, driver, checkpoints, bus)
-        ended = shell.run()
-        if checkpoints.path is not None:
-            shell.checkpoint()
+        ended = _ActorShell(cfg, core, driver, checkpoints, bus).serve()
         log.info("actor %s stopping: %s", actor_id, bus.stop_reason or ended)
     core.close()
 
 
-class _ActorShell:
+class _ActorShell(RoleShell):
     """The actor's subscriptions and publications around its core, doing what the driver says."""
 
     def __init__(
         self, cfg: ExperimentConfig, core: ActorCore, driver: ActorDriver, checkpoints: Checkpointer, bus: Bus
     ) -> None:
-        self.cfg, self.core, self.driver, self.checkpoints, self.bus = cfg, core, driver, checkpoints, bus
+        super().__init__(bus, checkpoints, cfg.reliability.checkpoint_every_s)
+        self.cfg, self.core, self.driver = cfg, core, driver
         self.out = bus.publisher(bus.keys.traj(core.actor_id))
         self.policy = bus.latest(bus.keys.policy_weights, lambda p: wire.decode_weights(p, "policy"))
         self.flow = bus.latest(bus.keys.flow, wire.decode_flow)
-        self.heartbeat_due = Every(HEARTBEAT_S)
-        self.checkpoint_due = Every(cfg.reliability.checkpoint_every_s)
 
-    def run(self) -> str:
-        """Until the run is stopped (returns "") or the driver ends it (returns why)."""
-        self.bus.ready()
+    def start(self) -> None:
         log.info("actor %s up: %s, %d envs", self.core.actor_id, self.core.spec.task, self.cfg.actor.envs)
-        while not self.bus.stop_requested:
-            self._take_policy()
-            match self.driver.tick(time.monotonic(), self.flow.poll(), self.core.policy_version):
-                case Stop(reason):
-                    return reason
-                case Wait(seconds):
-                    time.sleep(seconds)
-                case Evaluate() as due:
-                    self._evaluate(due)
-                case Step():
-                    self._step()
+
+    def turn(self) -> str:
+        self._take_policy()
+        match self.driver.tick(time.monotonic(), self.flow.poll(), self.core.policy_version):
+            case Stop(reason):
+                return reason
+            case Wait(seconds):
+                time.sleep(seconds)
+            case Evaluate() as due:
+                self._evaluate(due)
+            case Step():
+                self._step()
         return ""
+
+    def heartbeat(self) -> tuple[int, int, dict]:
+        report = self.driver.heartbeat(time.monotonic(), self._counters(), self.core.policy_version)
+        return report.env_steps, report.labels, report.fields
 
     def _take_policy(self) -> None:
         weights = self.policy.poll()
@@ -113,14 +111,9 @@ class _ActorShell:
         for chunk in self.core.step():
             self.out.put(wire.encode_trajectory(chunk))
             self.driver.chunk_sent(chunk.experience.length)
-        if self.checkpoints.path is not None and self.checkpoint_due():
-            self.checkpoint()
-        if self.heartbeat_due():
-            report = self.driver.heartbeat(time.monotonic(), self._counters(), self.core.policy_version)
-            self.bus.publish_metrics(report.env_steps, report.labels, report.fields)
 
     def _counters(self) -> Counters:
         return Counters(self.core.env_steps, self.core.episodes_done)
 
-    def checkpoint(self) -> None:
-        self.checkpoints.save(self.driver.state_dict(self._counters()))
+    def state(self) -> dict:
+        return self.driver.state_dict(self._counters())

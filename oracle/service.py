@@ -14,12 +14,13 @@ from pathlib import Path
 import zenoh
 
 from zenpref.common import wire
-from zenpref.common.bus import Bus, Every
+from zenpref.common.bus import Bus
 from zenpref.common.checkpoint import Checkpointer
 from zenpref.common.config import ExperimentConfig
 from zenpref.common.envs import probe_spec
 from zenpref.common.ingest import Ingest
 from zenpref.common.reward_model import RewardEnsemble
+from zenpref.common.shell import RoleShell
 from zenpref.common.types import Answer
 from zenpref.common.weights import WeightsError, load_arrays
 from zenpref.common.zenoh_config import BusSettings
@@ -61,7 +62,7 @@ def run_oracle(
         log.info("oracle stopping: %s", bus.stop_reason)
 
 
-class OracleShell:
+class OracleShell(RoleShell):
     def __init__(
         self,
         cfg: ExperimentConfig,
@@ -71,8 +72,8 @@ class OracleShell:
         checkpoints: Checkpointer,
         page: LabellingServer | None,
     ) -> None:
-        self.cfg, self.bus, self.core, self.ingest, self.checkpoints = cfg, bus, core, ingest, checkpoints
-        self.page = page
+        super().__init__(bus, checkpoints, cfg.reliability.checkpoint_every_s)
+        self.cfg, self.core, self.ingest, self.page = cfg, core, ingest, page
         self.answered: OrderedDict[str, Answer] = OrderedDict()
         spec = probe_spec(cfg.env.task, cfg.env.metaworld_mode)
         self.queryable = bus.session.declare_queryable(bus.keys.oracle, zenoh.handlers.FifoChannel(256))
@@ -94,40 +95,34 @@ class OracleShell:
         self.ingest.load_state_dict(saved["tracker"])
         log.info("oracle resumed from %s: %d answers", self.checkpoints.path, len(self.answered))
 
-    def checkpoint(self) -> None:
-        state = {
+    def state(self) -> dict:
+        return {
             "core": self.core.state_dict(),
             "answered": self.answered,
             "tracker": self.ingest.state_dict(),
         }
-        self.checkpoints.save(state)
 
-    def serve(self) -> None:
-        bus, core = self.bus, self.core
-        heartbeat, checkpoint_due = Every(2.0), Every(self.cfg.reliability.checkpoint_every_s)
-        bus.ready()
-        log.info("oracle up: %s", core.name)
-        while not bus.stop_requested:
-            self.ingest.pump()
-            query = self.queryable.try_recv()
-            if query is None:
-                self.ingest.inbox.wait(0.005)
-            else:
-                with query:
-                    answer_query(query, core, self.answered, bus, self.ingest.pump)
-            if (weights := self.reward_in.poll()) is not None:
-                self.score(weights)
-            if self.evals is not None and isinstance(core, HumanBackend):
-                for rec in self.evals.drain():
-                    if isinstance(rec.get("eval/true_return"), int | float):
-                        core.curve.append((int(rec["env_steps"]), float(rec["eval/true_return"])))
-            if self.checkpoints.path is not None and checkpoint_due():
-                self.checkpoint()
-            if heartbeat():
-                bus.publish_metrics(0, 0, self.heartbeat_fields())
+    def start(self) -> None:
+        log.info("oracle up: %s", self.core.name)
+
+    def turn(self) -> str:
+        self.ingest.pump()
+        query = self.queryable.try_recv()
+        if query is None:
+            self.ingest.inbox.wait(0.005)
+        else:
+            with query:
+                answer_query(query, self.core, self.answered, self.bus, self.ingest.pump)
+        if (weights := self.reward_in.poll()) is not None:
+            self.score(weights)
+        if self.evals is not None and isinstance(self.core, HumanBackend):
+            for rec in self.evals.drain():
+                if isinstance(rec.get("eval/true_return"), int | float):
+                    self.core.curve.append((int(rec["env_steps"]), float(rec["eval/true_return"])))
+        return ""
+
+    def finish(self) -> None:
         self.queryable.undeclare()
-        if self.checkpoints.path is not None:
-            self.checkpoint()
 
     def score(self, weights: wire.Weights) -> None:
         """A new reward model: measure its recovery of the true reward, keep the truth now."""
@@ -147,15 +142,19 @@ class OracleShell:
         if isinstance(self.core, HumanBackend):
             self.core.reward_version = weights.version
 
-    def heartbeat_fields(self) -> dict:
-        return {
-            "oracle/answered": len(self.answered),
-            "oracle/pending": len(self.core.pending()),
-            "oracle/refused_answers": len(self.core.refused),
-            "oracle/backend": self.core.name,
-            **(self.page.metrics() if self.page else {}),
-            **self.checkpoints.fields("oracle"),
-        }
+    def heartbeat(self) -> tuple[int, int, dict]:
+        return (
+            0,
+            0,
+            {
+                "oracle/answered": len(self.answered),
+                "oracle/pending": len(self.core.pending()),
+                "oracle/refused_answers": len(self.core.refused),
+                "oracle/backend": self.core.name,
+                **(self.page.metrics() if self.page else {}),
+                **self.checkpoints.fields("oracle"),
+            },
+        )
 
 
 def answer_query(

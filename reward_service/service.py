@@ -13,11 +13,12 @@ from pathlib import Path
 import torch
 
 from zenpref.common import wire
-from zenpref.common.bus import Bus, Every
+from zenpref.common.bus import Bus
 from zenpref.common.checkpoint import Checkpointer
 from zenpref.common.config import ExperimentConfig
 from zenpref.common.envs import probe_spec
 from zenpref.common.ingest import Ingest
+from zenpref.common.shell import RoleShell
 from zenpref.common.types import Query
 from zenpref.common.zenoh_config import BusSettings
 from zenpref.reward_service.bank import BankError
@@ -52,7 +53,9 @@ class OracleClient:
         return batches
 
 
-def run_reward(cfg: ExperimentConfig, settings: BusSettings, run_dir: str | Path, threads: int = 1) -> None:
+def run_reward(
+    cfg: ExperimentConfig, settings: BusSettings, threads: int = 1, run_dir: str | Path = "."
+) -> None:
     torch.set_num_threads(threads)
     spec = probe_spec(cfg.env.task, cfg.env.metaworld_mode)
     core = build.reward(cfg, spec, run_dir)
@@ -67,44 +70,38 @@ def run_reward(cfg: ExperimentConfig, settings: BusSettings, run_dir: str | Path
         ingest = Ingest(inbox, core.observe, bus.rejections, refuse=(BankError,), reason="bank")
         if saved is not None:
             ingest.load_state_dict(saved["tracker"])
-        shell = RewardShell(bus, driver, ingest, checkpoints)
-        shell.serve()
+        RewardShell(bus, driver, ingest, checkpoints).serve()
         log.info("reward service stopping: %s", bus.stop_reason)
     core.store.close()
 
 
-class RewardShell:
+class RewardShell(RoleShell):
     """The loop around the driver: take input, tick, carry out what the tick says."""
 
     def __init__(self, bus: Bus, driver: RewardDriver, ingest: Ingest, checkpoints: Checkpointer) -> None:
-        self.bus, self.driver, self.ingest, self.checkpoints = bus, driver, ingest, checkpoints
+        super().__init__(bus, checkpoints)
+        self.driver, self.ingest = driver, ingest
         self.weights_out = bus.serve_latest(bus.keys.reward_weights)
         self.feedback_out = bus.serve_latest(bus.keys.feedback)
         # The learner's flow: the run's env-step count, and the reward version it holds.
         self.flow_in = bus.latest(bus.keys.flow, wire.decode_flow)
         self.oracle = OracleClient(bus)
 
-    def serve(self) -> None:
-        bus, driver, core = self.bus, self.driver, self.driver.core
-        if core.version > 0:
+    def start(self) -> None:
+        driver = self.driver
+        if driver.core.version > 0:
             self.weights_out.put(wire.encode_weights(driver.weights()))  # the resumed model
         self.feedback_out.put(wire.encode_feedback(driver.feedback(force=True)))
-        bus.ready()
-        log.info("reward service up: %d labels stored", core.labels)
-        heartbeat = Every(2.0)
-        while not bus.stop_requested:
-            self.ingest.pump()
-            if (flow := self.flow_in.poll()) is not None:
-                driver.on_flow(flow)
-            self.carry_out(driver.tick(time.monotonic(), self.oracle.ask))
-            if heartbeat():
-                self.feedback_out.put(wire.encode_feedback(driver.feedback(force=True)))
-                fields = driver.heartbeat_fields() | {"reward/seq_gaps": self.ingest.gaps}
-                bus.publish_metrics(driver.env_steps, core.labels, fields | self.checkpoints.fields("reward"))
-            if not core.in_round:
-                self.ingest.inbox.wait(0.01)
-        if self.checkpoints.path is not None:
-            self.checkpoint()
+        log.info("reward service up: %d labels stored", driver.core.labels)
+
+    def turn(self) -> str:
+        self.ingest.pump()
+        if (flow := self.flow_in.poll()) is not None:
+            self.driver.on_flow(flow)
+        self.carry_out(self.driver.tick(time.monotonic(), self.oracle.ask))
+        if not self.driver.core.in_round:
+            self.ingest.inbox.wait(0.01)
+        return ""
 
     def carry_out(self, out: RewardOutgoing) -> None:
         for line in out.logs:
@@ -118,5 +115,11 @@ class RewardShell:
         if out.metrics is not None:
             self.bus.publish_metrics(self.driver.env_steps, self.driver.core.labels, out.metrics)
 
-    def checkpoint(self) -> None:
-        self.checkpoints.save({"core": self.driver.core.state_dict(), "tracker": self.ingest.state_dict()})
+    def heartbeat(self) -> tuple[int, int, dict]:
+        driver = self.driver
+        self.feedback_out.put(wire.encode_feedback(driver.feedback(force=True)))
+        fields = driver.heartbeat_fields() | {"reward/seq_gaps": self.ingest.gaps}
+        return driver.env_steps, driver.core.labels, fields | self.checkpoints.fields("reward")
+
+    def state(self) -> dict:
+        return {"core": self.driver.core.state_dict(), "tracker": self.ingest.state_dict()}

@@ -6,6 +6,7 @@ import faulthandler
 import logging
 import signal
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 from zenpref.common.config import ExperimentConfig
@@ -26,27 +27,44 @@ def setup_logging(log_file: Path | None, level: int = logging.INFO) -> None:
     )
 
 
+def _learner(spec: RoleSpec, cfg: ExperimentConfig, settings: BusSettings, run_dir: str | None) -> None:
+    from zenpref.learner.service import run_learner
+
+    run_learner(cfg, settings, threads=spec.threads, run_dir=run_dir)
+
+
+def _reward(spec: RoleSpec, cfg: ExperimentConfig, settings: BusSettings, run_dir: str | None) -> None:
+    from zenpref.reward_service.service import run_reward
+
+    run_reward(cfg, settings, threads=spec.threads, run_dir=run_dir or ".")
+
+
+def _oracle(spec: RoleSpec, cfg: ExperimentConfig, settings: BusSettings, run_dir: str | None) -> None:
+    from zenpref.oracle.service import run_oracle
+
+    run_oracle(cfg, settings, run_dir=run_dir, web=spec.http)
+
+
+def _actor(spec: RoleSpec, cfg: ExperimentConfig, settings: BusSettings, run_dir: str | None) -> None:
+    from zenpref.actors.service import run_actor
+
+    run_actor(cfg, settings, spec.instance, evaluator=spec.evaluator, threads=spec.threads, run_dir=run_dir)
+
+
+# Each role's entry point; its module is imported only in the process that runs that role.
+ROLE_MAINS: dict[str, Callable[[RoleSpec, ExperimentConfig, BusSettings, str | None], None]] = {
+    "learner": _learner,
+    "reward": _reward,
+    "oracle": _oracle,
+    "actor": _actor,
+}
+
+
 def run_role(spec: RoleSpec, cfg: ExperimentConfig, settings: BusSettings, run_dir: str | None) -> None:
-    if spec.role == "learner":
-        from zenpref.learner.service import run_learner
-
-        run_learner(cfg, settings, threads=spec.threads, run_dir=run_dir)
-    elif spec.role == "reward":
-        from zenpref.reward_service.service import run_reward
-
-        run_reward(cfg, settings, run_dir or ".", threads=spec.threads)
-    elif spec.role == "oracle":
-        from zenpref.oracle.service import run_oracle
-
-        run_oracle(cfg, settings, run_dir=run_dir, web=spec.http)
-    elif spec.role == "actor":
-        from zenpref.actors.service import run_actor
-
-        run_actor(
-            cfg, settings, spec.instance, evaluator=spec.evaluator, threads=spec.threads, run_dir=run_dir
-        )
-    else:
-        raise ValueError(f"unknown role {spec.role!r}")
+    main = ROLE_MAINS.get(spec.role)
+    if main is None:
+        raise ValueError(f"unknown role {spec.role!r}; roles: {', '.join(ROLE_MAINS)}")
+    main(spec, cfg, settings, run_dir)
 
 
 def role_process_main(spec: RoleSpec, config_json: str, settings: BusSettings, run_dir: str) -> None:

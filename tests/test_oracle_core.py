@@ -58,3 +58,25 @@ def test_skip_teacher_reports_skips_not_labels():
     answers, _ = core.answer([low, high])
     by_id = {a.query_id: a for a in answers}
     assert by_id["low"].skipped and not by_id["high"].skipped
+
+
+def test_a_delayed_teacher_keeps_queries_pending_until_the_delay_has_passed():
+    now = [100.0]
+    core = OracleCore(OracleConfig(answer_delay_s=2.0), episode_length=40, seed=0, clock=lambda: now[0])
+    for exp in episode_chunks("a/0/0", 40, 10):
+        core.observe(chunk(exp, exp.step_index + np.arange(exp.length, dtype=np.float32)))
+    q = Query("q", 0, SegmentRef("a/0/0", 0, 10), SegmentRef("a/0/0", 20, 10))
+    lost = Query("lost", 0, SegmentRef("a/0/9", 0, 10), SegmentRef("a/0/0", 0, 10))
+    assert core.answer([q, lost]) == ([], []) and core.pending() == ["q", "lost"]
+    now[0] = 101.9
+    assert core.answer([q, lost]) == ([], [])
+    now[0] = 102.0  # two seconds after each was first asked
+    answers, missing = core.answer([q, lost])
+    assert [a.query_id for a in answers] == ["q"] and answers[0].label == 1.0  # the later window
+    assert [m.query_id for m in missing] == ["lost"] and core.pending() == []
+
+
+def test_without_a_delay_the_scripted_teacher_never_keeps_anyone_waiting():
+    core = oracle_with_episodes()
+    q = Query("q", 0, SegmentRef("a/0/0", 0, 10), SegmentRef("a/0/1", 0, 10))
+    assert len(core.answer([q])[0]) == 1 and core.pending() == []
