@@ -405,6 +405,8 @@ def validate(cfg: ExperimentConfig) -> ExperimentConfig:
         )
     if cfg.reward.partial_train_labels < 1:
         problems.append("reward.partial_train_labels must be >= 1")
+    if not cfg.oracle.answer_delay_s >= 0:
+        problems.append("oracle.answer_delay_s must be >= 0 (seconds the scripted teacher takes)")
     if cfg.learner.reward_source == "env" and cfg.method != "sac-gt":
         problems.append("learner.reward_source=env is the sac-gt baseline only")
     positive = {

@@ -139,3 +139,9 @@ def test_choices_are_checked_on_configs_built_in_code():
     cfg = resolve("smoke", "ours", ["learner.device=cuda:1", "reward.device=cuda"])
     with pytest.raises(ConfigError, match="learner.precision must be one of fp32, bf16"):
         validate(dataclasses.replace(cfg, learner=dataclasses.replace(cfg.learner, precision="fp16")))
+
+
+def test_a_negative_teacher_delay_is_refused():
+    with pytest.raises(ConfigError, match="answer_delay_s must be >= 0"):
+        resolve("smoke", "ours", ["oracle.answer_delay_s=-1"])
+    assert resolve("smoke", "ours", ["oracle.answer_delay_s=2"]).oracle.answer_delay_s == 2.0
