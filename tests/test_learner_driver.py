@@ -1,0 +1,283 @@
+"""The learner's protocol without a bus: the driver fed chunks, reward weights, roles and clocks,
+through each decision (the gate and allowance, policy publication, reward versions, the done
+moment, checkpoints due, metrics, resume). The core is the real one, built as the services
+build it, at a size that updates in milliseconds."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from tests.helpers import experience
+from zenpref.common import wire
+from zenpref.common.config import (
+    ExperimentConfig,
+    LearnerConfig,
+    ReliabilityConfig,
+    RewardConfig,
+    SACConfig,
+    ScheduleConfig,
+)
+from zenpref.common.envs import EnvSpec
+from zenpref.common.ingest import Ingest
+from zenpref.common.reward_model import RewardEnsemble
+from zenpref.common.types import REWARD_VERSION_ENV, REWARD_VERSION_NONE
+from zenpref.common.weights import module_arrays
+from zenpref.learner.core import LearnerError
+from zenpref.learner.driver import LearnerDriver
+from zenpref.runtime import build
+
+SPEC = EnvSpec("test", 3, 2, 100, False)
+SEED, SLACK, TOTAL = 20, 30, 100
+
+
+def config(source: str = "model", barrier: bool = True, publish_every: int = 1) -> ExperimentConfig:
+    learner = LearnerConfig(
+        sac=SACConfig(hidden=16, depth=2, batch_size=8),
+        replay_capacity=500,
+        reset_updates=2,
+        reward_source=source,
+        feedback_barrier=barrier,
+        max_steps_ahead=SLACK,
+        publish_every=publish_every,
+    )
+    return ExperimentConfig(
+        schedule=ScheduleConfig(total_env_steps=TOTAL, seed_steps=SEED, unsup_steps=30),
+        learner=learner,
+        reward=RewardConfig(members=2, hidden=8, depth=2),
+        reliability=ReliabilityConfig(checkpoint_every_steps=40),
+    )
+
+
+def driver(cfg: ExperimentConfig | None = None, now: float = 0.0) -> LearnerDriver:
+    cfg = cfg or config()
+    return LearnerDriver(build.learner(cfg, SPEC), cfg, incarnation=7, now=now)
+
+
+def reward_weights(version: int, labels: int = 0, seed: int = 0) -> wire.Weights:
+    torch.manual_seed(seed)
+    arrays = module_arrays(RewardEnsemble(3, 2, members=2, hidden=8, depth=2))
+    return wire.Weights("reward", version, arrays, labels=labels)
+
+
+def feed(d: LearnerDriver, steps: int, actor: str = "a", start: int = 0) -> None:
+    for i, at in enumerate(range(start, start + steps, 10)):
+        d.observe(experience(f"{actor}/0/0", at, 10, seed=at, actor_id=actor, seq=i))
+
+
+class Sent(list):
+    """The policy weights a tick sent, in order (it is the tick's `send_policy`)."""
+
+    def __call__(self, weights: wire.Weights) -> None:
+        self.append(weights)
+
+    @property
+    def versions(self) -> list[int]:
+        return [w.version for w in self]
+
+
+class Listed:
+    """An inbox holding these chunks."""
+
+    def __init__(self, items: list) -> None:
+        self.items = items
+
+    def drain(self, limit: int) -> list:
+        taken, self.items = self.items[:limit], self.items[limit:]
+        return taken
+
+
+class Recorded:
+    def __init__(self) -> None:
+        self.seen: list[tuple[str, str]] = []
+
+    def add(self, reason: str, detail: str) -> None:
+        self.seen.append((reason, detail))
+
+
+def test_actors_are_held_at_zero_until_the_reward_service_and_the_oracle_are_up():
+    d = driver()
+    assert d.allowance() == 0 and d.flow().allowance == 0
+    assert d.roles_alive({"learner", "reward"}) is False
+    assert d.allowance() == 0
+    assert d.roles_alive({"learner", "reward", "oracle"}) is True  # the gate opens: fetch feedback
+    assert d.allowance() == SEED + SLACK  # the limiter's bound with no update done
+    assert d.roles_alive({"reward", "oracle"}) is False  # open already: nothing to fetch again
+    # The sac-gt baseline has no reward service or oracle to wait for.
+    gt = driver(config(source="env"))
+    assert gt.ready and gt.allowance() == SEED + SLACK
+
+
+def test_the_feedback_barrier_holds_the_actors_at_a_due_round():
+    d = driver()
+    d.roles_alive({"reward", "oracle"})
+    due = wire.FeedbackState(rounds=1, next_at=25, exhausted=False, labels=4, needs_episodes=False)
+    d.on_feedback(due)
+    assert d.allowance() == 25
+    d.on_feedback(None)  # nothing new: the last state still holds
+    assert d.allowance() == 25
+    # A spent budget, or a round waiting for a long enough episode, holds nobody back.
+    d.on_feedback(dataclasses.replace(due, exhausted=True))
+    assert d.allowance() == SEED + SLACK
+    d.on_feedback(dataclasses.replace(due, needs_episodes=True))
+    assert d.allowance() == SEED + SLACK
+    # Round far ahead: the limiter's bound is the tighter one.
+    d.on_feedback(dataclasses.replace(due, next_at=10_000))
+    assert d.allowance() == SEED + SLACK
+    off = driver(config(barrier=False))
+    off.roles_alive({"reward", "oracle"})
+    off.on_feedback(due)
+    assert off.allowance() == SEED + SLACK
+
+
+def test_the_flow_tells_where_the_learner_stands_and_goes_out_every_period():
+    d = driver()
+    d.roles_alive({"reward", "oracle"})
+    feed(d, 10, actor="a")
+    feed(d, 10, actor="b")
+    flow = d.flow()
+    assert (flow.received, flow.per_actor, flow.done, flow.labels) == (20, {"a": 10, "b": 10}, False, 0)
+    assert (flow.policy_version, flow.reward_version, flow.learner_incarnation) == (0, REWARD_VERSION_NONE, 7)
+    assert d.start(Sent()).flow == flow  # published before the first tick
+    assert d.tick(0.0, None, Sent()).flow is not None
+    assert d.tick(0.01, None, Sent()).flow is None  # within the period
+    assert d.tick(0.02, None, Sent()).flow is not None
+
+
+def test_chunks_past_the_budget_are_counted_not_taken_and_refused_ones_reported():
+    d = driver()
+    rejections = Recorded()
+    inbox = [experience("a/0/0", 10 * i, 10, actor_id="a", seq=i) for i in range(TOTAL // 10 + 2)]
+    # A true reward, which this learner must not see.
+    truth = dataclasses.replace(experience("b/0/0", 0, 10, actor_id="b"), env_reward=np.zeros(10, np.float32))
+    Ingest(Listed(inbox + [truth]), d.observe, rejections, refuse=(LearnerError,), reason="truth").pump()
+    assert d.core.env_steps == TOTAL and d.per_actor == {"a": TOTAL}
+    assert d.over_budget == 20 + 10  # two chunks of a, then b's (the budget is looked at first)
+    assert rejections.seen == []
+    fresh = driver()
+    Ingest(Listed([truth]), fresh.observe, rejections, refuse=(LearnerError,), reason="truth").pump()
+    assert fresh.core.env_steps == 0 and fresh.per_actor == {}
+    assert [reason for reason, _ in rejections.seen] == ["truth"]
+
+
+def test_updates_owed_run_in_bursts_and_each_due_policy_is_sent_at_once():
+    d = LearnerDriver(build.learner(config(), SPEC), config(), incarnation=7, now=0.0, update_burst=4)
+    sent = Sent()
+    assert d.tick(0.0, None, sent).idle and sent == []  # seed steps: nothing owed yet
+    feed(d, SEED + 10)  # 10 updates owed at one per step
+    out = d.tick(0.1, None, sent)
+    assert not out.idle and d.core.updates == 4  # one burst, then a look at the bus
+    assert sent.versions == [1, 2, 3, 4]  # publish_every=1: one policy per update
+    assert all(w.kind == "policy" and w.env_steps == SEED + 10 for w in sent)
+    d.tick(0.2, None, sent)
+    d.tick(0.3, None, sent)
+    assert d.core.updates == 10 and d.tick(0.4, None, sent).idle
+    sparse = driver(config(publish_every=5))
+    feed(sparse, SEED + 10)
+    sent = Sent()
+    sparse.tick(0.0, None, sent)
+    assert sparse.core.updates == 10 and sent.versions == [1, 2, 3]  # the first, then at 5 and 10
+    assert "learner/losses_critic_loss" in sparse.heartbeat(1.0, 0).fields
+
+
+def test_a_new_reward_version_relabels_and_an_older_or_equal_one_is_not_loaded():
+    d = driver()
+    feed(d, 40)
+    d.tick(0.0, reward_weights(2, labels=10), Sent())
+    assert d.core.reward_version == 2 and d.labels == 10 and d.flow().labels == 10
+    assert (d.core.buffer.reward_version[:40] == 2).all()
+    assert d.last_metrics["learner/relabelled_rows"] == 40
+    model = {k: v.clone() for k, v in d.core.reward_model.state_dict().items()}
+    feed(d, 10, start=40)
+    for stale in (reward_weights(2, labels=12, seed=1), reward_weights(1, labels=12, seed=2)):
+        out = d.tick(0.1, stale, Sent())
+        assert out.rejections == [] and d.core.reward_version == 2
+        assert all(torch.equal(model[k], v) for k, v in d.core.reward_model.state_dict().items())
+    # The rows taken in since were labelled on arrival: nothing was relabelled again.
+    assert d.core.relabelled_rows == 40
+    # The label count is the reward service's newest, as the learner always took it.
+    assert d.labels == 12
+
+
+def test_bad_reward_weights_are_rejected_and_the_sac_gt_learner_takes_none():
+    d = driver()
+    bad = reward_weights(3, labels=5)
+    bad.arrays[next(iter(bad.arrays))][...] = np.nan
+    out = d.tick(0.0, bad, Sent())
+    assert out.rejections and out.rejections[0][0] == "weights" and "reward v3" in out.rejections[0][1]
+    assert d.core.reward_version == REWARD_VERSION_NONE and d.labels == 0
+    gt = driver(config(source="env"))
+    assert gt.tick(0.0, reward_weights(3, labels=5), Sent()).rejections == []
+    assert gt.core.reward_version == REWARD_VERSION_ENV and gt.labels == 0
+
+
+def test_the_learner_is_done_once_the_budget_is_in_and_its_updates_made():
+    d = driver()
+    d.roles_alive({"reward", "oracle"})
+    feed(d, TOTAL)
+    sent = Sent()
+    out = d.tick(0.0, None, sent)
+    assert not d.done and d.core.updates == 50  # a burst; 30 more owed
+    out = d.tick(0.0, None, sent)  # same instant: the flow's period has not come round
+    assert d.done and d.core.updates == 80
+    assert sent.versions[-1] == 81  # the final policy, beside the one per update
+    assert out.flow is not None and out.flow.done and out.flow.received == TOTAL
+    sent.clear()
+    out = d.tick(0.0, None, sent)
+    assert sent == [] and out.flow is None and out.idle  # done once only
+    assert d.heartbeat(1.0, 0).fields["learner/done"] is True
+
+
+def test_a_checkpoint_is_due_every_checkpoint_every_steps():
+    d = driver()
+    assert d.tick(0.0, None, Sent()).checkpoint is False
+    feed(d, 30)
+    assert d.tick(0.1, None, Sent()).checkpoint is False
+    feed(d, 20, start=30)  # past 40
+    assert d.tick(0.2, None, Sent()).checkpoint is True
+    assert d.tick(0.3, None, Sent()).checkpoint is False
+    feed(d, 40, start=50)  # past 80 (not 90: counted from the step reached)
+    assert d.tick(0.4, None, Sent()).checkpoint is True and d.next_checkpoint == 120
+
+
+def test_the_heartbeat_counts_actors_gaps_and_the_update_rate():
+    d = driver(now=10.0)
+    feed(d, SEED + 10, actor="a")
+    feed(d, 10, actor="b")
+    d.tick(10.0, None, Sent())
+    report = d.heartbeat(12.0, seq_gaps=3)
+    assert (report.env_steps, report.labels) == (SEED + 20, 0)
+    fields = report.fields
+    assert fields["learner/updates"] == 20 and fields["learner/updates_per_s"] == pytest.approx(10.0)
+    assert fields["learner/seq_gaps"] == 3 and fields["learner/actors"] == 2
+    assert fields["learner/steps_from/a"] == SEED + 10 and fields["learner/steps_from/b"] == 10
+    assert fields["learner/phase"] == "unsupervised" and fields["learner/done"] is False
+    assert d.heartbeat(13.0, 3).fields["learner/updates_per_s"] == 0.0
+
+
+def test_a_resumed_driver_goes_on_from_its_checkpoint_and_republishes_its_policy():
+    d = driver()
+    feed(d, 60)
+    d.tick(0.0, reward_weights(2, labels=8), Sent())
+    state = {"core": d.core.state_dict(), **d.state_dict(), "tracker": {"last": {}, "gaps": 0}}
+    assert set(state) == {"core", "labels", "done", "per_actor", "tracker"}  # the checkpoint's keys
+    twin = driver(now=100.0)
+    twin.core.load_state_dict(state["core"])
+    twin.load_state_dict(state)
+    assert (twin.labels, twin.done, twin.per_actor) == (8, False, {"a": 60})
+    assert twin.next_checkpoint == 80  # counted from the resumed env steps, not from 0
+    sent = Sent()
+    out = twin.start(sent)
+    held = d.core.policy_version
+    assert sent.versions == [held + 1] and sent[0].labels == 8  # at once, for restarted actors
+    assert out.flow is not None and out.flow.per_actor == {"a": 60} and out.flow.received == 60
+    # The updates made before the restart are not counted in this run's rate.
+    assert twin.heartbeat(101.0, 0).fields["learner/updates_per_s"] == 0.0
+    # A fresh learner, or a resumed one with no policy yet, publishes only its flow.
+    assert driver().start(sent).flow is not None and len(sent) == 1
+    young = driver()
+    young.load_state_dict({"labels": 0, "done": False, "per_actor": {}})
+    assert young.start(sent).flow is not None and len(sent) == 1
