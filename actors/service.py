@@ -89,7 +89,9 @@ class _ActorShell(RoleShell):
                 self._step()
         return ""
 
-    def heartbeat(self) -> tuple[int, int, dict]:
+    def heartbeat(self) -> tuple[int, int, dict] | None:
+        if self.driver.flow is None:
+            return None  # nothing to report before the learner's first flow: no step taken yet
         report = self.driver.heartbeat(time.monotonic(), self._counters(), self.core.policy_version)
         return report.env_steps, report.labels, report.fields
 

@@ -1,13 +1,25 @@
-"""The same experiment through the serial driver and as a distributed run: time and learning."""
+"""The same experiment through the serial driver and as a distributed run: time, learning, and
+the env steps each asked its feedback rounds at (the same protocol code, so the same steps)."""
 
 from __future__ import annotations
 
+import sqlite3
 import statistics
 import tempfile
 from pathlib import Path
 
 from zenpref.bench.common import Launch, RunSerial
 from zenpref.common.presets import resolve
+
+
+def round_steps(run_dir: Path) -> list[int]:
+    """The env step each feedback round was asked at, from the run's labels.sqlite."""
+    path = run_dir / "labels.sqlite"
+    if not path.exists():
+        return []
+    with sqlite3.connect(path) as db:
+        rows = db.execute("SELECT round, MIN(asked_at_step) FROM labels GROUP BY round ORDER BY round")
+        return [int(step) for _, step in rows]
 
 
 def measure(
@@ -35,6 +47,8 @@ def measure(
                     "distributed_finished": dist.finished,
                     "labels_serial": serial.labels,
                     "labels_distributed": dist.labels,
+                    "round_steps_serial": round_steps(Path(tmp) / f"serial-{seed}"),
+                    "round_steps_distributed": round_steps(Path(tmp) / f"dist-{seed}"),
                 }
             )
     summary = {
@@ -48,6 +62,7 @@ def measure(
             statistics.mean(r["distributed_final_return"] or float("nan") for r in rows), 1
         ),
     }
+    summary["same_round_steps"] = all(r["round_steps_serial"] == r["round_steps_distributed"] for r in rows)
     summary["wall_ratio_distributed_over_serial"] = round(
         summary["distributed_wall_s_median"] / summary["serial_wall_s_median"], 3
     )

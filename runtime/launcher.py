@@ -18,7 +18,7 @@ from pathlib import Path
 import zenoh
 
 from zenpref.common import wire
-from zenpref.common.bus import Bus, Every
+from zenpref.common.bus import Bus, Every, Inbox
 from zenpref.common.config import ExperimentConfig
 from zenpref.common.security import Secure, check_actors
 from zenpref.common.zenoh_config import BusSettings, free_port
@@ -102,12 +102,56 @@ def launch(
     """Run `cfg` in `run_dir` (new and empty; or, with `resume`, a killed run's directory,
     whose roles go on from their checkpoints)."""
     run_dir = Path(run_dir)
-    config_json = cfg.to_json()
     specs = topology(cfg, actors, http)
     secure = None if secure_dir is None else Secure(str(secure_dir), "router")
     if secure is not None:  # before anything is written, so that the same run directory can be retried
         secure.check(router=True)
         check_actors(secure.directory, [spec.instance for spec in specs if spec.role == "actor"])
+    prepare_run_dir(cfg, run_dir, resume)
+    say = progress or (lambda _m: None)
+    endpoint = listen or f"{'tls' if secure is not None else 'tcp'}/127.0.0.1:{free_port()}"
+    result = RunResult(run_dir, endpoint=endpoint, resumed=resume)
+    started = time.monotonic()
+    recorder = Recorder(run_dir)
+    # The launcher is a router, so that roles on other hosts reach every local role through it.
+    router = BusSettings(mode="router", listen=(endpoint,), secure=secure)
+    with Bus(router, cfg.name, "launcher", "launcher") as bus:
+        metrics = bus.inbox(bus.keys.metrics_all, wire.decode_metrics)
+        alive = bus.session.liveliness().declare_subscriber(
+            bus.keys.alive_all, zenoh.handlers.FifoChannel(1024), history=True
+        )
+        bus.ready()
+        settings = role_settings(endpoint, secure)
+        ctx = mp.get_context("spawn")  # Zenoh sessions do not survive fork()
+        supervisor = Supervisor(
+            lambda spec: _spawn(ctx, spec, cfg.to_json(), settings, run_dir),
+            specs,
+            result,
+            cfg.reliability.max_restarts,
+            cfg.reliability.restart_backoff_s,
+            say,
+        )
+        how = f"{'resumed' if resume else 'started'}: {len(supervisor.procs)} role processes on {endpoint}"
+        say(f"run {cfg.name} {how}; run directory {run_dir}")
+        try:
+            watch(cfg, supervisor, result, recorder, metrics, alive, say, on_tick, timeout_s)
+        except KeyboardInterrupt:
+            say("interrupted: stopping the run")
+        bus.send_stop("run finished" if result.finished else "run aborted")
+        _join(supervisor.procs, result)
+        for rec in metrics.drain():
+            recorder.add(rec)
+        alive.undeclare()
+        result.rejected = bus.rejections.fields()
+    recorder.close()
+    _update(result, recorder, final=True)
+    result.wall_s = time.monotonic() - started
+    return result
+
+
+def prepare_run_dir(cfg: ExperimentConfig, run_dir: Path, resume: bool) -> None:
+    """A new run needs an empty directory; a resumed one its own config, unchanged."""
+    config_json = cfg.to_json()
     if resume:
         saved = run_dir / "config.json"
         if not saved.exists():
@@ -118,77 +162,58 @@ def launch(
         raise FileExistsError(f"run directory {run_dir} is not empty; choose a new one (or --resume it)")
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "config.json").write_text(config_json)
-    say = progress or (lambda _m: None)
-    scheme = "tls" if secure is not None else "tcp"
-    endpoint = listen or f"{scheme}/127.0.0.1:{free_port()}"
+
+
+def role_settings(endpoint: str, secure: Secure | None) -> BusSettings:
     # Under the secure profile every role is a client of this router, so that all traffic
     # passes the router's access control (peers would also link to each other directly).
-    child_settings = BusSettings(
+    return BusSettings(
         mode="client" if secure is not None else "peer",
         connect=(endpoint.replace("0.0.0.0", "127.0.0.1"),),
         secure=secure,
     )
-    result = RunResult(run_dir, endpoint=endpoint, resumed=resume)
-    started = time.monotonic()
-    ctx = mp.get_context("spawn")  # Zenoh sessions do not survive fork()
-    recorder = Recorder(run_dir)
-    # The launcher is a router, so that roles on other hosts reach every local role through it.
-    router = BusSettings(mode="router", listen=(endpoint,), secure=secure)
-    with Bus(router, cfg.name, "launcher", "launcher") as bus:
-        metrics = bus.inbox(bus.keys.metrics_all, wire.decode_metrics)
-        alive = bus.session.liveliness().declare_subscriber(
-            bus.keys.alive_all, zenoh.handlers.FifoChannel(1024), history=True
-        )
-        bus.ready()
-        supervisor = Supervisor(
-            lambda spec: _spawn(ctx, spec, config_json, child_settings, run_dir),
-            specs,
-            result,
-            cfg.reliability.max_restarts,
-            cfg.reliability.restart_backoff_s,
-            say,
-        )
-        procs = supervisor.procs
-        how = "resumed" if resume else "started"
-        say(f"run {cfg.name} {how}: {len(procs)} role processes on {endpoint}; run directory {run_dir}")
-        final_step = final_eval_step(cfg)
-        tick = Every(2.0)
-        try:
-            while True:
-                for rec in metrics.drain():
-                    recorder.add(rec)
-                _liveliness(alive, result, say)
-                _update(result, recorder)
-                if on_tick is not None:
-                    on_tick(result, procs)
-                evaluator_alive = "actor-0" in procs and "actor-0" not in result.gave_up
-                final_in = final_step is None or any(e["env_steps"] >= final_step for e in recorder.evals)
-                if recorder.value("learner", "learner/done") and (final_in or not evaluator_alive):
-                    result.finished = True
-                    break
-                lost = supervisor.check()
-                if lost:
-                    say(f"role(s) {', '.join(lost)} could not be kept up; see {run_dir / 'logs'}")
-                    break
-                if timeout_s is not None and time.monotonic() - started > timeout_s:
-                    say(f"timed out after {timeout_s:.0f}s")
-                    break
-                if tick():
-                    say(_status_line(cfg, result, recorder))
-                metrics.wait(0.2)
-        except KeyboardInterrupt:
-            say("interrupted: stopping the run")
-        bus.send_stop("run finished" if result.finished else "run aborted")
-        _join(procs, result)
+
+
+def run_is_over(cfg: ExperimentConfig, result: RunResult, recorder: Recorder, procs: dict) -> bool:
+    """The learner is done and the final evaluation is in (or no evaluator is left to run it)."""
+    final_step = final_eval_step(cfg)
+    evaluator_alive = "actor-0" in procs and "actor-0" not in result.gave_up
+    final_in = final_step is None or any(e["env_steps"] >= final_step for e in recorder.evals)
+    return bool(recorder.value("learner", "learner/done")) and (final_in or not evaluator_alive)
+
+
+def watch(
+    cfg: ExperimentConfig,
+    supervisor: Supervisor,
+    result: RunResult,
+    recorder: Recorder,
+    metrics: Inbox,
+    alive: zenoh.Subscriber,
+    say: Callable[[str], None],
+    on_tick: Callable[[RunResult, dict[str, mp.Process]], None] | None,
+    timeout_s: float | None,
+) -> None:
+    """Record metrics, follow who joins and leaves, restart roles, until the run is over."""
+    tick, started = Every(2.0), time.monotonic()
+    while True:
         for rec in metrics.drain():
             recorder.add(rec)
-        alive.undeclare()
-        result.rejected = bus.rejections.fields()
-    recorder.close()
-    _update(result, recorder)
-    result.evals = sorted(recorder.evals, key=lambda r: r["env_steps"])
-    result.wall_s = time.monotonic() - started
-    return result
+        _liveliness(alive, result, say)
+        _update(result, recorder)
+        if on_tick is not None:
+            on_tick(result, supervisor.procs)
+        if run_is_over(cfg, result, recorder, supervisor.procs):
+            result.finished = True
+            return
+        if lost := supervisor.check():
+            say(f"role(s) {', '.join(lost)} could not be kept up; see {result.run_dir / 'logs'}")
+            return
+        if timeout_s is not None and time.monotonic() - started > timeout_s:
+            say(f"timed out after {timeout_s:.0f}s")
+            return
+        if tick():
+            say(_status_line(cfg, result, recorder))
+        metrics.wait(0.2)
 
 
 def _spawn(
@@ -229,12 +254,14 @@ def _liveliness(alive: zenoh.Subscriber, result: RunResult, say: Callable[[str],
         sample = alive.try_recv()
 
 
-def _update(result: RunResult, recorder: Recorder) -> None:
+def _update(result: RunResult, recorder: Recorder, final: bool = False) -> None:
     result.env_steps = int(recorder.value("learner", "env_steps", 0))
     result.updates = int(recorder.value("learner", "learner/updates", 0))
     result.policy_version = int(recorder.value("learner", "policy_version", 0))
     result.reward_version = int(recorder.value("reward", "reward_version", 0) or 0)
     result.labels = int(recorder.value("reward", "labels", 0) or 0)
+    if final:
+        result.evals = sorted(recorder.evals, key=lambda r: r["env_steps"])
 
 
 def _status_line(cfg: ExperimentConfig, result: RunResult, recorder: Recorder) -> str:
