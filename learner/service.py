@@ -19,6 +19,7 @@ from zenpref.common.checkpoint import Checkpointer
 from zenpref.common.config import ExperimentConfig
 from zenpref.common.envs import probe_spec
 from zenpref.common.ingest import Ingest
+from zenpref.common.shell import RoleShell
 from zenpref.common.zenoh_config import BusSettings
 from zenpref.learner.core import LearnerError
 from zenpref.learner.driver import LearnerDriver, LearnerOutgoing
@@ -26,7 +27,6 @@ from zenpref.runtime import build
 
 log = logging.getLogger("zenpref.learner")
 
-HEARTBEAT_S = 2.0
 ALIVE_CHECK_S = 0.5  # how often the roles the gate waits for are looked up (a liveliness query)
 IDLE_WAIT_S = 0.005  # no update owed: wait this long for chunks
 
@@ -51,14 +51,12 @@ def run_learner(
         ingest = Ingest(inbox, driver.observe, bus.rejections, refuse=(LearnerError,), reason="truth")
         if saved is not None:
             ingest.load_state_dict(saved["tracker"])
-        shell = LearnerShell(cfg, bus, driver, ingest, checkpoints)
-        shell.start()
         log.info("learner up: %s, replay %d", spec.task, cfg.learner.replay_capacity)
-        shell.serve()
+        LearnerShell(cfg, bus, driver, ingest, checkpoints).serve()
         log.info("learner stopping: %s", bus.stop_reason)
 
 
-class LearnerShell:
+class LearnerShell(RoleShell):
     """The loop around the driver: take input, tick, carry out what the tick says."""
 
     def __init__(
@@ -69,31 +67,27 @@ class LearnerShell:
         ingest: Ingest,
         checkpoints: Checkpointer,
     ) -> None:
-        self.bus, self.driver, self.ingest, self.checkpoints = bus, driver, ingest, checkpoints
+        super().__init__(bus, checkpoints)
+        self.driver, self.ingest = driver, ingest
         self.reward_in = bus.latest(bus.keys.reward_weights, lambda p: wire.decode_weights(p, "reward"))
         self.policy_out = bus.serve_latest(bus.keys.policy_weights)
         self.flow_out = bus.serve_latest(bus.keys.flow)
         # Actors joining from other machines fetch the experiment's config from here.
         bus.serve_latest(bus.keys.config).put(wire.encode_config(cfg.to_json()))
         self.feedback_in = bus.latest(bus.keys.feedback, wire.decode_feedback)
-        self.alive_check, self.heartbeat_due = Every(ALIVE_CHECK_S), Every(HEARTBEAT_S)
+        self.alive_check = Every(ALIVE_CHECK_S)
 
     def start(self) -> None:
         self.carry_out(self.driver.start(self.send_policy))
-        self.bus.ready()
 
-    def serve(self) -> None:
-        """Until the run is stopped; then a last checkpoint."""
-        while not self.bus.stop_requested:
-            self._poll_gate()
-            self.ingest.pump()
-            out = self.driver.tick(time.monotonic(), self.reward_in.poll(), self.send_policy)
-            self.carry_out(out)
-            if self.heartbeat_due():
-                self._heartbeat()
-            if out.idle:
-                self.ingest.inbox.wait(IDLE_WAIT_S)
-        self.checkpoint()
+    def turn(self) -> str:
+        self._poll_gate()
+        self.ingest.pump()
+        out = self.driver.tick(time.monotonic(), self.reward_in.poll(), self.send_policy)
+        self.carry_out(out)
+        if out.idle:
+            self.ingest.inbox.wait(IDLE_WAIT_S)
+        return ""
 
     def _poll_gate(self) -> None:
         # The liveliness query waits on the network: asked only while the gate is shut.
@@ -113,14 +107,16 @@ class LearnerShell:
         if out.checkpoint:
             self.checkpoint()
 
-    def _heartbeat(self) -> None:
+    def heartbeat(self) -> tuple[int, int, dict]:
         report = self.driver.heartbeat(time.monotonic(), self.ingest.gaps)
-        fields = report.fields | self.checkpoints.fields("learner")
-        self.bus.publish_metrics(report.env_steps, report.labels, fields)
+        return report.env_steps, report.labels, report.fields | self.checkpoints.fields("learner")
 
     def checkpoint(self) -> None:
-        if self.checkpoints.path is None:
-            return  # no run directory: nothing is kept (and the buffer is not copied for nothing)
+        if (
+            self.checkpoints.path is not None
+        ):  # else nothing is kept (and the buffer is not copied for nothing)
+            super().checkpoint()
+
+    def state(self) -> dict:
         driver = self.driver
-        state = {"core": driver.core.state_dict(), **driver.state_dict(), "tracker": self.ingest.state_dict()}
-        self.checkpoints.save(state)
+        return {"core": driver.core.state_dict(), **driver.state_dict(), "tracker": self.ingest.state_dict()}
