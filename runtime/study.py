@@ -88,27 +88,24 @@ and reward service on the GPU in bf16."""
 PAPER_SIZING = """\
 A run is most of a day of one GPU shared by a few runs; `--full` adds the single-loss and SURF
 runs at every budget."""
+
+
+def paper_study(preset: str, budgets: tuple[int, ...], rounds: int) -> Study:
+    return Study(
+        main=StudyTask(preset, preset, GPU, budgets=budgets, rounds=rounds),
+        sanity=None,
+        core_methods=("pebble", "ours"),
+        middle_methods=("triplet", "ad", "surf"),
+        sanity_methods=(),
+        seeds=5,
+        why=PAPER_WHY,
+        sizing=PAPER_SIZING,
+    )
+
+
 GPU_STUDIES = {
-    "quadruped-walk": Study(
-        main=StudyTask("quadruped-walk", "quadruped-walk", GPU, budgets=(500, 1000, 2000), rounds=10),
-        sanity=None,
-        core_methods=("pebble", "ours"),
-        middle_methods=("triplet", "ad", "surf"),
-        sanity_methods=(),
-        seeds=5,
-        why=PAPER_WHY,
-        sizing=PAPER_SIZING,
-    ),
-    "sweep-into": Study(
-        main=StudyTask("sweep-into", "sweep-into", GPU, budgets=(5000, 10_000, 20_000), rounds=200),
-        sanity=None,
-        core_methods=("pebble", "ours"),
-        middle_methods=("triplet", "ad", "surf"),
-        sanity_methods=(),
-        seeds=5,
-        why=PAPER_WHY,
-        sizing=PAPER_SIZING,
-    ),
+    "quadruped-walk": paper_study("quadruped-walk", (500, 1000, 2000), rounds=10),
+    "sweep-into": paper_study("sweep-into", (5000, 10_000, 20_000), rounds=200),
 }
 
 
