@@ -86,6 +86,11 @@ class ActorCore:
         for stream in self.streams:
             stream.obs = stream.env.reset()
 
+    def resume(self, env_steps: int, episodes_done: int) -> None:
+        """Go on counting from a checkpoint; the episodes in progress are not kept (a restarted
+        actor starts fresh ones, under a new incarnation, so no sequence number is reused)."""
+        self.env_steps, self.episodes_done = env_steps, episodes_done
+
     def set_policy(self, arrays: dict[str, np.ndarray], version: int) -> bool:
         """Take newer policy weights; older or equal versions are ignored."""
         if version <= self.policy_version:

@@ -53,7 +53,7 @@ def run_actor(
     checkpoints = Checkpointer(run_dir, actor_id, cfg.to_json())
     if (saved := checkpoints.load()) is not None:
         resumed = driver.load_state_dict(saved)
-        core.env_steps, core.episodes_done = resumed.env_steps, resumed.episodes_done
+        core.resume(resumed.env_steps, resumed.episodes_done)
         log.info("actor %s resumed: %d env steps, %d episodes", actor_id, core.env_steps, core.episodes_done)
     with Bus(settings, cfg.name, "actor", actor_id) as bus:
         ended = _ActorShell(cfg, core, driver, checkpoints, bus).serve()

@@ -43,6 +43,14 @@ class HumanBackend:
             else:
                 self.partial[query_id] = votes
 
+    def heard_reward(self, version: int) -> None:
+        """The reward version the run is at, for the page."""
+        self.reward_version = version
+
+    def heard_eval(self, env_steps: int, true_return: float) -> None:
+        """One point of the page's learning curve."""
+        self.curve.append((env_steps, true_return))
+
     # --- the OracleBackend protocol --------------------------------------------------------------
     def observe(self, chunk: TrajectoryChunk) -> None:
         with self.lock:

@@ -118,7 +118,7 @@ class OracleShell(RoleShell):
         if self.evals is not None and isinstance(self.core, HumanBackend):
             for rec in self.evals.drain():
                 if isinstance(rec.get("eval/true_return"), int | float):
-                    self.core.curve.append((int(rec["env_steps"]), float(rec["eval/true_return"])))
+                    self.core.heard_eval(int(rec["env_steps"]), float(rec["eval/true_return"]))
         return ""
 
     def finish(self) -> None:
@@ -140,7 +140,7 @@ class OracleShell(RoleShell):
         fields = self.core.recovery(self.model, self.cfg.reward.segment) | {"reward_version": weights.version}
         self.bus.publish_metrics(weights.env_steps, weights.labels, fields)
         if isinstance(self.core, HumanBackend):
-            self.core.reward_version = weights.version
+            self.core.heard_reward(weights.version)
 
     def heartbeat(self) -> tuple[int, int, dict]:
         return (
