@@ -6,7 +6,6 @@ from __future__ import annotations
 import contextlib
 import json
 import math
-import subprocess
 from pathlib import Path
 
 import matplotlib
@@ -21,6 +20,7 @@ from zenpref.runtime.analysis import Run, bootstrap_difference, load_run, mean_b
 from zenpref.runtime.plots import COLORS, METHOD_ORDER, figure  # noqa: E402
 from zenpref.runtime.study import Study, StudyTask, jobs, labels_of, middle  # noqa: E402
 from zenpref.runtime.study_verdicts import plain_words, table, verdicts  # noqa: E402
+from zenpref.runtime.sweep import code_version  # noqa: E402
 
 Grouped = dict[int, dict[str, list[Run]]]  # labels -> method -> runs
 
@@ -204,25 +204,16 @@ def bottleneck_table(at: Grouped) -> list[str]:
     return lines
 
 
-def coverage(study: Study, grid: Path, full: bool) -> tuple[int, int, float]:
+def coverage(study: Study, grid: Path, full: bool) -> tuple[int, int, float, list[str]]:
+    """Runs finished, runs planned, their run time, and the code versions they ran."""
     planned = jobs(study, grid, full)
-    walls = []
+    walls, codes = [], set()
     for job in planned:
         with contextlib.suppress(OSError, json.JSONDecodeError, KeyError):
-            walls.append(json.loads((job.run_dir / "result.json").read_text())["wall_s"])
-    return len(walls), len(planned), float(sum(walls))
-
-
-def code_version() -> str:
-    """The commit the study's code came from (a grid is only one study if it ran one version)."""
-    here = Path(__file__).resolve().parent
-    try:
-        out = subprocess.run(
-            ["git", "-C", str(here), "rev-parse", "--short", "HEAD"], capture_output=True, text=True
-        )
-    except OSError:
-        return "unknown"
-    return out.stdout.strip() or "unknown"
+            result = json.loads((job.run_dir / "result.json").read_text())
+            walls.append(result["wall_s"])
+            codes.add(result.get("code", "not recorded"))
+    return len(walls), len(planned), float(sum(walls)), sorted(codes)
 
 
 def write(study: Study, grid: Path, full: bool, command: str, out: Path, parallel: int) -> None:
@@ -238,7 +229,7 @@ def write(study: Study, grid: Path, full: bool, command: str, out: Path, paralle
     figures_dir = out.parent / (out.stem + "-figures")
     paths = figures(study.main, main, figures_dir)
     found = verdicts(main)
-    done_count, planned, run_seconds = coverage(study, grid, full)
+    done_count, planned, run_seconds, codes = coverage(study, grid, full)
     first = next(r for groups in main.values() for group in groups.values() for r in group)
     rand = random_policy_return(first.task, episodes=10, seed=0, metaworld_mode=first.metaworld_mode)
     m = machine()
@@ -249,8 +240,8 @@ def write(study: Study, grid: Path, full: bool, command: str, out: Path, paralle
     lines = [
         f"# zenpref on two CPU cores: where unlabeled data pays, on `{data['task']}`",
         "",
-        f"Made by `{command}` on {m['cpu']}, {m['cpus']} cores, torch {m['torch']}, code at commit "
-        f"`{code_version()}`. "
+        f"Made by `{command}` on {m['cpu']}, {m['cpus']} cores, torch {m['torch']}; the runs' code at "
+        f"commit(s) {', '.join(f'`{c}`' for c in codes)}, this page rendered at `{code_version()}`. "
         f"{done_count} of {planned} planned runs finished ({run_seconds / 3600:.1f} h of run time, "
         f"{parallel} at a time); this page and `{out.stem}-study.json` are rewritten after each one.",
         "",

@@ -38,6 +38,18 @@ def grid(preset: str, methods: list[str], seeds: int) -> list[Cell]:
     return [Cell(preset, m, s) for s in BPREF_SEEDS[:seeds] for m in methods]
 
 
+def code_version() -> str:
+    """The commit of the code this process runs, `-dirty` if its tree has uncommitted changes."""
+    here = Path(__file__).resolve().parent
+    try:
+        out = subprocess.run(
+            ["git", "-C", str(here), "describe", "--always", "--dirty"], capture_output=True, text=True
+        )
+    except OSError:
+        return "unknown"
+    return out.stdout.strip() or "unknown"
+
+
 def done(run_dir: Path) -> bool:
     return (run_dir / "result.json").exists()
 
@@ -94,6 +106,7 @@ def run_jobs(
     """Run the jobs not done yet, `parallel` at a time, in the order given; `on_done` after each
     success (so a caller can write its results as they come)."""
     todo = [j for j in jobs if not done(j.run_dir)]
+    code = code_version()  # the commit the cells run (a grid is one study only if it ran one version)
     tag = time.strftime("%H%M%S")  # a fresh Zenoh key space for every invocation
     running: list[tuple[Job, subprocess.Popen, float]] = []
     while todo or running:
@@ -115,6 +128,7 @@ def run_jobs(
             if proc.returncode == 0:
                 summary = {"preset": cell.preset, "method": cell.method, "seed": cell.seed}
                 summary["wall_s"] = round(wall, 1)
+                summary["code"] = code
                 (job.run_dir / "result.json").write_text(json.dumps(summary))
                 say(f"  done {job.run_dir} in {wall:.0f}s")
                 if on_done is not None:
