@@ -18,6 +18,7 @@ from pathlib import Path
 import torch
 
 from zenpref.common import wire
+from zenpref.common.checkpoint import Checkpointer
 from zenpref.common.config import ExperimentConfig
 from zenpref.common.metrics import MetricsFile, eval_fields, record
 from zenpref.common.types import Query, with_env_reward
@@ -66,6 +67,7 @@ class SerialRun:
             self.driver = RewardDriver(core, cfg.reward, now=time.monotonic(), poll_s=0.0)
             self.oracle = build.oracle(cfg, spec.max_episode_steps, run_dir)
         self.answered: OrderedDict = OrderedDict()
+        self.checkpoints = Checkpointer(run_dir, "reward", cfg.to_json())
         self.metrics = MetricsFile(run_dir / "metrics.jsonl")
         self.result = RunResult(run_dir)
         self.next_eval = cfg.schedule.eval_every
@@ -91,6 +93,10 @@ class SerialRun:
                     self.reward_tick()
                 self.updates()
                 self.evaluate()
+            if self.driver is not None:
+                # The reward service's last checkpoint, as a distributed one writes on its way
+                # out: its bank holds the episodes behind the labels (`zenpref labels export`).
+                self.checkpoints.save({"core": self.driver.core.state_dict(), "tracker": {}})
         finally:
             self.close()
         return self.finish()
