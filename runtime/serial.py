@@ -97,6 +97,7 @@ class SerialRun:
                 # The reward service's last checkpoint, as a distributed one writes on its way
                 # out: its bank holds the episodes behind the labels (`zenpref labels export`).
                 self.checkpoints.save({"core": self.driver.core.state_dict(), "tracker": {}})
+            self.save_learner()
         finally:
             self.close()
         return self.finish()
@@ -137,6 +138,14 @@ class SerialRun:
         self.result.evals.append(rec)
         self.say(f"step {self.next_eval}: eval return {evaluation.true_return:.1f}")
         self.next_eval += self.cfg.schedule.eval_every
+
+    def save_learner(self) -> None:
+        """The learner's last checkpoint, in a learner role's form (its core, the driver's keys,
+        the ingest's): the policy that `zenpref export` reads, as from a distributed run."""
+        learner = self.learner
+        state = {"core": learner.state_dict(), "labels": self.labels, "done": True, "tracker": {}}
+        state["per_actor"] = {"actor-0": learner.env_steps}
+        Checkpointer(self.result.run_dir, "learner", self.cfg.to_json()).save(state)
 
     def close(self) -> None:
         self.metrics.close()
