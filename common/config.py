@@ -124,6 +124,9 @@ class LearnerConfig:
     """cpu or cuda (cuda:N: one GPU of several)."""
     precision: Precision = "fp32"
     """fp32, or bf16: mixed precision (bf16 matmuls, fp32 weights, optimiser state and losses)."""
+    init: str = ""
+    """An exported model directory (`zenpref export`): the SAC actor starts from its policy (the
+    critic is fresh); "" = freshly initialised. Read where the learner runs."""
 
 
 @dataclass(frozen=True)
@@ -188,6 +191,9 @@ class RewardConfig:
     """cpu or cuda (cuda:N: one GPU of several)."""
     precision: Precision = "fp32"
     """fp32, or bf16: mixed precision for the ensemble's passes (fp32 weights and losses)."""
+    init: str = ""
+    """An exported model directory (`zenpref export`): the ensemble starts from its reward model
+    and trains on from there; "" = freshly initialised. Read where the reward service runs."""
 
 
 @dataclass(frozen=True)

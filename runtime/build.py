@@ -7,6 +7,8 @@ import time
 import zlib
 from pathlib import Path
 
+import numpy as np
+
 from zenpref.actors.core import ActorCore
 from zenpref.common.config import ExperimentConfig
 from zenpref.common.envs import EnvSpec
@@ -14,6 +16,7 @@ from zenpref.learner.core import LearnerCore
 from zenpref.oracle.core import OracleBackend, OracleCore
 from zenpref.reward_service.core import RewardCore
 from zenpref.reward_service.label_store import LabelStore
+from zenpref.runtime import initial
 
 # Each role's random streams start from the run's seed plus its own offset.
 LEARNER_SEED, REWARD_SEED, ORACLE_SEED = 2, 3, 4
@@ -22,6 +25,12 @@ LEARNER_SEED, REWARD_SEED, ORACLE_SEED = 2, 3, 4
 def actor_seed(seed: int, actor_id: str) -> int:
     """Each actor's streams differ, and the same actor id reproduces its own."""
     return (seed * 1_000_003 + zlib.crc32(actor_id.encode())) % 2**31
+
+
+def eval_env_seed(cfg: ExperimentConfig, actor_id: str = "actor-0") -> int:
+    """The seed of an actor's evaluation environment, drawn as ActorCore draws it (after its
+    `envs` training environments), so that `zenpref play` replays the run's evaluation episodes."""
+    return int(np.random.SeedSequence(actor_seed(cfg.seed, actor_id)).generate_state(cfg.actor.envs + 2)[-2])
 
 
 def actor(cfg: ExperimentConfig, actor_id: str, incarnation: int | None = None) -> ActorCore:
@@ -38,12 +47,18 @@ def actor(cfg: ExperimentConfig, actor_id: str, incarnation: int | None = None) 
 
 
 def learner(cfg: ExperimentConfig, spec: EnvSpec) -> LearnerCore:
-    return LearnerCore(spec, cfg.learner, cfg.schedule, cfg.reward, seed=cfg.seed + LEARNER_SEED)
+    core = LearnerCore(spec, cfg.learner, cfg.schedule, cfg.reward, seed=cfg.seed + LEARNER_SEED)
+    if cfg.learner.init:  # after the core's own seeding, so nothing else it draws changes
+        initial.policy_into(core.agent.actor, cfg.learner.init, spec)
+    return core
 
 
 def reward(cfg: ExperimentConfig, spec: EnvSpec, run_dir: str | Path) -> RewardCore:
     store = LabelStore(Path(run_dir) / "labels.sqlite")
-    return RewardCore(spec, cfg.reward, cfg.schedule, store, seed=cfg.seed + REWARD_SEED)
+    core = RewardCore(spec, cfg.reward, cfg.schedule, store, seed=cfg.seed + REWARD_SEED)
+    if cfg.reward.init:
+        initial.reward_into(core.model, cfg.reward.init, spec)
+    return core
 
 
 def oracle(cfg: ExperimentConfig, episode_length: int, run_dir: str | Path | None) -> OracleBackend:
