@@ -10,7 +10,7 @@ import typer
 
 from zenpref.common.config import METHODS, ConfigError, ExperimentConfig
 from zenpref.common.presets import PRESETS, resolve
-from zenpref.runtime import cli_bench, cli_certs, cli_results, cli_roles
+from zenpref.runtime import cli_bench, cli_certs, cli_models, cli_results, cli_roles
 from zenpref.runtime.cli_common import (
     SET_HELP,
     HttpOpt,
@@ -190,6 +190,7 @@ cli_roles.register(app)
 cli_certs.register(app)
 cli_results.register(app)
 cli_bench.register(app)
+cli_models.register(app)
 
 
 def main() -> None:
