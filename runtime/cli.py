@@ -10,7 +10,7 @@ import typer
 
 from zenpref.common.config import METHODS, ConfigError, ExperimentConfig
 from zenpref.common.presets import PRESETS, resolve
-from zenpref.runtime import cli_bench, cli_certs, cli_models, cli_results, cli_roles
+from zenpref.runtime import cli_bench, cli_certs, cli_labels, cli_models, cli_results, cli_roles
 from zenpref.runtime.cli_common import (
     SET_HELP,
     HttpOpt,
@@ -191,6 +191,7 @@ cli_certs.register(app)
 cli_results.register(app)
 cli_bench.register(app)
 cli_models.register(app)
+cli_labels.register(app)
 
 
 def main() -> None:

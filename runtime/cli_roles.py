@@ -102,6 +102,7 @@ def learner(
 
 
 def reward(
+    ctx: typer.Context,
     run: str = RunName,
     config: Path = ConfigFile,
     run_dir: Path = typer.Option(Path("."), help="Where labels.sqlite lives."),
@@ -111,7 +112,11 @@ def reward(
     zenoh_config_file: str = ZConf,
     secure: Path = SecureOpt,
 ) -> None:
-    """Start the reward service of a run (labels go to RUN_DIR/labels.sqlite)."""
+    """Start the reward service of a run (labels go to RUN_DIR/labels.sqlite).
+
+    `zenpref reward fit` fits a reward model offline from a preference file instead."""
+    if ctx.invoked_subcommand is not None:
+        return  # a subcommand (fit) runs offline: no role to start
     settings = bus_settings(connect, listen, mode, zenoh_config_file, secure, "reward")
     cfg = resolve_config(settings, run, config)
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -261,6 +266,13 @@ def status(
         typer.echo("  " + " | ".join(parts))
 
 
+# `zenpref reward [OPTIONS]` starts the role, as before; its subcommands (cli_labels.py: fit)
+# are offline tools on the reward model.
+reward_app = typer.Typer()
+reward_app.callback(invoke_without_command=True)(reward)
+
+
 def register(app: typer.Typer) -> None:
-    for command in (learner, reward, oracle, actor, router, status):
+    for command in (learner, oracle, actor, router, status):
         app.command(command.__name__)(command)
+    app.add_typer(reward_app, name="reward")
