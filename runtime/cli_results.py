@@ -98,12 +98,13 @@ def reproduce_cpu(
     full: bool = typer.Option(False, "--full", help="Also triplet, ad and surf at every budget."),
     out: Path = typer.Option(Path("docs/results/cpu.md")),
     grid: Path = typer.Option(Path("runs/cpu-study"), help="Where the runs go (resumable)."),
+    page_only: bool = typer.Option(False, "--page-only", help="Write the page of the runs finished so far."),
 ) -> None:
     """The CPU study: six methods x label budgets x seeds on cartpole-swingup -> cpu.md, cpu-study.json."""
     from zenpref.runtime.reproduce import cpu
 
     out.parent.mkdir(parents=True, exist_ok=True)
-    typer.echo(f"wrote {cpu(out, grid, seeds, parallel, full, say=typer.echo)}")
+    typer.echo(f"wrote {cpu(out, grid, seeds, parallel, full, say=typer.echo, run=not page_only)}")
 
 
 @reproduce_app.command("gpu")

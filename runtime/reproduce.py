@@ -12,6 +12,7 @@ from __future__ import annotations
 import shlex
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
@@ -37,11 +38,19 @@ GPU_OVERRIDES = (
 )
 
 
-def cpu(out: Path, grid_dir: Path, seeds: int, parallel: int, full: bool, say=print) -> Path:  # noqa: ANN001
+def cpu(
+    out: Path,
+    grid_dir: Path,
+    seeds: int,
+    parallel: int,
+    full: bool,
+    say: Callable[[str], None] = print,
+    run: bool = True,
+) -> Path:
     """The issue-13 study (runtime/study.py) on two CPU cores."""
     from zenpref.runtime.study import CPU_STUDY
 
-    return run_and_write(replace(CPU_STUDY, seeds=seeds), out, grid_dir, parallel, full, say)
+    return run_and_write(replace(CPU_STUDY, seeds=seeds), out, grid_dir, parallel, full, say, run)
 
 
 def paper(task: str, out: Path, grid_dir: Path, seeds: int, parallel: int, full: bool, say=print) -> Path:  # noqa: ANN001
@@ -53,7 +62,7 @@ def paper(task: str, out: Path, grid_dir: Path, seeds: int, parallel: int, full:
     return run_and_write(study, out, grid_dir, parallel, full, say)
 
 
-def run_and_write(study, out: Path, grid_dir: Path, parallel: int, full: bool, say) -> Path:  # noqa: ANN001
+def run_and_write(study, out: Path, grid_dir: Path, parallel: int, full: bool, say, run: bool = True) -> Path:  # noqa: ANN001
     """Every cell resumable; the page and the JSON rewritten after each finished run, so a grid
     cut short still leaves its answer so far."""
     from zenpref.runtime import study_page
@@ -67,7 +76,8 @@ def run_and_write(study, out: Path, grid_dir: Path, parallel: int, full: bool, s
         except Exception as exc:  # noqa: BLE001 -- a page that fails to render must not stop the grid
             say(f"  could not rewrite {out}: {exc!r}")
 
-    run_study(study, grid_dir, parallel, full, on_done=rewrite, say=say)
+    if run:
+        run_study(study, grid_dir, parallel, full, on_done=rewrite, say=say)
     rewrite(None)
     return out
 
