@@ -4,8 +4,8 @@ The labels and both segments' data come from RUN_DIR/labels.sqlite (each row kee
 segments, so nothing depends on the bank still holding them); the episodes, when wanted, from
 the bank in the reward service's checkpoint. An import builds a new run directory that holds
 the same: config.json, labels.sqlite written row for row (times and order kept, so that
-export -> import -> export gives the same file content), and the episodes in a reward
-checkpoint's bank, which a resumed run (`zenpref run --resume`) starts from.
+export -> import -> export gives the same file content), and a reward checkpoint whose bank
+holds the episodes, which a resumed run (`zenpref run --resume`) starts from.
 """
 
 from __future__ import annotations
@@ -93,7 +93,7 @@ def from_run(run_dir: str | Path, episodes: bool = True, spec: EnvSpec | None = 
             f"{db_path}: segments of {sorted(lengths)} steps; the config says {attrs['segment_length']}"
         )
     data = PreferenceData(attrs, {"pairs": pairs, "votes": votes, "rounds": rounds})
-    if episodes and (bank := _bank(run_dir, cfg)) is not None:
+    if episodes and (bank := _bank(run_dir, cfg)) is not None and len(bank.finished):
         data.groups["episodes"] = _episode_columns(bank.finished, spec)
     check(data)
     return data
@@ -227,8 +227,7 @@ def to_run(data: PreferenceData, run_dir: str | Path) -> Path:
     try:
         (tmp / "config.json").write_text(cfg.to_json())
         _write_db(tmp / "labels.sqlite", data)
-        if data.episodes is not None:
-            _write_bank(tmp, cfg, data)
+        _write_reward_checkpoint(tmp, cfg, data)
         if run_dir.exists():
             run_dir.rmdir()  # empty, checked above
         os.replace(tmp, run_dir)
@@ -299,19 +298,21 @@ def _label(value: float) -> float | None:
     return None if np.isnan(value) else float(value)
 
 
-def _write_bank(run_dir: Path, cfg: ExperimentConfig, data: PreferenceData) -> None:
-    """A reward checkpoint whose bank holds the file's episodes (the model is a fresh one:
-    the file holds labels, not a model)."""
+def _write_reward_checkpoint(run_dir: Path, cfg: ExperimentConfig, data: PreferenceData) -> None:
+    """The reward service's checkpoint as a resumed run reads it: the bank holds the file's
+    episodes, and the model (a fresh one, seeded as runtime/build.py seeds it, never from
+    reward.init: the file holds labels, not a model) counts every label as not trained on yet,
+    so a resumed run trains on them at once instead of at its next feedback round."""
     from zenpref.reward_service.core import RewardCore
 
-    # Seeded as runtime/build.py seeds the reward core (run seed + 3), never from reward.init:
-    # this checkpoint carries the bank, and its model is not what a resumed run trains on first.
     store = LabelStore(run_dir / "labels.sqlite")
     core = RewardCore(file_spec(data), cfg.reward, cfg.schedule, store, seed=cfg.seed + 3)
     try:
-        for episode_id, sa in episode_arrays(data.episodes):
-            core.bank.finished.append(Episode(episode_id, np.ascontiguousarray(sa, np.float32)))
+        if data.episodes is not None:
+            for episode_id, sa in episode_arrays(data.episodes):
+                core.bank.finished.append(Episode(episode_id, np.ascontiguousarray(sa, np.float32)))
         core.bank.steps_seen = sum(ep.sa.shape[0] for ep in core.bank.finished)
+        core.untrained = core.labels
         Checkpointer(run_dir, "reward", cfg.to_json()).save({"core": core.state_dict(), "tracker": {}})
     finally:
         core.store.close()

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+from zenpref.common.checkpoint import checkpoint_path, fingerprint, load
 from zenpref.common.metrics import read_metrics
 from zenpref.common.presets import resolve
 from zenpref.common.types import Answer, Query, SegmentRef, Vote
@@ -94,6 +95,13 @@ def test_export_import_export_is_equal_in_content(run_dir, exported, tmp_path):
     assert original.closed_rounds() == imported.closed_rounds() == 2
     original.close()
     imported.close()
+    # Its reward checkpoint holds the bank, and no model trained on the labels yet: a resumed run
+    # (`zenpref run --resume`) trains on them at its first turn.
+    config = (tmp_path / "imported" / "config.json").read_text()
+    state = load(checkpoint_path(tmp_path / "imported", "reward"), fingerprint(config))["core"]
+    ran = load(checkpoint_path(run_dir, "reward"), fingerprint((run_dir / "config.json").read_text()))["core"]
+    assert [e.episode_id for e in state["bank"].finished] == [e.episode_id for e in ran["bank"].finished]
+    assert state["untrained"] == state["labels"] == 40 and state["version"] == 0
 
 
 def test_the_file_reads_with_h5py_alone_as_documented(run_dir, exported):
