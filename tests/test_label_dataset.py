@@ -257,3 +257,13 @@ def test_fit_without_episodes_says_what_the_losses_need(run_dir, tmp_path):
         "reward", "fit", "--labels", tmp_path / "bare.h5", "--out", tmp_path / "m", "--method", "pebble"
     )
     assert code == 0 and (tmp_path / "m" / "reward.safetensors").exists(), out
+
+
+def test_docs_describe_every_attribute_and_column():
+    from zenpref.reward_service.dataset import ATTRS, SCHEMA
+
+    text = (Path(__file__).parent.parent / "docs" / "formats.md").read_text()
+    section = text[text.index("## Preference datasets") :]
+    section = section[: section.find("\n## ", 1)] if "\n## " in section[1:] else section
+    names = [*ATTRS, *(f"/{group}" for group in SCHEMA), *(c.name for cs in SCHEMA.values() for c in cs)]
+    assert [name for name in names if f"`{name}`" not in section] == []
