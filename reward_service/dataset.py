@@ -3,8 +3,8 @@
 A file holds the labelled pairs of a run (both segments' observations and actions, the label,
 who gave it and when, round and step), each person's vote behind them, the closed feedback
 rounds, and optionally the bank's finished episodes (the unlabeled data of the triplet and
-action-distance losses). Every column is described here once (`SCHEMA`): the writer, the
-reader's checks and the documentation's table come from the same list.
+action-distance losses). Every column is described here once (`SCHEMA`): the writer and the
+reader's checks use the same list, and a test holds docs/formats.md to it.
 """
 
 from __future__ import annotations
