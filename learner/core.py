@@ -14,11 +14,11 @@ from zenpref.common.config import LearnerConfig, RewardConfig, ScheduleConfig
 from zenpref.common.envs import EnvSpec
 from zenpref.common.flow import SamplesPerInsertLimiter
 from zenpref.common.reward_model import RewardEnsemble
+from zenpref.common.state_entropy import RunningMeanStd, knn_distance
 from zenpref.common.types import REWARD_VERSION_ENV, REWARD_VERSION_NONE, Experience
 from zenpref.common.weights import all_finite, load_arrays, module_arrays
 from zenpref.learner.replay import ReplayBuffer
 from zenpref.learner.sac import SACAgent, precision_context, sac_update
-from zenpref.learner.state_entropy import RunningMeanStd, knn_distance
 
 
 class LearnerError(ValueError):
