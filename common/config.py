@@ -120,6 +120,20 @@ class LearnerConfig:
     relabel_chunk: int = 16384
     reward_source: RewardSource = "model"
     """model: the learned reward; env: the environment's reward (the sac-gt baseline only)."""
+    rune_beta0: float = 0.0
+    """RUNE: weight beta_0 of the ensemble-disagreement bonus added to the learned reward (0: off;
+    docs/methods.md)."""
+    rune_decay: float = 1e-5
+    """RUNE: beta_t = beta_0 (1 - rune_decay)^t, t the env step."""
+    hybrid_share: float = 0.0
+    """QPA: share of each SAC batch drawn from the `hybrid_episodes` most recent episodes' worth of
+    transitions while feedback remains (0: uniform over the whole buffer)."""
+    hybrid_episodes: int = 10
+    """QPA: the recent window of the hybrid replay, in episodes of the task's length."""
+    critic_reset: bool = True
+    """Reset the critic when the first reward model arrives (PEBBLE); RIME keeps it."""
+    entropy_centred: bool = False
+    """Pre-training reward (x - mean) / (3 std) clipped to [-1, 1] (RIME) instead of x / std."""
     device: str = "cpu"
     """cpu or cuda (cuda:N: one GPU of several)."""
     precision: Precision = "fp32"
@@ -187,6 +201,35 @@ class RewardConfig:
     partial_train_s: float = 30.0
     """... or once this long has passed since the last training with at least one new label."""
     surf_unlabeled_capacity: int = 20_000
+    early_stop_after: int = 0
+    """The early stop is not taken before more than this many epochs of a round have run."""
+    lr_warmup_per_round: float = 0.0
+    """Linear learning-rate warm-up, counted in epochs across rounds, over this many epochs per
+    round of the budget (max_feedback / queries_per_round); 0: none."""
+    query_recent_episodes: int = 0
+    """QPA: training queries only from this many most recent episodes of the bank (0: all)."""
+    crop_copies: int = 0
+    """QPA: the CE term on this many random temporal crops of each labelled pair (0: none)."""
+    crop_shorter_min: int = 5
+    crop_shorter_max: int = 15
+    """QPA: each crop is segment - U{crop_shorter_min..crop_shorter_max} steps long."""
+    rime: bool = False
+    """RIME: train only on labels whose KL to the prediction is under the dynamic threshold,
+    flipping those far above it (docs/methods.md)."""
+    rime_alpha: float = 0.5
+    rime_beta_max: float = 3.0
+    rime_beta_min: float = 1.0
+    rime_beta_epochs: int = 60
+    """RIME: beta decays linearly from rime_beta_max to rime_beta_min over this many epochs."""
+    rime_uncertainty_cap: float = 3.0
+    rime_flip_tau: float = 0.001
+    """RIME: labels with KL > -ln(rime_flip_tau) are flipped."""
+    rime_kl_rate: float = 0.1
+    """RIME: rate of the moving average of the trusted labels' largest KL."""
+    warm_start_updates_per_step: int = 0
+    """RIME: reward-model updates per pre-training env step on the state-entropy reward (0: off)."""
+    warm_start_batch: int = 1024
+    warm_start_knn_k: int = 5
     device: str = "cpu"
     """cpu or cuda (cuda:N: one GPU of several)."""
     precision: Precision = "fp32"
@@ -440,6 +483,13 @@ def validate(cfg: ExperimentConfig) -> ExperimentConfig:
         problems.append("reward.ad_max_gap must be positive")
     if not 0.0 <= cfg.reward.ad_labelled_share <= 1.0:
         problems.append("reward.ad_labelled_share must be in [0, 1]")
+    if not 0.0 <= cfg.learner.hybrid_share <= 1.0 or cfg.learner.hybrid_episodes < 1:
+        problems.append("learner.hybrid_share must be in [0, 1] and learner.hybrid_episodes >= 1")
+    crop = (cfg.reward.crop_shorter_min, cfg.reward.crop_shorter_max)
+    if cfg.reward.crop_copies and not 0 <= crop[0] <= crop[1] < cfg.reward.segment:
+        problems.append("reward.crop_shorter_min <= crop_shorter_max must lie in [0, segment)")
+    if not 0.0 < cfg.reward.rime_flip_tau < 1.0:
+        problems.append("reward.rime_flip_tau must be in (0, 1)")
     if problems:
         raise ConfigError("invalid config: " + "; ".join(problems))
     return cfg
