@@ -1,4 +1,8 @@
-"""PEBBLE's unsupervised reward: distance to the k-th nearest neighbour over a running std."""
+"""PEBBLE's unsupervised reward: distance to the k-th nearest neighbour over a running std.
+
+In common/ because two roles use it: the learner's pre-training reward, and RIME's warm start
+of the reward model in the reward service (roles never import each other).
+"""
 
 from __future__ import annotations
 
@@ -54,3 +58,9 @@ class RunningMeanStd:
     @property
     def std(self) -> float:
         return self.var**0.5
+
+
+def centred_entropy_reward(entropy: torch.Tensor, mean: float, std: float) -> torch.Tensor:
+    """RIME's pre-training reward: (x - mean) / (3 std) clipped to [-1, 1], so that the critic
+    learns on the tanh reward model's range (its agent/sac_RIME.py, update_critic_state_ent)."""
+    return ((entropy - mean) / (3.0 * max(std, 1e-8))).clamp(-1.0, 1.0)

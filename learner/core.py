@@ -14,9 +14,10 @@ from zenpref.common.config import LearnerConfig, RewardConfig, ScheduleConfig
 from zenpref.common.envs import EnvSpec
 from zenpref.common.flow import SamplesPerInsertLimiter
 from zenpref.common.reward_model import RewardEnsemble
-from zenpref.common.state_entropy import RunningMeanStd, knn_distance
+from zenpref.common.state_entropy import RunningMeanStd, centred_entropy_reward, knn_distance
 from zenpref.common.types import REWARD_VERSION_ENV, REWARD_VERSION_NONE, Experience
 from zenpref.common.weights import all_finite, load_arrays, module_arrays
+from zenpref.learner import rune
 from zenpref.learner.replay import ReplayBuffer
 from zenpref.learner.sac import SACAgent, precision_context, sac_update
 
@@ -51,6 +52,9 @@ class LearnerCore:
             slack=cfg.max_steps_ahead,
             total=schedule.total_env_steps,
         )
+        # QPA's hybrid replay draws from this many newest rows: its episodes times their length.
+        self.hybrid_rows = cfg.hybrid_episodes * spec.max_episode_steps
+        self.feedback_spent = False  # the reward service's query budget is spent (QPA: replay uniform again)
         self.env_steps = 0
         self.updates = 0
         self.policy_version = 0
@@ -66,22 +70,25 @@ class LearnerCore:
         else:
             if exp.env_reward is not None:
                 raise LearnerError("this learner must not see the environment's reward")
-            reward = self._label(exp.obs, exp.action) if self.has_reward_model else None
-            self.buffer.add(exp, reward, self.reward_version)
+            labels = self._label(exp.obs, exp.action) if self.has_reward_model else None
+            reward, bonus = labels if isinstance(labels, tuple) else (labels, None)
+            self.buffer.add(exp, reward, self.reward_version, bonus)
         self.env_steps += exp.length
 
     @property
     def has_reward_model(self) -> bool:
         return self.reward_version > 0
 
-    def _label(self, obs: np.ndarray, action: np.ndarray) -> np.ndarray:
+    def _label(self, obs: np.ndarray, action: np.ndarray) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+        """The ensemble-mean reward of each row; with RUNE also the members' disagreement."""
         # Decoded messages are read-only views of the payload; torch wants writable memory.
         obs, action = np.require(obs, requirements="W"), np.require(action, requirements="W")
+        obs_t, action_t = torch.from_numpy(obs).to(self.device), torch.from_numpy(action).to(self.device)
         with torch.no_grad(), precision_context(self.cfg.precision, self.device):
-            rewards = self.reward_model.mean_reward(
-                torch.from_numpy(obs).to(self.device), torch.from_numpy(action).to(self.device)
-            )
-        return rewards.float().cpu().numpy()
+            if self.cfg.rune_beta0 <= 0:
+                return self.reward_model.mean_reward(obs_t, action_t).float().cpu().numpy()
+            members = self.reward_model(self.reward_model.inputs(obs_t, action_t)).float()
+        return members.mean(0).cpu().numpy(), rune.disagreement(members).cpu().numpy()
 
     def set_reward_weights(self, arrays: dict[str, np.ndarray], version: int) -> dict[str, float]:
         """Load a new reward model and relabel the whole buffer with it.
@@ -99,10 +106,16 @@ class LearnerCore:
         self.relabelled_rows = self.buffer.relabel(self._label, version, self.cfg.relabel_chunk)
         metrics: dict[str, float] = {"learner/relabelled_rows": float(self.relabelled_rows)}
         if first:
-            self.agent.reset_critic()
+            if self.cfg.critic_reset:  # RIME keeps it: its warm-started reward continues the intrinsic one
+                self.agent.reset_critic()
             for index in range(self.cfg.reset_updates):
-                metrics.update(self._gradient_step(index))
+                metrics.update(self._gradient_step(index, hybrid=False))
         return metrics
+
+    def end_of_feedback(self) -> None:
+        """The reward service has spent its query budget: QPA's code mixes recent transitions
+        into the batch only while feedback remains, and samples uniformly after."""
+        self.feedback_spent = True
 
     # --- updates ----------------------------------------------------------------------------
     @property
@@ -120,15 +133,27 @@ class LearnerCore:
         return self.limiter.updates_allowed(self.env_steps, self.updates)
 
     def update(self) -> dict[str, float]:
-        metrics = self._gradient_step(self.updates)
+        # QPA's hybrid replay: on the learned reward, until the budget is spent (not the reset updates).
+        hybrid = self.cfg.hybrid_share > 0 and self.phase == "reward" and not self.feedback_spent
+        metrics = self._gradient_step(self.updates, hybrid)
         self.updates += 1
         return metrics
 
-    def _gradient_step(self, step: int) -> dict[str, float]:
-        idx = self.buffer.sample_indices(self.cfg.sac.batch_size, self.rng)
+    def _gradient_step(self, step: int, hybrid: bool) -> dict[str, float]:
+        size = self.cfg.sac.batch_size
+        if hybrid:
+            idx = self.buffer.sample_hybrid_indices(size, self.hybrid_rows, self.cfg.hybrid_share, self.rng)
+        else:
+            idx = self.buffer.sample_indices(size, self.rng)
         batch = self.buffer.batch(idx, self.device)
         # Before the first reward model, PEBBLE's pre-training reward: kNN state entropy.
-        reward = self._state_entropy_reward(batch.obs) if self.phase == "unsupervised" else batch.reward
+        if self.phase == "unsupervised":
+            reward = self._state_entropy_reward(batch.obs)
+        elif self.cfg.rune_beta0 > 0:  # RUNE: beta_t at this update's env step
+            beta = rune.bonus_weight(self.env_steps, self.cfg.rune_beta0, self.cfg.rune_decay)
+            reward = batch.reward + beta * torch.from_numpy(self.buffer.bonus[idx]).to(self.device)
+        else:
+            reward = batch.reward
         return sac_update(self.agent, batch, reward, step)
 
     def _state_entropy_reward(self, obs: torch.Tensor) -> torch.Tensor:
@@ -136,7 +161,10 @@ class LearnerCore:
         k = min(self.cfg.knn_k, pool.shape[0] - 1)
         entropy = knn_distance(obs, pool, k)
         self.entropy_stats.update(entropy)
-        return (entropy / max(self.entropy_stats.std, 1e-8)).unsqueeze(1)
+        stats = self.entropy_stats
+        if self.cfg.entropy_centred:
+            return centred_entropy_reward(entropy, stats.mean, stats.std).unsqueeze(1)
+        return (entropy / max(stats.std, 1e-8)).unsqueeze(1)
 
     # --- weights ----------------------------------------------------------------------------
     def publish_due(self) -> bool:
@@ -169,6 +197,7 @@ class LearnerCore:
                 "policy_version": self.policy_version,
                 "relabelled_rows": self.relabelled_rows,
                 "nonfinite_policies": self.nonfinite_policies,
+                "feedback_spent": self.feedback_spent,
             },
             "rng": self.rng.bit_generator.state,
             "torch_rng": torch.get_rng_state(),
@@ -181,6 +210,6 @@ class LearnerCore:
         self.buffer.load_state_dict(state["buffer"])
         vars(self.entropy_stats).update(state["entropy_stats"])
         for key, value in state["counters"].items():
-            setattr(self, key, int(value))
+            setattr(self, key, bool(value) if key == "feedback_spent" else int(value))
         self.rng.bit_generator.state = state["rng"]
         torch.set_rng_state(state["torch_rng"])

@@ -111,6 +111,8 @@ class LearnerDriver:
     def on_feedback(self, state: wire.FeedbackState | None) -> None:
         """The reward service's newest feedback state (None: nothing new, the last one holds)."""
         self.feedback = state or self.feedback
+        if state is not None and state.exhausted:
+            self.core.end_of_feedback()
 
     # -- the loop ------------------------------------------------------------------------
     def start(self, send_policy: SendPolicy) -> LearnerOutgoing:

@@ -10,6 +10,9 @@ import torch
 
 from zenpref.common.types import REWARD_VERSION_NONE, Experience
 
+# Rewards of (obs, action) rows, or (rewards, RUNE's disagreement bonus) for the bonus column too.
+RewardFn = Callable[[np.ndarray, np.ndarray], np.ndarray | tuple[np.ndarray, np.ndarray]]
+
 
 class TransitionBatch(NamedTuple):
     obs: torch.Tensor
@@ -21,7 +24,8 @@ class TransitionBatch(NamedTuple):
 
 class ReplayBuffer:
     """A ring of transitions. Every row records the policy version that acted and the
-    reward-model version that labelled it; rewards are rewritten by `relabel`."""
+    reward-model version that labelled it; rewards are rewritten by `relabel`. `bonus` holds
+    RUNE's per-row disagreement beside the reward (zero for every other method)."""
 
     def __init__(self, capacity: int, obs_dim: int, act_dim: int) -> None:
         self.capacity = capacity
@@ -29,6 +33,7 @@ class ReplayBuffer:
         self.next_obs = np.zeros((capacity, obs_dim), np.float32)
         self.action = np.zeros((capacity, act_dim), np.float32)
         self.reward = np.zeros((capacity, 1), np.float32)
+        self.bonus = np.zeros((capacity, 1), np.float32)
         self.not_done = np.zeros((capacity, 1), np.float32)
         self.policy_version = np.zeros(capacity, np.int64)
         self.reward_version = np.full(capacity, REWARD_VERSION_NONE, np.int64)
@@ -38,8 +43,15 @@ class ReplayBuffer:
     def __len__(self) -> int:
         return self.capacity if self.full else self.index
 
-    def add(self, exp: Experience, reward: np.ndarray | None, reward_version: int) -> None:
-        """Append a chunk; `reward` is its label under `reward_version` (None: not labelled yet)."""
+    def add(
+        self,
+        exp: Experience,
+        reward: np.ndarray | None,
+        reward_version: int,
+        bonus: np.ndarray | None = None,
+    ) -> None:
+        """Append a chunk; `reward` is its label under `reward_version` (None: not labelled yet),
+        `bonus` its RUNE disagreement (None: zero)."""
         n = exp.length
         rows = (self.index + np.arange(n)) % self.capacity
         self.obs[rows] = exp.obs
@@ -48,12 +60,24 @@ class ReplayBuffer:
         self.not_done[rows, 0] = 1.0 - exp.terminated.astype(np.float32)
         self.policy_version[rows] = exp.policy_version
         self.reward[rows, 0] = 0.0 if reward is None else reward
+        self.bonus[rows, 0] = 0.0 if bonus is None else bonus
         self.reward_version[rows] = reward_version if reward is not None else REWARD_VERSION_NONE
         self.full = self.full or self.index + n >= self.capacity
         self.index = int((self.index + n) % self.capacity)
 
     def sample_indices(self, batch: int, rng: np.random.Generator) -> np.ndarray:
         return rng.integers(0, len(self), size=batch)
+
+    def sample_hybrid_indices(
+        self, batch: int, recent: int, share: float, rng: np.random.Generator
+    ) -> np.ndarray:
+        """QPA's hybrid experience replay: int(batch * (1 - share)) rows uniform over the buffer,
+        then int(batch * share) uniform over its `recent` newest rows (QPA's
+        update_onpolicy_sample; both counts truncated as its int() does)."""
+        uniform = rng.integers(0, len(self), size=int(batch * (1 - share)))
+        window = min(recent, len(self))
+        newest = (self.index - window + rng.integers(0, window, size=int(batch * share))) % self.capacity
+        return np.concatenate([uniform, newest])
 
     def batch(self, idx: np.ndarray, device: torch.device) -> TransitionBatch:
         def t(a: np.ndarray) -> torch.Tensor:
@@ -63,14 +87,17 @@ class ReplayBuffer:
             t(self.obs), t(self.action), t(self.reward), t(self.next_obs), t(self.not_done)
         )
 
-    def relabel(
-        self, reward_fn: Callable[[np.ndarray, np.ndarray], np.ndarray], version: int, chunk: int
-    ) -> int:
-        """Rewrite every row's reward with `reward_fn(obs, action)`; returns rows relabelled."""
+    def relabel(self, reward_fn: RewardFn, version: int, chunk: int) -> int:
+        """Rewrite every row's reward with `reward_fn(obs, action)`, which gives the rewards or
+        (rewards, RUNE bonus); returns rows relabelled."""
         n = len(self)
         for start in range(0, n, chunk):
             stop = min(start + chunk, n)
-            self.reward[start:stop, 0] = reward_fn(self.obs[start:stop], self.action[start:stop])
+            labels = reward_fn(self.obs[start:stop], self.action[start:stop])
+            if isinstance(labels, tuple):
+                self.bonus[start:stop, 0] = labels[1]
+                labels = labels[0]
+            self.reward[start:stop, 0] = labels
             self.reward_version[start:stop] = version
         return n
 
@@ -78,7 +105,7 @@ class ReplayBuffer:
         return self.obs[: len(self)]
 
     # --- checkpoints: the filled rows only, so a young buffer checkpoints small ---------------
-    _ARRAYS = ("obs", "next_obs", "action", "reward", "not_done", "policy_version", "reward_version")
+    _ARRAYS = ("obs", "next_obs", "action", "reward", "not_done", "policy_version", "reward_version", "bonus")
 
     def state_dict(self) -> dict:
         n = len(self)
@@ -91,5 +118,6 @@ class ReplayBuffer:
         if n > self.capacity or state["obs"].shape[1:] != self.obs.shape[1:]:
             raise ValueError(f"checkpointed buffer ({state['obs'].shape}) does not fit {self.obs.shape}")
         for key in self._ARRAYS:
-            getattr(self, key)[:n] = state[key]
+            if key in state:  # a checkpoint from before the bonus column has none (zeros)
+                getattr(self, key)[:n] = state[key]
         self.index, self.full = int(state["index"]), bool(state["full"])

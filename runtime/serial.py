@@ -104,6 +104,8 @@ class SerialRun:
 
     def reward_tick(self) -> None:
         out = self.driver.tick(time.monotonic(), self.teacher)
+        if out.feedback is not None and out.feedback.exhausted:
+            self.learner.end_of_feedback()  # as the learner's driver does on this state
         if out.weights is None or out.metrics is None:
             return
         steps, core = self.learner.env_steps, self.driver.core
