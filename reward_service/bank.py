@@ -74,8 +74,13 @@ class TrajectoryBank:
     def __len__(self) -> int:
         return len(self.finished)
 
-    def eligible(self, length: int, exclude: frozenset[str] | set[str] = frozenset()) -> list[Episode]:
-        return [ep for ep in self.finished if ep.sa.shape[0] >= length and ep.episode_id not in exclude]
+    def eligible(
+        self, length: int, exclude: frozenset[str] | set[str] = frozenset(), recent: int = 0
+    ) -> list[Episode]:
+        """Finished episodes of at least `length` steps, none of `exclude`; with `recent` > 0 only
+        among the `recent` newest (QPA's policy-aligned window)."""
+        episodes = list(self.finished)[-recent:] if recent > 0 else self.finished
+        return [ep for ep in episodes if ep.sa.shape[0] >= length and ep.episode_id not in exclude]
 
     def sample_segments(
         self,
@@ -83,10 +88,11 @@ class TrajectoryBank:
         length: int,
         rng: np.random.Generator,
         exclude: frozenset[str] | set[str] = frozenset(),
+        recent: int = 0,
     ) -> tuple[list[SegmentRef], np.ndarray]:
-        """`count` segments: a uniform finished episode (none of `exclude`), then a uniform
-        start inside it."""
-        episodes = self.eligible(length, exclude)
+        """`count` segments: a uniform finished episode (none of `exclude`; with `recent` > 0,
+        one of the `recent` newest), then a uniform start inside it."""
+        episodes = self.eligible(length, exclude, recent)
         if not episodes:
             raise BankError(f"no finished episode of at least {length} steps in the bank")
         which = rng.integers(len(episodes), size=count)

@@ -27,6 +27,7 @@ from zenpref.reward_service.pairs import PairSet
 from zenpref.reward_service.queries import member_probabilities, pair_features, select
 from zenpref.reward_service.schedule import FeedbackSchedule
 from zenpref.reward_service.training import RewardTrainer, RoundStats
+from zenpref.reward_service.warm_start import WarmStart
 
 
 @dataclass
@@ -53,6 +54,19 @@ class RewardCore:
         self.model = RewardEnsemble.from_config(spec.obs_dim, spec.act_dim, cfg).to(self.device)
         self.trainer = RewardTrainer(self.model, cfg, self.rng)
         self.bank = TrajectoryBank(cfg.bank_episodes, spec.obs_dim, spec.act_dim)
+        self.recent = cfg.query_recent_episodes  # QPA: training queries from the newest episodes only
+        self.warm_start = (
+            WarmStart(
+                cfg.warm_start_updates_per_step,
+                cfg.warm_start_batch,
+                cfg.warm_start_knn_k,
+                schedule.seed_steps,
+                schedule.unsup_steps,
+                spec.obs_dim,
+            )
+            if cfg.warm_start_updates_per_step > 0
+            else None
+        )
         self.store = store
         self.segment = cfg.segment + (2 * cfg.surf_crop_window if cfg.surf else 0)
         dim = spec.obs_dim + spec.act_dim
@@ -118,15 +132,35 @@ class RewardCore:
         self.bank.add(exp)
 
     # --- a feedback round -----------------------------------------------------------------------
+    def _queryable(self) -> bool:
+        return bool(self.bank.eligible(self.segment, self.unanswerable, self.recent))
+
     def needs_episodes(self, env_steps: int) -> bool:
         """A round is due but no finished episode is long enough to cut segments from."""
-        return self.schedule.due(env_steps) > 0 and not self.bank.eligible(self.segment, self.unanswerable)
+        return self.schedule.due(env_steps) > 0 and not self._queryable()
 
     def queries_due(self, env_steps: int) -> int:
-        """How many queries to ask now (0: none due, budget spent, or no usable episode yet)."""
-        if self.pending or not self.bank.eligible(self.segment, self.unanswerable):
+        """How many queries to ask now (0: none due, budget spent, no usable episode yet, or
+        RIME's warm start not through the pre-training steps yet)."""
+        if self.pending or not self._queryable() or self.warm_start_owed(env_steps):
             return 0
         return self.schedule.due(env_steps)
+
+    # --- RIME's warm start, before the first model ----------------------------------------------
+    def warm_start_owed(self, env_steps: int) -> int:
+        if self.warm_start is None or self.version > 0:
+            return 0
+        return self.warm_start.owed(env_steps)
+
+    def warm_up(self, env_steps: int, limit: int) -> int:
+        """At most `limit` of the warm-start updates owed at this env step; returns those made."""
+        made = 0
+        while made < min(limit, self.warm_start_owed(env_steps)):
+            assert self.warm_start is not None
+            if not self.warm_start.step(self.model, self.trainer.opt, self.bank, self.rng):
+                break  # too few steps in the bank for the kNN yet
+            made += 1
+        return made
 
     def make_queries(self, count: int, env_steps: int) -> list[Query]:
         """Open a round of `count` pairs at env step `env_steps`: uniform in the first round, by
@@ -155,7 +189,7 @@ class RewardCore:
 
     def top_up(self, count: int) -> list[Query]:
         """More pairs for the open round, in place of queries the oracle could not answer."""
-        return self._draw(count) if count > 0 and self.bank.eligible(self.segment, self.unanswerable) else []
+        return self._draw(count) if count > 0 and self._queryable() else []
 
     @property
     def _window(self) -> int:
@@ -172,8 +206,8 @@ class RewardCore:
         # The first round has no trained model to be informed by: always uniform.
         scheme = "uniform" if self.version == 0 else cfg.query_scheme
         draw = count if scheme == "uniform" else count * cfg.candidate_factor
-        refs0, sa0 = self.bank.sample_segments(draw, self.segment, self.rng, self.unanswerable)
-        refs1, sa1 = self.bank.sample_segments(draw, self.segment, self.rng, self.unanswerable)
+        refs0, sa0 = self.bank.sample_segments(draw, self.segment, self.rng, self.unanswerable, self.recent)
+        refs1, sa1 = self.bank.sample_segments(draw, self.segment, self.rng, self.unanswerable, self.recent)
         probs = features = labelled = None
         if scheme != "uniform":
             probs = member_probabilities(self.model, sa0, sa1)
@@ -306,6 +340,8 @@ class RewardCore:
         return {
             "model": self.model.state_dict(),
             "opt": self.trainer.opt.state_dict(),
+            "trainer": self.trainer.state_dict(),
+            "warm_start": self.warm_start.state_dict() if self.warm_start else None,
             "bank": self.bank,
             "unlabeled": self.unlabeled,
             "version": self.version,
@@ -322,6 +358,10 @@ class RewardCore:
     def load_state_dict(self, state: dict) -> None:
         self.model.load_state_dict(state["model"])
         self.trainer.opt.load_state_dict(state["opt"])
+        if "trainer" in state:  # checkpoints from before RIME and the warm-up have neither
+            self.trainer.load_state_dict(state["trainer"])
+        if self.warm_start is not None and state.get("warm_start") is not None:
+            self.warm_start.load_state_dict(state["warm_start"])
         self.bank, self.unlabeled = state["bank"], state["unlabeled"]
         if not hasattr(self.bank, "queried"):  # a checkpoint from before windows were marked
             self.bank.queried = {}

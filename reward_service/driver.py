@@ -25,6 +25,7 @@ log = logging.getLogger("zenpref.reward")
 ORACLE_POLL_S = 0.2
 MISSING_TIMEOUT_S = 10.0  # a segment the oracle never saw is given up on after this
 TOP_UPS_PER_ROUND = 20  # rounds of replacement queries for those given up on (each excludes episodes)
+WARM_START_BURST = 50  # RIME's warm-start updates per tick, so the loop stays responsive
 
 Teacher = Callable[[list[Query]], list[wire.AnswerBatch]]
 
@@ -82,6 +83,8 @@ class RewardDriver:
 
     def tick(self, now: float, teacher: Teacher) -> RewardOutgoing:
         out = RewardOutgoing()
+        # RIME's warm start keeps pace with the pre-training steps; the first round waits for it.
+        self.core.warm_up(self.env_steps, WARM_START_BURST)
         self._open_round(out)
         core = self.core
         if (core.round_open or core.deferred) and now - self.last_poll >= self.poll_s:
@@ -138,7 +141,13 @@ class RewardDriver:
             "reward/nonfinite_models": self.nonfinite_models,
             "reward/version": core.version,
             "reward_version": core.version,
-        }
+        } | self._warm_start_fields()
+
+    def _warm_start_fields(self) -> dict:
+        warm = self.core.warm_start
+        if warm is None:
+            return {}
+        return {"reward/warm_start_updates": warm.done, "reward/warm_start_loss": warm.last_loss}
 
     # -- decisions -----------------------------------------------------------------------
     def _open_round(self, out: RewardOutgoing) -> None:
@@ -188,7 +197,8 @@ class RewardDriver:
         else:
             self.nonfinite_models += 1
             out.logs.append(f"reward v{core.version} holds NaN or inf: not published")
-        out.metrics = stats.metrics() | {
+        out.metrics = stats.metrics() | self._warm_start_fields()
+        out.metrics |= {
             "reward/version": core.version,
             "reward/feedback_used": core.schedule.used,
             "reward/round": core.schedule.rounds,

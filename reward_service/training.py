@@ -1,7 +1,8 @@
 """One feedback round of reward training: CE on labels + triplet + action distance (eq. 5), or SURF.
 
 Every member sees its own shuffle of the labels and the member losses are summed, as in
-B-Pref; the ensemble runs as one batched module.
+B-Pref; the ensemble runs as one batched module. RIME chooses each epoch's labels
+(reward_service/rime.py) and QPA crops the CE term's segments (reward_service/qpa.py).
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import torch
 
 from zenpref.common.config import RewardConfig
 from zenpref.common.reward_model import RewardEnsemble
+from zenpref.reward_service import qpa, rime
 from zenpref.reward_service.bank import TrajectoryBank
 from zenpref.reward_service.losses import (
     action_distance_loss,
@@ -23,7 +25,10 @@ from zenpref.reward_service.losses import (
     triplet_loss,
 )
 from zenpref.reward_service.pairs import PairSet
+from zenpref.reward_service.queries import member_probabilities
 from zenpref.reward_service.surf import crop_masks, pseudo_labels
+
+PREDICT_CHUNK = 1024  # pairs per pass when RIME predicts every label (bounded memory)
 
 
 @dataclass
@@ -76,6 +81,34 @@ class RewardTrainer:
         self.members = model.members
         self.skipped_nonfinite = 0  # steps refused because the loss was NaN or inf
         self.no_anchor_steps = 0  # steps without a triplet term: no unqueried window was left
+        self.epochs_trained = 0  # across rounds: the learning-rate warm-up's clock
+        self.warmup = (
+            rime.warmup_epochs(cfg.lr_warmup_per_round, cfg.max_feedback, cfg.queries_per_round)
+            if cfg.lr_warmup_per_round > 0
+            else 0
+        )
+        self.rime = (
+            rime.KLFilter(
+                cfg.rime_alpha,
+                cfg.rime_beta_max,
+                cfg.rime_beta_min,
+                cfg.rime_beta_epochs,
+                cfg.rime_uncertainty_cap,
+                cfg.rime_flip_tau,
+                cfg.rime_kl_rate,
+            )
+            if cfg.rime
+            else None
+        )
+
+    def state_dict(self) -> dict:
+        """What the optimiser's state does not hold: the warm-up clock, RIME's statistics."""
+        return {"epochs_trained": self.epochs_trained, "rime": vars(self.rime).copy() if self.rime else None}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.epochs_trained = int(state["epochs_trained"])
+        if self.rime is not None and state["rime"] is not None:
+            vars(self.rime).update(state["rime"])
 
     def _tensor(self, array: np.ndarray) -> torch.Tensor:
         return torch.from_numpy(array).to(self.device, non_blocking=True)
@@ -123,7 +156,7 @@ class RewardTrainer:
         reward_rows = segment_rows * (3 if len(anchors) else 2)
         segments = rewards[:, :reward_rows].float().reshape(members, -1, batch, length)
         r0, r1 = segments[:, 0], segments[:, 1]
-        terms = {"ce_loss": preference_loss(r0, r1, label)}
+        terms = {"ce_loss": self._preference(r0, r1, label)}
         if len(anchors):
             terms["triplet_loss"] = self._triplet(segments[:, 2], r0, r1, label)
         if cfg.ad_weight > 0:
@@ -132,6 +165,17 @@ class RewardTrainer:
             e_i, e_j = features[:, reward_rows:].float().split(cfg.ad_batch, dim=1)
             terms["ad_loss"] = action_distance_loss(e_i, e_j, self._tensor(target).expand(members, -1))
         return terms, r0, r1
+
+    def _preference(self, r0: torch.Tensor, r1: torch.Tensor, label: torch.Tensor) -> torch.Tensor:
+        """Eqs. 1-2 on the whole segments, or (QPA) the mean over `crop_copies` crops of each."""
+        cfg = self.cfg
+        if not cfg.crop_copies:
+            return preference_loss(r0, r1, label)
+        members, batch, length = r0.shape
+        shape = (members, cfg.crop_copies, batch)
+        m0, m1 = qpa.crop_masks(shape, length, cfg.crop_shorter_min, cfg.crop_shorter_max, self.rng)
+        cropped0, cropped1 = r0.unsqueeze(1) * m0.to(self.device), r1.unsqueeze(1) * m1.to(self.device)
+        return preference_loss(cropped0, cropped1, label.unsqueeze(1).expand(shape))
 
     def _action_distance_pairs(
         self, pairs: PairSet | None, bank: TrajectoryBank
@@ -203,19 +247,42 @@ class RewardTrainer:
             return self._train_surf(pairs, bank, unlabeled)
         return self._train_epochs(pairs, bank)
 
-    def _member_batches(self, n: int) -> list[np.ndarray]:
-        """Per-member shuffles cut into minibatches: a list of index arrays `[E, B]`."""
-        order = np.stack([self.rng.permutation(n) for _ in range(self.members)])
+    def _member_batches(self, rows: int | np.ndarray) -> list[np.ndarray]:
+        """Per-member shuffles of `rows` (a count, or the indices to use) cut into minibatches:
+        a list of index arrays `[E, B]`."""
+        order = np.stack([self.rng.permutation(rows) for _ in range(self.members)])
         size = self.cfg.batch_pairs
-        return [order[:, i : i + size] for i in range(0, n, size)]
+        return [order[:, i : i + size] for i in range(0, order.shape[1], size)]
+
+    def _epoch_labels(self, pairs: PairSet) -> tuple[np.ndarray, int | np.ndarray, dict[str, float]]:
+        """This epoch's labels and the rows it trains on: all of them, or RIME's choice (with
+        its threshold and counts for the round's record)."""
+        if self.rime is None:
+            return pairs.label, len(pairs), {}
+        # The ensemble-mean prediction of every label, before this epoch's steps.
+        windows = [slice(i, i + PREDICT_CHUNK) for i in range(0, len(pairs), PREDICT_CHUNK)]
+        probs = [member_probabilities(self.model, pairs.sa0[w], pairs.sa1[w]) for w in windows]
+        threshold = self.rime.threshold()
+        trusted, flipped = self.rime.select(rime.label_kl(np.concatenate(probs, 1).mean(0), pairs.label))
+        record = {"rime_threshold": threshold, "rime_trusted": trusted.sum(), "rime_flipped": flipped.sum()}
+        labels, rows = rime.flip(pairs.label, flipped), rime.training_indices(trusted, flipped)
+        return labels, rows, {name: float(value) for name, value in record.items()}
+
+    def _warm_up_lr(self) -> None:
+        if self.warmup:
+            for group in self.opt.param_groups:
+                group["lr"] = self.cfg.lr * rime.warmup_factor(self.epochs_trained, self.warmup)
 
     def _train_epochs(self, pairs: PairSet, bank: TrajectoryBank) -> RoundStats:
+        cfg = self.cfg
         stats = RoundStats(labels=len(pairs))
-        for epoch in range(self.cfg.max_epochs):
+        for epoch in range(cfg.max_epochs):
+            self._warm_up_lr()
+            labels, rows, selection = self._epoch_labels(pairs)
             sums: dict[str, float] = {}
             correct = counted = 0.0
-            for idx in self._member_batches(len(pairs)):
-                label = self._tensor(pairs.label[idx])
+            for idx in self._member_batches(rows):
+                label = self._tensor(labels[idx])
                 terms, r0, r1 = self.loss_terms(
                     self._tensor(pairs.sa0[idx]), self._tensor(pairs.sa1[idx]), label, bank, pairs
                 )
@@ -227,12 +294,13 @@ class RewardTrainer:
                     stats.skipped_steps += 1
                 for name, value in terms.items():
                     sums[name] = sums.get(name, 0.0) + float(value.detach())
-            batches = math.ceil(len(pairs) / self.cfg.batch_pairs)
-            stats.losses = {name: total / batches for name, total in sums.items()}
+            batches = math.ceil((rows if isinstance(rows, int) else len(rows)) / cfg.batch_pairs)
+            stats.losses = {name: total / batches for name, total in sums.items()} | selection
             stats.epochs = epoch + 1
+            self.epochs_trained += 1
             stats.accuracy = correct / counted if counted else float("nan")
-            if stats.accuracy > self.cfg.early_stop_accuracy:
-                break  # B-Pref stops once training accuracy passes 97 %
+            if stats.accuracy > cfg.early_stop_accuracy and stats.epochs > cfg.early_stop_after:
+                break  # B-Pref stops once training accuracy passes 97 % (RIME: 98 %, not before 16 epochs)
         return stats
 
     def _train_surf(self, pairs: PairSet, bank: TrajectoryBank, unlabeled: PairSet) -> RoundStats:
