@@ -19,7 +19,7 @@ MAX_PEOPLE_PER_QUERY = 20
 # Each string choice is defined once, as a Literal type: the fields below use it, `validate`
 # checks every Literal field against it (by its type, so no field can be forgotten), and the
 # tuples are for code that lists or checks the choices outside a config (CLI help, benches).
-Method = Literal["sac-gt", "pebble", "triplet", "ad", "ours", "surf"]
+Method = Literal["sac-gt", "pebble", "triplet", "ad", "ours", "surf", "rune", "qpa", "rime"]
 AdVariant = Literal["capped", "paper"]
 QueryScheme = Literal[
     "uniform",

@@ -25,6 +25,39 @@ METHOD_OVERRIDES: dict[str, dict[str, Any]] = {
     "triplet": {"reward": {"ad_weight": 0.0}},
     "ad": {"reward": {"triplet_weight": 0.0}},
     "surf": {"reward": {"triplet_weight": 0.0, "ad_weight": 0.0, "surf": True}},
+    # The field beside the paper, each on PEBBLE's losses (docs/methods.md: every default's source).
+    # RUNE: the ensemble's disagreement as an exploration bonus, its weight decaying per env step.
+    "rune": {
+        "reward": {"triplet_weight": 0.0, "ad_weight": 0.0},
+        "learner": {"rune_beta0": 0.05, "rune_decay": 1e-5},
+    },
+    # QPA: one reward net, uniform queries from the 10 newest episodes, 20 temporal crops per
+    # pair, and half of each SAC batch from those episodes' transitions while feedback remains.
+    "qpa": {
+        "reward": {
+            "triplet_weight": 0.0,
+            "ad_weight": 0.0,
+            "members": 1,
+            "query_scheme": "uniform",
+            "query_recent_episodes": 10,
+            "crop_copies": 20,
+        },
+        "learner": {"hybrid_share": 0.5, "hybrid_episodes": 10},
+    },
+    # RIME: KL-filtered and flipped labels, the reward model warm-started on the pre-training
+    # reward (so the critic is kept), 0.98 early stop after 16 epochs, lr warm-up.
+    "rime": {
+        "reward": {
+            "triplet_weight": 0.0,
+            "ad_weight": 0.0,
+            "rime": True,
+            "early_stop_accuracy": 0.98,
+            "early_stop_after": 16,
+            "lr_warmup_per_round": 5.0,
+            "warm_start_updates_per_step": 5,
+        },
+        "learner": {"critic_reset": False, "entropy_centred": True},
+    },
     # The upper baseline: SAC on the environment's reward, 5000 random steps, no pre-training.
     "sac-gt": {
         "learner": {"reward_source": "env"},
@@ -54,7 +87,23 @@ PRESETS: dict[str, dict[str, Any]] = {
                 "max_feedback": 10_000,
                 "max_epochs": 10,
             },
-        }
+        },
+        "methods": {
+            # QPA's Meta-World runs: no crops (train_reward, not train_reward_iter), 30 episodes.
+            "qpa": {
+                "reward": {"crop_copies": 0, "query_recent_episodes": 30},
+                "learner": {"hybrid_episodes": 30},
+            },
+            # RIME's Meta-World values: k = 600, least_reward_update = 5; its SAC batch (512).
+            "rime": {
+                "reward": {
+                    "rime_beta_epochs": 600,
+                    "early_stop_after": 6,
+                    "lr_warmup_per_round": 5 / 3,
+                    "warm_start_batch": 512,
+                }
+            },
+        },
     },
     # What `zenpref run` runs with no arguments: the paper's method on a task that learns
     # on a two-core laptop within minutes (Pendulum: SAC solves it in ~10k steps, its true
@@ -92,7 +141,10 @@ PRESETS: dict[str, dict[str, Any]] = {
                 "ad_recent_episodes": 5,
             },
         },
-        "methods": {"sac-gt": {"schedule": {"seed_steps": 2000, "unsup_steps": 0}}},
+        "methods": {
+            "sac-gt": {"schedule": {"seed_steps": 2000, "unsup_steps": 0}},
+            "rime": {"reward": {"warm_start_batch": 256}},  # RIME's is the SAC batch
+        },
     },
     # Tiny networks and budgets on a cheap task: for tests and for trying the system out.
     "smoke": {
@@ -137,7 +189,10 @@ PRESETS: dict[str, dict[str, Any]] = {
                 "ad_batch": 64,
             },
         },
-        "methods": {"sac-gt": {"schedule": {"seed_steps": 1000, "unsup_steps": 0}}},
+        "methods": {
+            "sac-gt": {"schedule": {"seed_steps": 1000, "unsup_steps": 0}},
+            "rime": {"reward": {"warm_start_batch": 128}},  # RIME's is the SAC batch
+        },
     },
 }
 

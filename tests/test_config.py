@@ -117,7 +117,7 @@ def test_from_json_refuses_what_a_fresh_config_would_refuse():
 @pytest.mark.parametrize(
     "override, message",
     [
-        ("method=bogus", "method must be one of sac-gt, pebble, triplet, ad, ours, surf, got 'bogus'"),
+        ("method=bogus", "method must be one of sac-gt, pebble, triplet, ad, ours, surf, rune, qpa, rime"),
         ("learner.precision=fp16", "learner.precision must be one of fp32, bf16"),
         ("reward.precision=fp16", "reward.precision must be one of fp32, bf16"),
         ("actor.precision=fp16", "actor.precision must be one of fp32, bf16"),

@@ -84,3 +84,20 @@ def test_an_actor_killed_mid_run_is_noticed_restarted_and_the_run_finishes(tmp_p
     assert result.restarts == {"actor-1": 1}
     assert result.finished and result.env_steps >= cfg.schedule.total_env_steps
     assert all(code == 0 for code in result.exit_codes.values()), result.exit_codes
+
+
+@pytest.mark.parametrize("method", ["rune", "qpa", "rime"])
+def test_the_field_methods_finish_as_distributed_runs(tmp_path, method):
+    cfg = resolve("smoke", method, ["schedule.total_env_steps=3000"], name=f"{method}-test")
+    result = launch(cfg, tmp_path / "run", timeout_s=300)
+    assert result.finished and result.env_steps >= 3000, result.exit_codes
+    assert all(code == 0 for code in result.exit_codes.values()), result.exit_codes
+    records = read_metrics(tmp_path / "run" / "metrics.jsonl")
+    rounds = [r for r in records if r["role"] == "reward" and r.get("reward/accuracy") is not None]
+    assert [r["reward_version"] for r in rounds] == [1, 2]  # rounds at env steps 1000 and 2000
+    if method == "rime":  # every pre-training update came before the first round: 5 x (500 - 1)
+        assert rounds[0]["reward/warm_start_updates"] == 2495 and rounds[0]["reward/rime_trusted"] > 0
+    store = LabelStore(tmp_path / "run" / "labels.sqlite")
+    assert store.count() == (40, 0)
+    store.close()
+    assert [r["env_steps"] for r in records if r.get("eval/true_return") is not None] == [2000]  # eval_every
