@@ -42,11 +42,16 @@ def play(
     stochastic: bool = typer.Option(False, "--stochastic", help="Sample actions instead of the mean."),
 ) -> None:
     """Run the policy on its task and print the returns; --video records the episodes."""
+    import torch
+
     from zenpref.common.export import ExportError
     from zenpref.runtime.play import VideoOptions
     from zenpref.runtime.play import play as run_play
     from zenpref.runtime.video import VideoError
 
+    # One observation at a time: a second thread only adds synchronisation (3x slower for
+    # quadruped's 1024-wide policy on a busy 2-core machine).
+    torch.set_num_threads(1)
     options = VideoOptions(video, width, height, fps, every) if video is not None else None
     try:
         played = run_play(source, episodes, seed, options, deterministic=not stochastic)

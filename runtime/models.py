@@ -99,7 +99,8 @@ def reward_part(
         )
     if reward is None or held == 0:
         return None, None
-    entry = export.reward_meta(cfg.reward, held, int(reward["core"]["labels"]))
+    # Checkpoints from before the reward state counted its labels have no "labels".
+    entry = export.reward_meta(cfg.reward, held, int(reward["core"].get("labels", 0)))
     return arrays(reward["core"]["model"]), entry
 
 

@@ -112,7 +112,8 @@ def play(
         played = Played(cfg.env.task, env_seed, policy.version)
         out = record = None
         if video is not None:
-            frame = videos.frame_source(env, cfg, video.width, video.height)
+            frame, release = videos.frame_source(env, cfg, video.width, video.height)
+            stack.callback(release)
             fps = video.fps or getattr(env, "fps", videos.DEFAULT_FPS)
             out = videos.Mp4Writer(video.path, fps)
             record = recorder(frame, out, video.every)

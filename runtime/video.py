@@ -58,25 +58,32 @@ def open_env(cfg: ExperimentConfig, seed: int, video: bool) -> Env:
     return make_env(cfg.env.task, seed, cfg.env.metaworld_mode)
 
 
-def frame_source(env: Env, cfg: ExperimentConfig, width: int, height: int) -> Callable[[], np.ndarray]:
-    """A function giving the RGB frame `[H, W, 3]` of the environment's current state."""
+def frame_source(
+    env: Env, cfg: ExperimentConfig, width: int, height: int
+) -> tuple[Callable[[], np.ndarray], Callable[[], None]]:
+    """A function giving the RGB frame `[H, W, 3]` of the environment's current state, and one
+    that frees what it holds."""
     if isinstance(env, RenderedGymEnv):
-        return env.frame
-    render_state = getattr(env, "render_state", None)
-    if render_state is None or env.physics_state() is None:
+        return env.frame, lambda: None
+    if not hasattr(env, "render_state") or env.physics_state() is None:
         raise VideoError(f"{cfg.env.task} has neither MuJoCo physics nor a Gym renderer to record")
+    # Frames come from a second instance of the task, as the labelling page's clips do: rendering
+    # from a state resets the rendering instance's simulator (dm_control's reset_context clears
+    # the solver's warm start), which would change the episode being played.
+    renderer = make_env(cfg.env.task, 0, cfg.env.metaworld_mode)
+    renderer.reset()
     camera = cfg.oracle.clip_camera  # the labelling page's camera: the same view as its clips
 
     def frame() -> np.ndarray:
         try:
-            return render_state(env.physics_state(), width, height, camera)
+            return renderer.render_state(env.physics_state(), width, height, camera)
         except Exception as err:  # noqa: BLE001 - no GL at all: say what to install
             raise VideoError(
                 f"offscreen rendering failed: {err} (install Debian's libegl1 and libgl1-mesa-dri, "
                 "or libosmesa6 and set MUJOCO_GL=osmesa)"
             ) from err
 
-    return frame
+    return frame, renderer.close
 
 
 class Mp4Writer:

@@ -67,9 +67,12 @@ def test_pendulum_video_has_a_frame_per_step_and_changes_no_return(pendulum, tmp
     assert returns == play(model_dir, "--episodes", 2)[0]
 
 
-def test_dm_control_video_renders_offscreen(tmp_path):
+def test_dm_control_video_renders_offscreen_and_changes_no_return(tmp_path):
+    """Walker has contacts: rendering from the played instance's own simulator (dm_control's
+    reset_context clears the solver's warm start) changed its return (28.51 against 27.98 in a
+    random-action episode); frames come from a second instance, so the episode is the same."""
     # An untrained policy is enough to watch; every 10th step keeps the software renderer quick.
-    cfg = resolve("smoke", "ours", ["env.task=dmc:cartpole-swingup"])
+    cfg = resolve("smoke", "ours", ["env.task=dmc:walker-walk"])
     model_dir = export_initial(cfg, tmp_path / "m").out_dir
     video = tmp_path / "cartpole.mp4"
     options = ["--frame-every", 10, "--width", 160, "--height", 120]
