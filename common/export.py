@@ -121,7 +121,9 @@ def policy_net(directory: str | Path) -> tuple[SquashedGaussianActor, dict[str, 
     """The exported policy as the network the actors run, and model.json."""
     directory = Path(directory)
     meta = read_meta(directory)
-    entry = meta["policy"]
+    entry = meta.get("policy")
+    if entry is None:
+        raise ExportError(f"{directory} has no policy (a reward model fitted offline, say)")
     bounds = tuple(entry["log_std_bounds"])
     net = SquashedGaussianActor(meta["obs_dim"], meta["act_dim"], entry["hidden"], entry["depth"], bounds)
     _load(net, _arrays(directory, entry), str(directory / entry["file"]))
