@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import sys
 import time
 from pathlib import Path
@@ -112,27 +113,34 @@ def run(
     typer.echo(f"zenpref: {cfg.method} on {cfg.env.task}, {steps_text}, {how}")
     if cfg.oracle.backend == "human" and cfg.uses_reward_model and not serial:
         typer.echo(f"labelling page: http://{web.host}:{web.port}/ (the run goes on while people label)")
+    from zenpref.runtime.progress import RunProgress, wanted
+
+    bar = RunProgress(cfg) if wanted() else None
+    say = bar.say if bar is not None else typer.echo
     try:
-        if serial:
-            from zenpref.runtime.serial import run_serial
+        with bar or contextlib.nullcontext():
+            if serial:
+                from zenpref.runtime.serial import run_serial
 
-            result = run_serial(cfg, directory, progress=typer.echo)
-        else:
-            from zenpref.runtime.launcher import launch
+                result = run_serial(cfg, directory, progress=say, on_tick=bar.update if bar else None)
+            else:
+                from zenpref.runtime.launcher import launch
 
-            result = launch(
-                cfg,
-                directory,
-                actors=actors,
-                listen=listen,
-                progress=typer.echo,
-                timeout_s=timeout,
-                resume=resume is not None,
-                secure_dir=secure,
-                http=web,
-            )
-            if result.restarts:
-                typer.echo(f"restarted roles: {result.restarts}")
+                result = launch(
+                    cfg,
+                    directory,
+                    actors=actors,
+                    listen=listen,
+                    progress=say,
+                    timeout_s=timeout,
+                    on_tick=bar.update if bar else None,
+                    resume=resume is not None,
+                    secure_dir=secure,
+                    http=web,
+                    status_lines=bar is None,
+                )
+        if result.restarts:
+            typer.echo(f"restarted roles: {result.restarts}")
     except (FileExistsError, FileNotFoundError, ValueError) as err:
         fail(str(err))
     from zenpref.runtime.curves import plot_learning_curve

@@ -98,9 +98,11 @@ def launch(
     resume: bool = False,
     secure_dir: str | Path | None = None,
     http: WebSettings | None = None,
+    status_lines: bool = True,
 ) -> RunResult:
     """Run `cfg` in `run_dir` (new and empty; or, with `resume`, a killed run's directory,
-    whose roles go on from their checkpoints)."""
+    whose roles go on from their checkpoints). `status_lines`: say where the run stands every
+    2 s (off when a progress bar shows it through `on_tick`)."""
     run_dir = Path(run_dir)
     specs = topology(cfg, actors, http)
     secure = None if secure_dir is None else Secure(str(secure_dir), "router")
@@ -134,7 +136,8 @@ def launch(
         how = f"{'resumed' if resume else 'started'}: {len(supervisor.procs)} role processes on {endpoint}"
         say(f"run {cfg.name} {how}; run directory {run_dir}")
         try:
-            watch(cfg, supervisor, result, recorder, metrics, alive, say, on_tick, timeout_s)
+            status = say if status_lines else None
+            watch(cfg, supervisor, result, recorder, metrics, alive, say, on_tick, timeout_s, status)
         except KeyboardInterrupt:
             say("interrupted: stopping the run")
         bus.send_stop("run finished" if result.finished else "run aborted")
@@ -144,7 +147,7 @@ def launch(
         alive.undeclare()
         result.rejected = bus.rejections.fields()
     recorder.close()
-    _update(result, recorder, final=True)
+    _update(result, recorder)
     result.wall_s = time.monotonic() - started
     return result
 
@@ -192,6 +195,7 @@ def watch(
     say: Callable[[str], None],
     on_tick: Callable[[RunResult, dict[str, mp.Process]], None] | None,
     timeout_s: float | None,
+    status: Callable[[str], None] | None,
 ) -> None:
     """Record metrics, follow who joins and leaves, restart roles, until the run is over."""
     tick, started = Every(2.0), time.monotonic()
@@ -211,8 +215,8 @@ def watch(
         if timeout_s is not None and time.monotonic() - started > timeout_s:
             say(f"timed out after {timeout_s:.0f}s")
             return
-        if tick():
-            say(_status_line(cfg, result, recorder))
+        if status is not None and tick():
+            status(_status_line(cfg, result, recorder))
         metrics.wait(0.2)
 
 
@@ -254,14 +258,13 @@ def _liveliness(alive: zenoh.Subscriber, result: RunResult, say: Callable[[str],
         sample = alive.try_recv()
 
 
-def _update(result: RunResult, recorder: Recorder, final: bool = False) -> None:
+def _update(result: RunResult, recorder: Recorder) -> None:
     result.env_steps = int(recorder.value("learner", "env_steps", 0))
     result.updates = int(recorder.value("learner", "learner/updates", 0))
     result.policy_version = int(recorder.value("learner", "policy_version", 0))
     result.reward_version = int(recorder.value("reward", "reward_version", 0) or 0)
     result.labels = int(recorder.value("reward", "labels", 0) or 0)
-    if final:
-        result.evals = sorted(recorder.evals, key=lambda r: r["env_steps"])
+    result.evals = sorted(recorder.evals, key=lambda r: r["env_steps"])
 
 
 def _status_line(cfg: ExperimentConfig, result: RunResult, recorder: Recorder) -> str:

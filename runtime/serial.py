@@ -29,6 +29,7 @@ from zenpref.runtime import build
 from zenpref.runtime.result import RunResult
 
 LEARNER_LOG_EVERY = 1000
+TICK_EVERY = 100  # env steps between progress updates
 
 
 def learner_fields(learner: LearnerCore, update_metrics: dict[str, float]) -> dict:
@@ -55,8 +56,14 @@ def prepare(cfg: ExperimentConfig, run_dir: str | Path) -> Path:
 class SerialRun:
     """The roles of one run, wired by function calls instead of Zenoh."""
 
-    def __init__(self, cfg: ExperimentConfig, run_dir: Path, say: Callable[[str], None]) -> None:
-        self.cfg, self.say = cfg, say
+    def __init__(
+        self,
+        cfg: ExperimentConfig,
+        run_dir: Path,
+        say: Callable[[str], None],
+        on_tick: Callable[[RunResult], None] | None = None,
+    ) -> None:
+        self.cfg, self.say, self.on_tick = cfg, say, on_tick
         self.actor = build.actor(cfg, "actor-0", incarnation=0)
         spec = self.actor.spec
         self.learner = build.learner(cfg, spec)
@@ -93,6 +100,8 @@ class SerialRun:
                     self.reward_tick()
                 self.updates()
                 self.evaluate()
+                if self.on_tick is not None and learner.env_steps % TICK_EVERY == 0:
+                    self.on_tick(self.finish())  # where the run stands, for a progress bar
             if self.driver is not None:
                 # The reward service's last checkpoint, as a distributed one writes on its way
                 # out: its bank holds the episodes behind the labels (`zenpref labels export`).
@@ -167,11 +176,14 @@ class SerialRun:
 
 
 def run_serial(
-    cfg: ExperimentConfig, run_dir: str | Path, progress: Callable[[str], None] | None = None
+    cfg: ExperimentConfig,
+    run_dir: str | Path,
+    progress: Callable[[str], None] | None = None,
+    on_tick: Callable[[RunResult], None] | None = None,
 ) -> RunResult:
     run_dir = prepare(cfg, run_dir)
     torch.set_num_threads(cfg.threads or os.cpu_count() or 1)
     started = time.time()
-    result = SerialRun(cfg, run_dir, progress or (lambda _msg: None)).run()
+    result = SerialRun(cfg, run_dir, progress or (lambda _msg: None), on_tick).run()
     result.wall_s = time.time() - started
     return result
