@@ -19,7 +19,7 @@ from zenpref.common.baselines import random_policy_return  # noqa: E402
 from zenpref.runtime.analysis import Run, bootstrap_difference, load_run, mean_band, normalized_auc  # noqa: E402
 from zenpref.runtime.plots import COLORS, METHOD_ORDER, figure  # noqa: E402
 from zenpref.runtime.study import Study, StudyTask, jobs, labels_of, middle  # noqa: E402
-from zenpref.runtime.study_verdicts import plain_words, table, verdicts  # noqa: E402
+from zenpref.runtime.study_verdicts import plain_words, recovery_table, table, verdicts  # noqa: E402
 from zenpref.runtime.sweep import code_version  # noqa: E402
 
 Grouped = dict[int, dict[str, list[Run]]]  # labels -> method -> runs
@@ -274,6 +274,14 @@ def write(study: Study, grid: Path, full: bool, command: str, out: Path, paralle
         "### In plain words",
         "",
         *plain_words(found),
+        "",
+        "### Reward recovery, ours against pebble (the final reward model of each run)",
+        "",
+        "Held-out accuracy on the reward service's held-out pairs (perfectly rational labels of the "
+        "true reward) and the Spearman correlation of predicted with true segment returns "
+        "(measured by the oracle); shown, not judged.",
+        "",
+        *recovery_table(main),
         "",
     ]
     if sanity is not None:

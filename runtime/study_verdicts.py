@@ -66,17 +66,28 @@ def verdicts(at: dict[int, dict[str, list[Run]]]) -> list[Verdict]:
     return out
 
 
+def holm(p_values: list[float]) -> list[float]:
+    """Holm's step-down adjustment: each p-value corrected for the family it was tested in."""
+    order = sorted(range(len(p_values)), key=lambda i: p_values[i])
+    adjusted, running = [1.0] * len(p_values), 0.0
+    for rank, i in enumerate(order):
+        running = max(running, min(1.0, (len(p_values) - rank) * p_values[i]))
+        adjusted[i] = running
+    return adjusted
+
+
 def table(found: list[Verdict]) -> list[str]:
     lines = [
-        "| labels | claim | final return: difference (95 % CI) | P(better) | Welch p "
+        "| labels | claim | final return: difference (95 % CI) | P(better) | Welch p | Holm-adjusted p "
         "| mean over training: difference (95 % CI) | verdict |",
-        "|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|",
     ]
-    for v in found:
+    adjusted = holm([v.difference["welch_p"] for v in found])
+    for v, p_adj in zip(found, adjusted, strict=True):
         d, a = v.difference, v.auc_difference
         lines.append(
             f"| {v.labels} | {v.claim} | {d['difference']:+.1f} ({d['ci_low']:+.1f}, {d['ci_high']:+.1f}) "
-            f"| {d['p_greater']:.2f} | {d['welch_p']:.3f} "
+            f"| {d['p_greater']:.2f} | {d['welch_p']:.3f} | {p_adj:.2f} "
             f"| {a['difference']:+.1f} ({a['ci_low']:+.1f}, {a['ci_high']:+.1f}) | **{v.verdict}** |"
         )
     return lines
@@ -101,4 +112,39 @@ def plain_words(found: list[Verdict]) -> list[str]:
         f"- Overall: of {len(found)} comparisons, {held} hold, {against} go the other way, "
         f"{len(found) - held - against} are not resolved."
     )
+    adjusted = holm([v.difference["welch_p"] for v in found])
+    survive = [v.claim + f" at {v.labels}" for v, p in zip(found, adjusted, strict=True) if p < 0.05]
+    lines.append(
+        f"- Tested together (Welch's t-test, Holm's correction over the {len(found)} comparisons), "
+        + (f"these remain below 0.05: {'; '.join(survive)}." if survive else "none remains below 0.05.")
+        + " The bootstrap interval over five seeds is narrower than a t-interval, so a single "
+        "*holds* among many comparisons is weak evidence on its own."
+    )
+    return lines
+
+
+def recovery_table(
+    at: dict[int, dict[str, list[Run]]], better: str = "ours", worse: str = "pebble"
+) -> list[str]:
+    """How well each side's final reward model recovers the true reward, by budget: the
+    mechanism the paper's claim rests on, shown beside it (not judged)."""
+    lines = [
+        f"| labels | measure | {better} | {worse} | difference (95 % bootstrap CI) |",
+        "|---|---|---|---|---|",
+    ]
+    for labels in sorted(at):
+        a_runs, b_runs = at[labels].get(better, []), at[labels].get(worse, [])
+        if not a_runs or not b_runs:
+            continue
+        for attr, name in (("heldout_accuracy", "held-out accuracy"), ("spearman", "Spearman")):
+            a = np.array([getattr(r, attr) for r in a_runs], float)
+            b = np.array([getattr(r, attr) for r in b_runs], float)
+            a, b = a[~np.isnan(a)], b[~np.isnan(b)]
+            if len(a) < 2 or len(b) < 2:
+                continue
+            d = bootstrap_difference(a, b)
+            lines.append(
+                f"| {labels} | {name} | {a.mean():.3f} | {b.mean():.3f} "
+                f"| {d['difference']:+.3f} ({d['ci_low']:+.3f}, {d['ci_high']:+.3f}) |"
+            )
     return lines

@@ -116,3 +116,10 @@ def test_the_page_and_the_json_list_every_finished_run_once(tmp_path):
 
 def test_a_study_of_other_seeds_is_the_same_study_with_more_cells(tmp_path):
     assert len(jobs(replace(SMALL, seeds=3), tmp_path, False)) == len(jobs(SMALL, tmp_path, False)) * 3 // 2
+
+
+def test_holms_correction_adjusts_each_p_value_for_the_family_and_keeps_the_order():
+    from zenpref.runtime.study_verdicts import holm
+
+    assert holm([0.01, 0.04, 0.03]) == pytest.approx([0.03, 0.06, 0.06])
+    assert holm([0.5]) == [0.5] and holm([0.9, 0.8]) == [0.9, 0.9]
