@@ -122,4 +122,4 @@ def test_holms_correction_adjusts_each_p_value_for_the_family_and_keeps_the_orde
     from zenpref.runtime.study_verdicts import holm
 
     assert holm([0.01, 0.04, 0.03]) == pytest.approx([0.03, 0.06, 0.06])
-    assert holm([0.5]) == [0.5] and holm([0.9, 0.8]) == [0.9, 0.9]
+    assert holm([0.5]) == [0.5] and holm([0.9, 0.3]) == [0.9, 0.6]  # never above 1, never out of order
