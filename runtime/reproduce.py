@@ -69,6 +69,8 @@ def run_and_write(study, out: Path, grid_dir: Path, parallel: int, full: bool, s
     from zenpref.runtime.study import run_study
 
     command = "zenpref " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    if not run:
+        command += "` (written from the finished runs; the runs themselves by `zenpref reproduce cpu"
 
     def rewrite(_job) -> None:  # noqa: ANN001
         try:
