@@ -70,7 +70,7 @@ def run_and_write(study, out: Path, grid_dir: Path, parallel: int, full: bool, s
 
     command = "zenpref " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     if not run:
-        command += "` (written from the finished runs; the runs themselves by `zenpref reproduce cpu"
+        command += "` from the runs of `zenpref reproduce cpu"
 
     def rewrite(_job) -> None:  # noqa: ANN001
         try:
