@@ -38,16 +38,25 @@ def grid(preset: str, methods: list[str], seeds: int) -> list[Cell]:
     return [Cell(preset, m, s) for s in BPREF_SEEDS[:seeds] for m in methods]
 
 
+CODE_DIRS = ("actors", "bench", "common", "learner", "oracle", "reward_service", "runtime", "zenpref_api")
+
+
 def code_version() -> str:
-    """The commit of the code this process runs, `-dirty` if its tree has uncommitted changes."""
-    here = Path(__file__).resolve().parent
+    """The commit of the code this process runs, `-dirty` if its code folders (not results or
+    docs) have uncommitted changes."""
+    root = Path(__file__).resolve().parent.parent
     try:
-        out = subprocess.run(
-            ["git", "-C", str(here), "describe", "--always", "--dirty"], capture_output=True, text=True
-        )
+        commit = subprocess.run(
+            ["git", "-C", str(root), "rev-parse", "--short", "HEAD"], capture_output=True, text=True
+        ).stdout.strip()
+        changed = subprocess.run(
+            ["git", "-C", str(root), "status", "--porcelain", "--", *CODE_DIRS],
+            capture_output=True,
+            text=True,
+        ).stdout.strip()
     except OSError:
         return "unknown"
-    return out.stdout.strip() or "unknown"
+    return (commit or "unknown") + ("-dirty" if changed else "")
 
 
 def done(run_dir: Path) -> bool:
