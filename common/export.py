@@ -61,22 +61,23 @@ def reward_meta(cfg: RewardConfig, version: int, labels: int) -> dict[str, Any]:
 def write(
     out_dir: str | Path,
     meta: dict[str, Any],
-    policy: dict[str, np.ndarray],
+    policy: dict[str, np.ndarray] | None,
     reward: dict[str, np.ndarray] | None,
 ) -> Path:
-    """Write an export; model.json goes last, so a directory holding one is complete."""
+    """Write an export (either model may be absent: `reward fit` makes a reward only); model.json
+    goes last, so a directory holding one is complete."""
     from safetensors.numpy import save_file
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    tensors = {POLICY_FILE: policy} | ({REWARD_FILE: reward} if reward is not None else {})
-    for name, arrays in tensors.items():
+    for name, arrays in ((POLICY_FILE, policy), (REWARD_FILE, reward)):
+        if arrays is None:
+            (out / name).unlink(missing_ok=True)  # never leave another export's model behind
+            continue
         tmp = out / f".{name}.tmp"
         tag = {"format": FORMAT, "format_version": str(FORMAT_VERSION), "model": name.split(".")[0]}
         save_file({k: np.ascontiguousarray(v, np.float32) for k, v in arrays.items()}, str(tmp), tag)
         os.replace(tmp, out / name)
-    if reward is None:
-        (out / REWARD_FILE).unlink(missing_ok=True)  # never leave another export's reward behind
     full = {"format": FORMAT, "format_version": FORMAT_VERSION} | meta
     tmp = out / f".{MODEL_FILE}.tmp"
     tmp.write_text(json.dumps(full, indent=2, sort_keys=True) + "\n")

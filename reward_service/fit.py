@@ -178,11 +178,8 @@ def _agreement(model: RewardEnsemble, data: PreferenceData, rows: np.ndarray, cf
 def write_model(out_dir: str | Path, result: FitResult, data: PreferenceData, source: str) -> Path:
     """The fitted ensemble as `zenpref export` writes a reward model (common/export.py): the
     same reward.safetensors and model.json, with no policy. All of it or, on error, nothing."""
-    import json
     import os
     import shutil
-
-    from safetensors.numpy import save_file
 
     from zenpref.common import export
     from zenpref.common.weights import module_arrays
@@ -197,8 +194,6 @@ def write_model(out_dir: str | Path, result: FitResult, data: PreferenceData, so
     else:
         config = {"reward": dataclasses.asdict(result.config)}
     meta = {
-        "format": export.FORMAT,
-        "format_version": export.FORMAT_VERSION,
         "task": a["task"],
         "obs_dim": int(a["obs_dim"]),
         "act_dim": int(a["act_dim"]),
@@ -214,9 +209,7 @@ def write_model(out_dir: str | Path, result: FitResult, data: PreferenceData, so
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir()
     try:
-        tag = {"format": export.FORMAT, "format_version": str(export.FORMAT_VERSION), "model": "reward"}
-        save_file(module_arrays(result.model), str(tmp / export.REWARD_FILE), tag)
-        (tmp / export.MODEL_FILE).write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
+        export.write(tmp, meta, policy=None, reward=module_arrays(result.model))
         if out.exists():
             out.rmdir()  # empty, checked above
         os.replace(tmp, out)
