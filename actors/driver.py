@@ -14,6 +14,7 @@ from typing import Any
 
 from zenpref.common.config import ActorConfig, ScheduleConfig
 from zenpref.common.flow import may_send
+from zenpref.common.shell import Report
 from zenpref.common.wire import Flow
 
 log = logging.getLogger("zenpref.actor")
@@ -58,15 +59,6 @@ class Counters:
 
     env_steps: int = 0
     episodes_done: int = 0
-
-
-@dataclass(frozen=True)
-class Report:
-    """A heartbeat's metrics record: filed at the learner's count, with these fields."""
-
-    env_steps: int
-    labels: int
-    fields: dict[str, Any]
 
 
 def eval_steps(schedule: ScheduleConfig) -> list[int]:

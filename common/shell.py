@@ -5,10 +5,23 @@ its checkpoint holds; the protocol's decisions are in the role's driver, not her
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from typing import Any
+
 from zenpref.common.bus import Bus, Every
 from zenpref.common.checkpoint import Checkpointer
 
 HEARTBEAT_S = 2.0
+
+
+@dataclass(frozen=True)
+class Report:
+    """A heartbeat's metrics record, as a role's driver makes it: filed at the learner's count
+    of env steps, with these fields."""
+
+    env_steps: int
+    labels: int
+    fields: dict[str, Any]
 
 
 class RoleShell:

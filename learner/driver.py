@@ -18,6 +18,7 @@ from typing import Any
 
 from zenpref.common import wire
 from zenpref.common.config import ExperimentConfig
+from zenpref.common.shell import Report
 from zenpref.common.types import Experience
 from zenpref.common.weights import WeightsError
 from zenpref.learner.core import LearnerCore
@@ -42,15 +43,6 @@ class LearnerOutgoing:
     checkpoint: bool = False
     rejections: list[tuple[str, str]] = field(default_factory=list)  # (reason, detail)
     idle: bool = False  # no update was owed: the shell may wait for input
-
-
-@dataclass(frozen=True)
-class Report:
-    """A heartbeat's metrics record: filed at the learner's count, with these fields."""
-
-    env_steps: int
-    labels: int
-    fields: dict[str, Any]
 
 
 class LearnerDriver:
