@@ -411,6 +411,9 @@ class AnswerBatch:
     # the votes and reports the query here instead of sending it; the reward service keeps
     # it open and asks again.
     refused: dict[str, str] = field(default_factory=dict)
+    # The episodes behind `missing` that the oracle holds no truth for. Only those are given up
+    # on: a pair of one episode it lost and one it has must not make the second unaskable too.
+    unseen: list[str] = field(default_factory=list)
 
 
 def check_answer(answer: Answer) -> None:
@@ -463,6 +466,7 @@ def encode_answers(batch: AnswerBatch) -> bytes:
         "pending": batch.pending,
         "missing": batch.missing,
         "refused": batch.refused,
+        "unseen": batch.unseen,
     }
     return _pack("answers", body)
 
@@ -507,7 +511,10 @@ def decode_answers(payload: bytes) -> AnswerBatch:
     refused = _field(msg, "refused", dict)
     if not all(isinstance(k, str) and _ID.match(k) and isinstance(v, str) for k, v in refused.items()):
         raise WireError("schema", "refused must map query ids to reasons")
-    return AnswerBatch(answers, ids[0], ids[1], {k: v[:200] for k, v in refused.items()})
+    unseen = msg.get("unseen", [])  # absent from an oracle older than the field
+    if not isinstance(unseen, list) or not all(isinstance(v, str) and _ID.match(v) for v in unseen):
+        raise WireError("schema", "unseen must list episode ids")
+    return AnswerBatch(answers, ids[0], ids[1], {k: v[:200] for k, v in refused.items()}, unseen)
 
 
 # --- flow control, metrics, control, config ----------------------------------------------------

@@ -2,7 +2,8 @@
 
 A repeated question gets the answer already given (so asking again is always safe); an answer
 the wire cannot carry is kept by the backend and reported as refused, never dropped; queries a
-slow teacher has queued are reported pending; those whose segments it never saw, missing.
+slow teacher has queued are reported pending; those whose segments it never saw, missing, with
+the episodes it lacks (so the reward service gives up on those, not on their partners).
 The oracle's shell and serial mode both answer through it."""
 
 from __future__ import annotations
@@ -49,4 +50,5 @@ def answer_batch(
         pending=[q.query_id for q in queries if q.query_id in waiting],
         missing=[q.query_id for q in missing],
         refused={q.query_id: core.refused[q.query_id] for q in queries if q.query_id in core.refused},
+        unseen=sorted({episode for q in missing for episode in core.unseen(q)}),
     )

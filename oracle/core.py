@@ -41,6 +41,10 @@ class OracleBackend(Protocol):
 
     def pending(self) -> list[str]: ...
 
+    def unseen(self, query: Query) -> list[str]:
+        """The episodes of `query` it holds too little truth for to answer (for a missing one)."""
+        ...
+
     def recovery(self, model: RewardEnsemble, segment: int) -> dict[str, float]:
         """Reward-recovery metrics against the truth it holds ({} if it holds none)."""
         ...
@@ -83,6 +87,10 @@ class OracleCore:
     def load_state_dict(self, state: dict) -> None:
         for key in self._STATE:
             setattr(self, key, state[key])
+
+    def unseen(self, query: Query) -> list[str]:
+        refs = (query.first, query.second)
+        return [ref.episode_id for ref in refs if self.truth.segment_rewards(ref) is None]
 
     def pending(self) -> list[str]:
         """Queries asked less than `answer_delay_s` ago (none without a delay)."""

@@ -100,6 +100,11 @@ class HumanBackend:
             return None
         return first[lo:hi], second[lo:hi]
 
+    def unseen(self, query: Query) -> list[str]:
+        with self.lock:
+            truth = self.scripted.truth
+            return [ref.episode_id for ref in (query.first, query.second) if not truth.has_physics(ref)]
+
     def showable(self, query: Query) -> bool:
         truth = self.scripted.truth
         return truth.has_physics(query.first) and truth.has_physics(query.second)

@@ -290,15 +290,17 @@ class RewardCore:
         self.deferred[query_id] = pending
         return True
 
-    def drop(self, query_id: str) -> bool:
+    def drop(self, query_id: str, unseen: set[str] | frozenset[str] = frozenset()) -> bool:
         """Give up on a query the oracle cannot answer (it never saw, or no longer has, its
-        segments): not counted, and its episodes are not asked about again (they stay in the
-        bank for the unlabeled losses). True if it was a training query (the round may top
-        up in its place)."""
+        segments): not counted, and the episodes of it in `unseen` (those the oracle said it
+        lacks) are not asked about again; they stay in the bank for the unlabeled losses.
+        When the oracle named neither, both are given up on. True if it was a training query
+        (the round may top up in its place)."""
         pending = self.pending.pop(query_id, None) or self.deferred.pop(query_id, None)
         if pending is None:
             return False
-        self.unanswerable |= {pending.query.first.episode_id, pending.query.second.episode_id}
+        episodes = {pending.query.first.episode_id, pending.query.second.episode_id}
+        self.unanswerable |= (episodes & unseen) or episodes
         return pending.query.purpose == "train"
 
     @property

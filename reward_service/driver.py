@@ -178,9 +178,10 @@ class RewardDriver:
                 out.logs.append(f"the oracle's answer to {query_id} was refused: {reason}")
             self.refused[query_id] = reason
         dropped = 0
+        unseen = set(batch.unseen)
         for query_id in batch.missing:
             if now - self.missing_since.setdefault(query_id, now) > self.missing_timeout_s:
-                dropped += core.drop(query_id)
+                dropped += core.drop(query_id, unseen)
         if dropped and self.top_ups < self.top_ups_per_round and core.in_round:
             # E.g. a restarted oracle that lost the truth of older episodes.
             self.top_ups += 1

@@ -28,6 +28,7 @@ def test_a_repeated_question_gets_the_answer_already_given_and_unseen_segments_a
     core, answered = teacher(teacher="noisy"), OrderedDict()
     first = answer_batch([Q, UNSEEN], core, answered)
     assert [a.query_id for a in first.answers] == ["q"] and first.missing == ["u"] and first.pending == []
+    assert first.unseen == ["a/0/7"]  # the episode it lacks, not "u"'s other one, which it has
     again = answer_batch([Q], core, answered)
     assert again.answers == first.answers and core.answered == 1  # not asked of the teacher twice
 

@@ -5,12 +5,14 @@ The teacher is the real scripted one (OracleCore) behind a function that packs i
 way the oracle's reply does; a `slow` wrapper stands for a person who has the queries queued."""
 
 import math
+from collections import OrderedDict
 
 from tests.helpers import chunk, episode_chunks
 from zenpref.common import wire
 from zenpref.common.config import OracleConfig, RewardConfig, ScheduleConfig
 from zenpref.common.envs import EnvSpec
 from zenpref.common.types import Answer, Query
+from zenpref.oracle.answers import answer_batch
 from zenpref.oracle.core import OracleCore
 from zenpref.reward_service.core import RewardCore
 from zenpref.reward_service.driver import RewardDriver
@@ -55,8 +57,7 @@ def setup(tmp_path, episodes: int = 3, cfg: RewardConfig = CFG) -> tuple[RewardD
 
 def scripted(teacher: OracleCore):
     def ask(queries: list[Query]) -> list[wire.AnswerBatch]:
-        answers, missing = teacher.answer(queries)
-        return [batch(answers=answers, missing=[q.query_id for q in missing])]
+        return [answer_batch(queries, teacher, OrderedDict())]
 
     return ask
 
@@ -173,3 +174,20 @@ def test_a_model_with_nan_is_not_published_and_is_counted(tmp_path, monkeypatch)
     assert out.stats is not None and out.weights is None and not out.checkpoint
     assert driver.heartbeat_fields()["reward/nonfinite_models"] == 1
     assert any("NaN or inf: not published" in line for line in out.logs)
+
+
+def test_an_oracle_that_lost_some_episodes_gives_up_only_those_and_the_round_fills_from_the_rest(tmp_path):
+    # A restarted oracle whose checkpoint predates the newest episodes: the pairs that touch
+    # one of them are missing. Only those episodes become unaskable; their partners, which the
+    # oracle holds, stay in play, so the replacements are answered and the round is full.
+    driver, teacher = setup(tmp_path, episodes=2)
+    for e in (2, 3, 4, 5):
+        for exp in episode_chunks(f"a/0/{e}", 60, 20):
+            driver.core.observe(exp)  # the reward service has them; the oracle never saw them
+    lost = {f"a/0/{e}" for e in (2, 3, 4, 5)}
+    ask = scripted(teacher)
+    driver.tick(1.0, ask)
+    for now in (12.0, 12.5, 23.0, 23.5):
+        driver.tick(now, ask)
+    assert driver.core.unanswerable <= lost, driver.core.unanswerable
+    assert driver.core.labels == CFG.queries_per_round and not driver.core.in_round

@@ -117,6 +117,14 @@ def test_queries_and_answers_round_trip_and_validate():
         [Answer("r1-0", 1.0, "scripted:oracle", 1.0), Answer("r1-2", None, "t", 2.0)], [], ["r1-1"]
     )
     assert wire.decode_answers(wire.encode_answers(batch)) == batch
+    lacking = replace(batch, unseen=["a/1/0/3"])
+    assert wire.decode_answers(wire.encode_answers(lacking)) == lacking
+    # An oracle older than `unseen` sends none: read as naming no episode; a bad id is refused.
+    older = msgpack.unpackb(wire.encode_answers(lacking), raw=False)
+    del older["unseen"]
+    assert wire.decode_answers(msgpack.packb(older, use_bin_type=True)) == batch
+    with pytest.raises(wire.WireError, match="unseen"):
+        wire.decode_answers(tamper(wire.encode_answers(lacking), ["unseen", 0], "no spaces"))
     for label in (1.7, -0.1, float("nan")):
         wrong = tamper(wire.encode_answers(batch), ["answers", 0, "label"], label)
         with pytest.raises(wire.WireError) as err:
