@@ -1,0 +1,69 @@
+"""The field's methods beside the CPU study (issue 17), as data: `zenpref reproduce cpu --extended`.
+
+Two questions on the study's task at its middle budget (cartpole-swingup, 40 labels in 10 rounds,
+the same seeds):
+- RIME's reason to exist: does it beat PEBBLE when the teacher mislabels (B-Pref's `mistake`
+  teacher, a flip with probability ε = 0.1 and 0.3)? Both methods run with each ε here.
+- RUNE, QPA and RIME with the study's perfectly rational teacher: rows beside the study's own
+  pebble and ours at 40 labels (read from cpu-study.json, the same seeds and settings).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+from zenpref.runtime.study import CARTPOLE, budget_overrides, middle
+from zenpref.runtime.sweep import BPREF_SEEDS, Cell, Job, run_jobs
+
+
+@dataclass(frozen=True)
+class Teacher:
+    name: str  # the cells' directory
+    overrides: tuple[str, ...]
+    label: str  # how the page names it
+
+
+CLEAN = Teacher("oracle", ("oracle.teacher=oracle",), "rational (the study's teacher)")
+MISTAKES = (
+    Teacher("mistake-0.1", ("oracle.teacher=mistake", "oracle.eps_mistake=0.1"), "mistake, ε = 0.1"),
+    Teacher("mistake-0.3", ("oracle.teacher=mistake", "oracle.eps_mistake=0.3"), "mistake, ε = 0.3"),
+)
+
+
+@dataclass(frozen=True)
+class ExtendedStudy:
+    noisy_methods: tuple[str, ...]  # run with every mistake teacher
+    clean_methods: tuple[str, ...]  # run with the rational teacher (pebble and ours come from the study)
+    seeds: int
+
+
+EXTENDED = ExtendedStudy(noisy_methods=("pebble", "rime"), clean_methods=("rune", "qpa", "rime"), seeds=5)
+LABELS = middle(CARTPOLE)
+
+
+def jobs(study: ExtendedStudy, grid: Path) -> list[Job]:
+    """Seed-major, the mistake cells first in each seed: a grid cut short answers RIME's
+    question on every seed it reached."""
+    base = budget_overrides(CARTPOLE, LABELS)
+    plan = [(t, m) for t in reversed(MISTAKES) for m in study.noisy_methods]
+    plan += [(CLEAN, m) for m in study.clean_methods]
+    out = []
+    for seed in BPREF_SEEDS[: study.seeds]:
+        for teacher, method in plan:
+            cell = Cell(CARTPOLE.preset, method, seed)
+            out.append(Job(cell, grid / teacher.name / cell.name, (*base, *teacher.overrides)))
+    return out
+
+
+def run_extended(
+    study: ExtendedStudy,
+    grid: Path,
+    parallel: int,
+    on_done: Callable[[Job], None],
+    say: Callable[[str], None] = print,
+) -> list[Job]:
+    todo = jobs(study, grid)
+    run_jobs(todo, parallel, say=say, serial=True, on_done=on_done)
+    return todo
