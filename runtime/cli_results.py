@@ -99,11 +99,23 @@ def reproduce_cpu(
     out: Path = typer.Option(Path("docs/results/cpu.md")),
     grid: Path = typer.Option(Path("runs/cpu-study"), help="Where the runs go (resumable)."),
     page_only: bool = typer.Option(False, "--page-only", help="Write the page of the runs finished so far."),
+    extended: bool = typer.Option(
+        False,
+        "--extended",
+        help="Instead: RIME vs PEBBLE with a mislabelling teacher, and RUNE and QPA at the middle budget "
+        "(40 runs, ~1.2 h) -> cpu-extended.md beside cpu.md; grid default runs/cpu-extended.",
+    ),
 ) -> None:
     """The CPU study: six methods x label budgets x seeds on cartpole-swingup -> cpu.md, cpu-study.json."""
-    from zenpref.runtime.reproduce import cpu
+    from zenpref.runtime.reproduce import cpu, cpu_extended
 
     out.parent.mkdir(parents=True, exist_ok=True)
+    if extended:
+        out = out.with_name("cpu-extended.md") if out.name == "cpu.md" else out
+        grid = Path("runs/cpu-extended") if grid == Path("runs/cpu-study") else grid
+        written = cpu_extended(out, grid, seeds, parallel, say=typer.echo, run=not page_only)
+        typer.echo(f"wrote {written}")
+        return
     typer.echo(f"wrote {cpu(out, grid, seeds, parallel, full, say=typer.echo, run=not page_only)}")
 
 

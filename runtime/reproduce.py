@@ -53,6 +53,28 @@ def cpu(
     return run_and_write(replace(CPU_STUDY, seeds=seeds), out, grid_dir, parallel, full, say, run)
 
 
+def cpu_extended(
+    out: Path, grid_dir: Path, seeds: int, parallel: int, say: Callable[[str], None] = print, run: bool = True
+) -> Path:
+    """Issue 17's grid beside the study (runtime/study_extended.py) -> cpu-extended.md."""
+    from zenpref.runtime import study_extended_page
+    from zenpref.runtime.study_extended import EXTENDED, run_extended
+
+    study = replace(EXTENDED, seeds=seeds)
+    command = "zenpref " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+
+    def rewrite(_job) -> None:  # noqa: ANN001
+        try:
+            study_extended_page.write(study, grid_dir, command, out, parallel)
+        except Exception as exc:  # noqa: BLE001 -- a page that fails to render must not stop the grid
+            say(f"  could not rewrite {out}: {exc!r}")
+
+    if run:
+        run_extended(study, grid_dir, parallel, on_done=rewrite, say=say)
+    rewrite(None)
+    return out
+
+
 def paper(task: str, out: Path, grid_dir: Path, seeds: int, parallel: int, full: bool, say=print) -> Path:  # noqa: ANN001
     """The same grid at paper scale on a GPU (quadruped-walk or sweep-into)."""
     from zenpref.runtime.study import GPU_STUDIES

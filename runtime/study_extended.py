@@ -4,8 +4,9 @@ Two questions on the study's task at its middle budget (cartpole-swingup, 40 lab
 the same seeds):
 - RIME's reason to exist: does it beat PEBBLE when the teacher mislabels (B-Pref's `mistake`
   teacher, a flip with probability ε = 0.1 and 0.3)? Both methods run with each ε here.
-- RUNE, QPA and RIME with the study's perfectly rational teacher: rows beside the study's own
-  pebble and ours at 40 labels (read from cpu-study.json, the same seeds and settings).
+- RUNE, QPA and RIME with the study's perfectly rational teacher: rows beside pebble run again
+  here at this grid's code (last, so a grid cut short falls back on the study's own pebble and
+  ours at 40 labels, read from cpu-study.json: the same seeds and settings, older code).
 """
 
 from __future__ import annotations
@@ -35,26 +36,38 @@ MISTAKES = (
 @dataclass(frozen=True)
 class ExtendedStudy:
     noisy_methods: tuple[str, ...]  # run with every mistake teacher
-    clean_methods: tuple[str, ...]  # run with the rational teacher (pebble and ours come from the study)
+    clean_methods: tuple[str, ...]  # run with the rational teacher
+    reference_methods: tuple[str, ...]  # the same, after every other cell (the study has them too)
     seeds: int
 
 
-EXTENDED = ExtendedStudy(noisy_methods=("pebble", "rime"), clean_methods=("rune", "qpa", "rime"), seeds=5)
+EXTENDED = ExtendedStudy(
+    noisy_methods=("pebble", "rime"),
+    clean_methods=("rune", "qpa", "rime"),
+    reference_methods=("pebble",),
+    seeds=5,
+)
 LABELS = middle(CARTPOLE)
 
 
 def jobs(study: ExtendedStudy, grid: Path) -> list[Job]:
     """Seed-major, the mistake cells first in each seed: a grid cut short answers RIME's
-    question on every seed it reached."""
-    base = budget_overrides(CARTPOLE, LABELS)
+    question on every seed it reached. The reference cells come last of all."""
     plan = [(t, m) for t in reversed(MISTAKES) for m in study.noisy_methods]
     plan += [(CLEAN, m) for m in study.clean_methods]
-    out = []
-    for seed in BPREF_SEEDS[: study.seeds]:
-        for teacher, method in plan:
-            cell = Cell(CARTPOLE.preset, method, seed)
-            out.append(Job(cell, grid / teacher.name / cell.name, (*base, *teacher.overrides)))
-    return out
+    seeds = BPREF_SEEDS[: study.seeds]
+    pairs = [(s, t, m) for s in seeds for t, m in plan]
+    pairs += [(s, CLEAN, m) for s in seeds for m in study.reference_methods]
+    base = budget_overrides(CARTPOLE, LABELS)
+    return [job(grid, teacher, Cell(CARTPOLE.preset, method, seed), base) for seed, teacher, method in pairs]
+
+
+def job(grid: Path, teacher: Teacher, cell: Cell, base: tuple[str, ...]) -> Job:
+    return Job(cell, grid / teacher.name / cell.name, (*base, *teacher.overrides))
+
+
+def teacher_of(job_dir: Path) -> Teacher:
+    return next(t for t in (CLEAN, *MISTAKES) if t.name == job_dir.parent.name)
 
 
 def run_extended(

@@ -1,0 +1,52 @@
+"""Issue 17's grid beside the CPU study: its cells, and the page and JSON rewritten after each run,
+on metrics recorded from a real tiny grid (tests/data/grid)."""
+
+import json
+from dataclasses import replace
+
+from tests.test_results import GRID, clone_with_returns
+from zenpref.common.presets import resolve
+from zenpref.runtime import study_extended_page
+from zenpref.runtime.study_extended import EXTENDED, jobs
+from zenpref.runtime.sweep import BPREF_SEEDS
+
+
+def test_the_mistake_cells_come_first_in_each_seed_and_the_reference_pebble_last(tmp_path):
+    planned = jobs(EXTENDED, tmp_path)
+    assert len(planned) == 5 * (2 * 2 + 3) + 5 and len({j.run_dir for j in planned}) == len(planned)
+    first_seed = planned[:7]
+    assert [j.run_dir.parent.name for j in first_seed[:4]] == ["mistake-0.3"] * 2 + ["mistake-0.1"] * 2
+    assert {j.cell.method for j in first_seed[4:]} == {"rune", "qpa", "rime"}
+    assert all(j.cell.method == "pebble" and j.run_dir.parent.name == "oracle" for j in planned[-5:])
+    cfg = resolve("smoke", "rime", list(planned[0].overrides))
+    assert (cfg.oracle.teacher, cfg.oracle.eps_mistake) == ("mistake", 0.3)
+    budget = (cfg.reward.max_feedback, cfg.reward.queries_per_round, cfg.env.task)
+    assert budget == (40, 4, "dmc:cartpole-swingup")
+
+
+def test_the_page_judges_rime_against_pebble_per_teacher_and_falls_back_on_the_studys_pebble(tmp_path):
+    grid, out = tmp_path / "grid", tmp_path / "docs" / "cpu-extended.md"
+    out.parent.mkdir()
+    finals = {("mistake-0.3", "pebble"): -900.0, ("mistake-0.3", "rime"): -300.0, ("oracle", "rune"): -600.0}
+    study = replace(EXTENDED, seeds=3)
+    done = [j for j in jobs(study, grid) if (j.run_dir.parent.name, j.cell.method) in finals]
+    for j in done:
+        final = finals[(j.run_dir.parent.name, j.cell.method)] + 10 * (j.cell.seed % 7)
+        clone_with_returns(GRID / "smoke-ours-s12345", j.run_dir, j.cell.method, j.cell.seed, final)
+        (j.run_dir / "result.json").write_text(json.dumps({"wall_s": 12.5, "code": "abc1234"}))
+    study_json = {"runs": [{"method": "pebble", "labels": 40, "seed": s, "final_return": -640.0 + 60 * i}
+                           for i, s in enumerate(BPREF_SEEDS[:3])]}  # fmt: skip
+    (out.parent / "cpu-study.json").write_text(json.dumps(study_json))
+    study_extended_page.write(study, grid, "zenpref reproduce cpu --extended", out, parallel=2)
+    data = json.loads(out.with_suffix(".json").read_text())
+    assert len(data["runs"]) == len(done) == 9
+    assert {r["teacher"] for r in data["runs"]} == {"mistake-0.3", "oracle"}
+    text = out.read_text()
+    assert f"{len(done)} of {len(jobs(study, grid))} planned runs finished" in text and "`abc1234`" in text
+    row = next(line for line in text.splitlines() if line.startswith("| mistake, ε = 0.3 |"))
+    assert "| holds |" in row  # -300 against -900, 10 apart between seeds
+    rune = next(line for line in text.splitlines() if line.startswith("| rune |"))
+    assert "| this grid |" in rune and "| not resolved |" in rune  # -577 against the study's -580 ± 60
+    pebble = next(line for line in text.splitlines() if line.startswith("| pebble |"))
+    assert "| the study |" in pebble
+    assert (out.parent / "cpu-extended-figures" / "rime_vs_mistakes.png").stat().st_size > 5_000
