@@ -105,6 +105,25 @@ def learner(
     )
 
 
+@bench_app.command("profile")
+def profile(
+    preset: str = PresetOpt,
+    precision: str = typer.Option("fp32", help="fp32 or bf16."),
+    device: str = typer.Option("cpu", help="cpu or cuda."),
+    threads: int = ThreadsOpt,
+    updates: int = typer.Option(20, help="SAC updates under the profiler."),
+    json_out: bool = JsonOpt,
+) -> None:
+    """Where a SAC update's time goes: operators per update, time inside them, the top ones."""
+    import torch
+
+    from zenpref.bench.profile import profile_update
+
+    torch.set_num_threads(threads)
+    cfg, obs_dim, act_dim = _spec(preset)
+    _emit(profile_update(cfg, obs_dim, act_dim, precision, device, updates=updates), json_out)
+
+
 @bench_app.command("reward")
 def reward(
     preset: str = PresetOpt,

@@ -5,7 +5,7 @@ import dataclasses
 
 import pytest
 
-from zenpref.bench import actor, clips, learner, reward, transport
+from zenpref.bench import actor, clips, learner, profile, reward, transport
 from zenpref.common.policy import SquashedGaussianActor
 from zenpref.common.presets import resolve
 from zenpref.common.weights import module_arrays
@@ -19,6 +19,14 @@ def test_learner_bench_measures_ours_and_stable_baselines3():
     assert out["ms_per_update"] > 0 and out["peer_ms_per_update"] > 0
     ratio = out["peer_ms_per_update"] / out["ms_per_update"]
     assert out["speedup_vs_peer"] == pytest.approx(ratio, rel=0.02)
+
+
+def test_profile_bench_splits_an_update_into_operators_and_the_rest():
+    out = profile.profile_update(TINY, 3, 1, updates=2, warmup=1)
+    assert out["aten_calls_per_update"] > 10 and 0 <= out["share_outside_aten"] <= 1
+    top = out["top_ops"]
+    assert top and all(op["op"].startswith("aten::") for op in top)
+    assert [op["ms_per_update"] for op in top] == sorted((op["ms_per_update"] for op in top), reverse=True)
 
 
 def test_reward_bench_measures_both_variants_and_relabelling():

@@ -1,0 +1,78 @@
+"""Where one SAC update's time goes at a preset's sizes (`zenpref bench profile`): the torch
+profiler over a few updates, reduced to what decides what to optimise -- operators launched per
+update, the time inside them against the wall time (the rest is Python and dispatch), and the
+operators that take the most.
+
+Only the leaf operators are summed (an operator's self time excludes the operators it called),
+so the "inside operators" share is not double-counted.
+"""
+
+from __future__ import annotations
+
+import time
+
+import torch
+from torch.profiler import ProfilerActivity, profile
+
+from zenpref.bench.common import machine, median_ms
+from zenpref.bench.learner import ours
+from zenpref.common.config import ExperimentConfig
+
+TOP = 12
+
+
+def profile_update(
+    cfg: ExperimentConfig,
+    obs_dim: int,
+    act_dim: int,
+    precision: str = "fp32",
+    device: str = "cpu",
+    updates: int = 20,
+    warmup: int = 5,
+) -> dict:
+    core = ours(cfg, obs_dim, act_dim, precision, device)
+    unprofiled_ms = median_ms(core.update, updates, repeats=3, warmup=warmup)
+    activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device == "cuda" else [])
+    with profile(activities=activities) as prof:
+        started = time.perf_counter()
+        for _ in range(updates):
+            core.update()
+        if device == "cuda":
+            torch.cuda.synchronize()
+        wall_us = (time.perf_counter() - started) * 1e6
+    events = [e for e in prof.key_averages() if e.key.startswith("aten::")]
+    calls = sum(e.count for e in events)
+    inside_us = sum(e.self_cpu_time_total for e in events)
+    ranked = sorted(events, key=lambda e: e.self_cpu_time_total, reverse=True)[:TOP]
+    sac = cfg.learner.sac
+    return {
+        "bench": "profile",
+        "preset": cfg.preset,
+        "sizes": {
+            "obs": obs_dim,
+            "act": act_dim,
+            "hidden": sac.hidden,
+            "depth": sac.depth,
+            "batch": sac.batch_size,
+        },
+        "precision": precision,
+        "device": device,
+        "machine": machine(),
+        "updates": updates,
+        # The profiler adds its own cost per operator: the update's time without it is the
+        # reference, and the share outside operators is taken against it.
+        "ms_per_update": round(unprofiled_ms, 3),
+        "ms_per_update_profiled": round(wall_us / updates / 1000, 3),
+        "aten_calls_per_update": round(calls / updates, 1),
+        "ms_inside_aten_per_update": round(inside_us / updates / 1000, 3),
+        "share_outside_aten": round(max(0.0, 1 - inside_us / updates / 1000 / unprofiled_ms), 3),
+        "top_ops": [
+            {
+                "op": e.key,
+                "calls_per_update": round(e.count / updates, 1),
+                "ms_per_update": round(e.self_cpu_time_total / updates / 1000, 3),
+                "share_of_update": round(e.self_cpu_time_total / updates / 1000 / unprofiled_ms, 3),
+            }
+            for e in ranked
+        ],
+    }
