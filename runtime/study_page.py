@@ -18,11 +18,16 @@ from zenpref.bench.common import machine  # noqa: E402
 from zenpref.common.baselines import random_policy_return  # noqa: E402
 from zenpref.runtime.analysis import Run, bootstrap_difference, load_run, mean_band, normalized_auc  # noqa: E402
 from zenpref.runtime.plots import COLORS, METHOD_ORDER, figure  # noqa: E402
-from zenpref.runtime.study import Study, StudyTask, jobs, labels_of, middle  # noqa: E402
+from zenpref.runtime.study import CPU_STUDY, Study, StudyTask, jobs, labels_of, middle  # noqa: E402
 from zenpref.runtime.study_verdicts import plain_words, recovery_table, table, verdicts  # noqa: E402
 from zenpref.runtime.sweep import code_version  # noqa: E402
 
 Grouped = dict[int, dict[str, list[Run]]]  # labels -> method -> runs
+FIELD_METHODS = (
+    "## The field's methods on the same task\n\n"
+    "RIME against PEBBLE with a mislabelling teacher (ε = 0.1, 0.3), and RUNE, QPA and RIME at 40 "
+    "labels: [cpu-extended.md](cpu-extended.md), made by `zenpref reproduce cpu --extended`."
+)
 
 
 def _clean(value: float) -> float | None:
@@ -291,4 +296,6 @@ def write(study: Study, grid: Path, full: bool, command: str, out: Path, paralle
             *results_table(sanity),
             "",
         ]
+    if study.main == CPU_STUDY.main:  # the extended grid runs on this task
+        lines += [FIELD_METHODS, ""]
     out.write_text("\n".join(lines))
