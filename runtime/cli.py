@@ -102,7 +102,10 @@ def run(
         ]
     if resume is not None:
         if serial:
-            fail("--resume continues a distributed run; the serial driver does not checkpoint")
+            fail(
+                "--resume continues a distributed run: the serial driver writes its checkpoints "
+                "only at the end (for export), not along the way, so it has nothing to resume from"
+            )
         cfg, directory = run_config(resume), resume
     else:
         cfg = build_config(preset, method, seed, steps, sets, name)
