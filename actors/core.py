@@ -8,6 +8,7 @@ deterministic policy on a separate environment.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -56,7 +57,10 @@ class ActorCore:
         seed: int,
         record_physics: bool = False,
         incarnation: int = 0,
+        make_eval_env: Callable[[int], Env] | None = None,
     ) -> None:
+        """`make_eval_env(seed)`: the evaluation environment, when it must be another kind than
+        the training ones' (one that renders, for evaluation videos); its seed is drawn as ever."""
         self.actor_id, self.cfg = actor_id, cfg
         self.incarnation = incarnation
         seeds = np.random.SeedSequence(seed).generate_state(cfg.envs + 2)
@@ -64,7 +68,12 @@ class ActorCore:
             _Stream(make_env(env_cfg.task, int(s), env_cfg.metaworld_mode), index)
             for index, s in enumerate(seeds[: cfg.envs])
         ]
-        self.eval_env = make_env(env_cfg.task, int(seeds[cfg.envs]), env_cfg.metaworld_mode)
+        eval_seed = int(seeds[cfg.envs])
+        self.eval_env = (
+            make_eval_env(eval_seed)
+            if make_eval_env is not None
+            else make_env(env_cfg.task, eval_seed, env_cfg.metaworld_mode)
+        )
         self.spec = self.eval_env.spec
         self.rng = np.random.default_rng(int(seeds[cfg.envs + 1]))
         torch.manual_seed(int(seeds[cfg.envs + 1]))
@@ -161,11 +170,18 @@ class ActorCore:
         stream.rows = {k: [] for k in _FIELDS}
         return chunk
 
-    def evaluate(self, episodes: int, env_steps: int) -> EvalResult:
-        """Deterministic-policy episodes on the evaluation environment (true return, success)."""
+    def evaluate(self, episodes: int, env_steps: int, record: Callable[[], None] | None = None) -> EvalResult:
+        """Deterministic-policy episodes on the evaluation environment (true return, success).
+
+        `record()` is called after the first episode's reset and after each of its steps (a
+        video's frames, taken from `eval_env`'s state); it must not touch the episode.
+        """
         returns, successes = [], []
-        for _ in range(episodes):
+        for index in range(episodes):
             obs, total, success = self.eval_env.reset(), 0.0, 0.0
+            watch = record if index == 0 else None
+            if watch is not None:
+                watch()
             while True:
                 obs_t = torch.from_numpy(obs[None]).to(self.dtype)
                 action = self.policy.act(obs_t, deterministic=True).numpy()[0]
@@ -173,6 +189,8 @@ class ActorCore:
                 total += result.reward
                 success = max(success, result.success)
                 obs = result.obs
+                if watch is not None:
+                    watch()
                 if result.terminated or result.truncated:
                     break
             returns.append(total)

@@ -43,6 +43,7 @@ class Evaluate:
     episodes: int
     labels: int  # of the learner's flow the evaluation was decided on, for its metrics record
     reward_version: int
+    video: bool = False  # record its first episode (`video_due`)
 
 
 @dataclass(frozen=True)
@@ -64,6 +65,17 @@ class Counters:
 def eval_steps(schedule: ScheduleConfig) -> list[int]:
     every, total = schedule.eval_every, schedule.total_env_steps
     return list(range(every, total + 1, every))
+
+
+def video_due(schedule: ScheduleConfig, step_mark: int) -> bool:
+    """Whether the evaluation at `step_mark` records a video: the first evaluation at or after each
+    multiple of `video_every`, i.e. one passed a multiple since the evaluation before it. Unlike
+    "marks that are multiples", a `video_every` that is no multiple of `eval_every` still gets
+    its videos (eval 2000, video 5000: at 6000, 10000, ...). Decided from the mark alone, so a
+    resumed actor decides as the first one did."""
+    every = schedule.video_every
+    previous = max(step_mark - schedule.eval_every, 0)
+    return every > 0 and step_mark // every > previous // every
 
 
 class ActorDriver:
@@ -126,7 +138,8 @@ class ActorDriver:
         self._track_in_flight(now, flow, fresh is not None)
         if self._eval_due(flow):
             step_mark = self.pending_evals.pop(0)
-            return Evaluate(step_mark, self.schedule.eval_episodes, flow.labels, flow.reward_version)
+            video = video_due(self.schedule, step_mark)
+            return Evaluate(step_mark, self.schedule.eval_episodes, flow.labels, flow.reward_version, video)
         if self._held_back(flow, policy_version):
             self.waited_s += PACE_WAIT_S
             return Wait(PACE_WAIT_S)

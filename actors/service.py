@@ -32,6 +32,7 @@ from zenpref.common.shell import RoleShell
 from zenpref.common.weights import WeightsError
 from zenpref.common.zenoh_config import BusSettings
 from zenpref.runtime import build
+from zenpref.runtime import video as videos
 
 log = logging.getLogger("zenpref.actor")
 
@@ -45,7 +46,12 @@ def run_actor(
     run_dir: str | Path | None = None,
 ) -> None:
     torch.set_num_threads(threads)
-    core = build.actor(cfg, actor_id)
+    recording = evaluator and cfg.schedule.video_every > 0
+    if recording and run_dir is None:
+        log.warning("actor %s: no run directory to keep evaluation videos in; none are made", actor_id)
+        recording = False
+    core = build.actor(cfg, actor_id, videos=recording)
+    eval_videos = videos.EvalVideos(cfg, core.eval_env, Path(run_dir)) if recording else None
     # The limits are read from this module when the actor starts, so that a test can shorten them.
     driver = ActorDriver(
         actor_id, cfg.schedule, cfg.actor, evaluator, time.monotonic(), LOST_AFTER_S, DONE_QUIET_S
@@ -56,8 +62,10 @@ def run_actor(
         core.resume(resumed.env_steps, resumed.episodes_done)
         log.info("actor %s resumed: %d env steps, %d episodes", actor_id, core.env_steps, core.episodes_done)
     with Bus(settings, cfg.name, "actor", actor_id) as bus:
-        ended = _ActorShell(cfg, core, driver, checkpoints, bus).serve()
+        ended = _ActorShell(cfg, core, driver, checkpoints, bus, eval_videos).serve()
         log.info("actor %s stopping: %s", actor_id, bus.stop_reason or ended)
+    if eval_videos is not None:
+        eval_videos.close()
     core.close()
 
 
@@ -65,10 +73,16 @@ class _ActorShell(RoleShell):
     """The actor's subscriptions and publications around its core, doing what the driver says."""
 
     def __init__(
-        self, cfg: ExperimentConfig, core: ActorCore, driver: ActorDriver, checkpoints: Checkpointer, bus: Bus
+        self,
+        cfg: ExperimentConfig,
+        core: ActorCore,
+        driver: ActorDriver,
+        checkpoints: Checkpointer,
+        bus: Bus,
+        eval_videos: videos.EvalVideos | None = None,
     ) -> None:
         super().__init__(bus, checkpoints, cfg.reliability.checkpoint_every_s)
-        self.cfg, self.core, self.driver = cfg, core, driver
+        self.cfg, self.core, self.driver, self.eval_videos = cfg, core, driver, eval_videos
         self.out = bus.publisher(bus.keys.traj(core.actor_id))
         self.policy = bus.latest(bus.keys.policy_weights, lambda p: wire.decode_weights(p, "policy"))
         self.flow = bus.latest(bus.keys.flow, wire.decode_flow)
@@ -104,8 +118,10 @@ class _ActorShell(RoleShell):
                 self.bus.rejections.add("weights", f"policy v{weights.version}: {err}")
 
     def _evaluate(self, due: Evaluate) -> None:
-        result = self.core.evaluate(due.episodes, due.step_mark)
-        self.bus.publish_metrics(due.step_mark, due.labels, eval_fields(result, due.reward_version))
+        recording = self.eval_videos if due.video else None
+        result, video_fields = videos.evaluate(self.core, due.episodes, due.step_mark, recording)
+        fields = eval_fields(result, due.reward_version) | video_fields
+        self.bus.publish_metrics(due.step_mark, due.labels, fields)
         self.driver.evaluated(due.step_mark)
         self.checkpoint()
 

@@ -69,6 +69,9 @@ class ScheduleConfig:
     eval_every: int = 10_000
     """Evaluate the deterministic policy every this many env steps."""
     eval_episodes: int = 10
+    video_every: int = 0
+    """Record the first episode of the first evaluation at or after every multiple of this many
+    env steps as RUN_DIR/videos/eval-<env_steps>.mp4 and in TensorBoard (0: no videos)."""
 
 
 @dataclass(frozen=True)
@@ -479,6 +482,8 @@ def validate(cfg: ExperimentConfig) -> ExperimentConfig:
     problems += [f"{k} must be positive, got {v}" for k, v in positive.items() if v <= 0]
     if cfg.schedule.seed_steps < 0 or cfg.schedule.unsup_steps < 0:
         problems.append("schedule.seed_steps and schedule.unsup_steps must be >= 0")
+    if cfg.schedule.video_every < 0:
+        problems.append(f"schedule.video_every must be >= 0 (0: no videos), got {cfg.schedule.video_every}")
     if not cfg.reward.ad_max_gap > 0:
         problems.append("reward.ad_max_gap must be positive")
     if not 0.0 <= cfg.reward.ad_labelled_share <= 1.0:

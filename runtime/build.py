@@ -16,7 +16,7 @@ from zenpref.learner.core import LearnerCore
 from zenpref.oracle.core import OracleBackend, OracleCore
 from zenpref.reward_service.core import RewardCore
 from zenpref.reward_service.label_store import LabelStore
-from zenpref.runtime import initial
+from zenpref.runtime import initial, video
 
 # Each role's random streams start from the run's seed plus its own offset.
 LEARNER_SEED, REWARD_SEED, ORACLE_SEED = 2, 3, 4
@@ -33,7 +33,12 @@ def eval_env_seed(cfg: ExperimentConfig, actor_id: str = "actor-0") -> int:
     return int(np.random.SeedSequence(actor_seed(cfg.seed, actor_id)).generate_state(cfg.actor.envs + 2)[-2])
 
 
-def actor(cfg: ExperimentConfig, actor_id: str, incarnation: int | None = None) -> ActorCore:
+def actor(
+    cfg: ExperimentConfig, actor_id: str, incarnation: int | None = None, videos: bool = False
+) -> ActorCore:
+    """`videos`: this actor records evaluation videos, so its evaluation environment renders."""
+    # Before the core makes any environment: MuJoCo takes its GL backend when first imported.
+    make_eval_env = video.eval_env_factory(cfg) if videos else None
     return ActorCore(
         actor_id,
         cfg.env,
@@ -43,6 +48,7 @@ def actor(cfg: ExperimentConfig, actor_id: str, incarnation: int | None = None) 
         incarnation=time.time_ns() if incarnation is None else incarnation,
         # A person labels from clips rendered of these states; a script needs none.
         record_physics=cfg.oracle.backend == "human",
+        make_eval_env=make_eval_env,
     )
 
 

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import torch
 
+from zenpref.actors.driver import video_due
 from zenpref.common import wire
 from zenpref.common.checkpoint import Checkpointer
 from zenpref.common.config import ExperimentConfig
@@ -26,6 +27,7 @@ from zenpref.learner.core import LearnerCore
 from zenpref.oracle.answers import answer_batch
 from zenpref.reward_service.driver import RewardDriver
 from zenpref.runtime import build
+from zenpref.runtime import video as videos
 from zenpref.runtime.result import RunResult
 
 LEARNER_LOG_EVERY = 1000
@@ -64,7 +66,9 @@ class SerialRun:
         on_tick: Callable[[RunResult], None] | None = None,
     ) -> None:
         self.cfg, self.say, self.on_tick = cfg, say, on_tick
-        self.actor = build.actor(cfg, "actor-0", incarnation=0)
+        recording = cfg.schedule.video_every > 0
+        self.actor = build.actor(cfg, "actor-0", incarnation=0, videos=recording)
+        self.videos = videos.EvalVideos(cfg, self.actor.eval_env, run_dir) if recording else None
         spec = self.actor.spec
         self.learner = build.learner(cfg, spec)
         self.driver = self.oracle = None
@@ -141,10 +145,11 @@ class SerialRun:
     def evaluate(self) -> None:
         if self.learner.env_steps < self.next_eval:
             return
-        evaluation = self.actor.evaluate(self.cfg.schedule.eval_episodes, self.next_eval)
-        rec = record(
-            "actor", self.next_eval, self.labels, eval_fields(evaluation, self.learner.reward_version)
-        )
+        recording = self.videos if video_due(self.cfg.schedule, self.next_eval) else None
+        episodes = self.cfg.schedule.eval_episodes
+        evaluation, video_fields = videos.evaluate(self.actor, episodes, self.next_eval, recording)
+        fields = eval_fields(evaluation, self.learner.reward_version) | video_fields
+        rec = record("actor", self.next_eval, self.labels, fields)
         self.metrics.write(rec)
         self.result.evals.append(rec)
         self.say(f"step {self.next_eval}: eval return {evaluation.true_return:.1f}")
@@ -160,6 +165,8 @@ class SerialRun:
 
     def close(self) -> None:
         self.metrics.close()
+        if self.videos is not None:
+            self.videos.close()
         self.actor.close()
         if self.driver is not None:
             self.driver.core.store.close()

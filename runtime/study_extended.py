@@ -51,15 +51,21 @@ LABELS = middle(CARTPOLE)
 
 
 def jobs(study: ExtendedStudy, grid: Path) -> list[Job]:
-    """Seed-major, the mistake cells first in each seed: a grid cut short answers RIME's
-    question on every seed it reached. The reference cells come last of all."""
-    plan = [(t, m) for t in reversed(MISTAKES) for m in study.noisy_methods]
-    plan += [(CLEAN, m) for m in study.clean_methods]
+    """In blocks, each seed-major, in the order that answers the most when a grid is cut short:
+    every mistake cell (RIME's question on every seed), then RUNE and QPA, then the clean RIME
+    and the reference cells."""
     seeds = BPREF_SEEDS[: study.seeds]
-    pairs = [(s, t, m) for s in seeds for t, m in plan]
-    pairs += [(s, CLEAN, m) for s in seeds for m in study.reference_methods]
+    first = [(t, m) for t in reversed(MISTAKES) for m in study.noisy_methods]
+    blocks = [first, [(CLEAN, m) for m in study.clean_methods if m != "rime"]]
+    blocks.append([(CLEAN, m) for m in study.clean_methods if m == "rime"])
+    blocks.append([(CLEAN, m) for m in study.reference_methods])
     base = budget_overrides(CARTPOLE, LABELS)
-    return [job(grid, teacher, Cell(CARTPOLE.preset, method, seed), base) for seed, teacher, method in pairs]
+    return [
+        job(grid, teacher, Cell(CARTPOLE.preset, method, seed), base)
+        for block in blocks
+        for seed in seeds
+        for teacher, method in block
+    ]
 
 
 def job(grid: Path, teacher: Teacher, cell: Cell, base: tuple[str, ...]) -> Job:

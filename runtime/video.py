@@ -1,4 +1,5 @@
-"""Frames of a played episode and the H.264 file they go into (`zenpref play --video`).
+"""Frames of a played episode and the H.264 file they go into (`zenpref play --video`, and an
+evaluator's videos during a run, `schedule.video_every`).
 
 MuJoCo tasks (dm_control, Meta-World) render offscreen from the current physics state, as the
 labelling page's clips do (oracle/clips.py: EGL unless MUJOCO_GL says otherwise); Gym's
@@ -8,16 +9,34 @@ ffmpeg binary that imageio-ffmpeg ships, so nothing else has to be installed.
 
 from __future__ import annotations
 
+import io
+import logging
+import math
+import os
+import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from zenpref.common.config import RENDERABLE_FAMILIES, ExperimentConfig
 from zenpref.common.env_gym import GymEnv
 from zenpref.common.envs import Env, make_env, parse_task
+from zenpref.common.types import EvalResult
+from zenpref.runtime.recorder import AnimationLog
+
+if TYPE_CHECKING:
+    from PIL.Image import Image
+
+    from zenpref.actors.core import ActorCore
+
+log = logging.getLogger("zenpref.video")
 
 DEFAULT_FPS = 30.0
+EVAL_WIDTH, EVAL_HEIGHT = 320, 256  # an evaluation video's largest frame: modest, so it stays cheap
+GIF_MAX_FRAMES = 120  # TensorBoard's copy keeps every k-th frame, at most this many
+VIDEO_TAG = "eval/video"
 
 
 class VideoError(RuntimeError):
@@ -43,16 +62,23 @@ class RenderedGymEnv(GymEnv):
             raise VideoError(f"{self.spec.task} cannot render: {err}") from err
 
 
-def open_env(cfg: ExperimentConfig, seed: int, video: bool) -> Env:
-    """The task's environment, able to render when a video is asked for."""
-    family, name = parse_task(cfg.env.task)
-    if video and cfg.env.task.startswith(RENDERABLE_FAMILIES):
+def prepare_rendering(cfg: ExperimentConfig) -> None:
+    """Choose MuJoCo's GL backend for a task that renders offscreen. Call it before any
+    environment of the task is made: MuJoCo reads its backend once, when first imported."""
+    if cfg.env.task.startswith(RENDERABLE_FAMILIES):
         from zenpref.oracle.clips import RenderError, choose_gl_backend
 
-        try:  # before MuJoCo is imported: it takes its GL backend from the environment once
+        try:
             choose_gl_backend()
         except RenderError as err:
             raise VideoError(str(err)) from err
+
+
+def open_env(cfg: ExperimentConfig, seed: int, video: bool) -> Env:
+    """The task's environment, able to render when a video is asked for."""
+    family, name = parse_task(cfg.env.task)
+    if video:
+        prepare_rendering(cfg)
     if video and family == "gym":
         return RenderedGymEnv(name, seed)
     return make_env(cfg.env.task, seed, cfg.env.metaworld_mode)
@@ -112,3 +138,172 @@ class Mp4Writer:
 
     def close(self) -> None:
         self._writer.close()
+
+
+# --- evaluation videos during a run (schedule.video_every) ---------------------------------
+
+
+def eval_env_factory(cfg: ExperimentConfig) -> Callable[[int], Env] | None:
+    """The maker of an evaluator's environment when the run records videos: one that renders,
+    with the same dynamics and seeding. None when this process cannot render (said in the log):
+    the evaluations go on, without videos. Call it before the actor's environments are made."""
+    try:
+        prepare_rendering(cfg)
+    except VideoError as err:
+        log.warning("evaluation videos off: %s", err)
+        return None
+    return lambda seed: open_env(cfg, seed, video=True)
+
+
+def reduced(frame: np.ndarray, width: int, height: int) -> np.ndarray:
+    """`frame` shrunk by the smallest whole factor that fits it in width x height (a box filter:
+    cheap, unlike resampling), cropped to even sides (yuv420p halves both)."""
+    rows, cols = frame.shape[:2]
+    factor = max(1, math.ceil(cols / width), math.ceil(rows / height))
+    if factor > 1:
+        from PIL import Image
+
+        frame = np.asarray(Image.fromarray(np.ascontiguousarray(frame, np.uint8)).reduce(factor))
+    rows, cols = frame.shape[:2]
+    return frame[: rows - rows % 2, : cols - cols % 2]
+
+
+class EpisodeVideo:
+    """One evaluation episode's frames, as they come: into an MP4 (under a hidden name until it
+    is complete, so an eval-N.mp4 is never half written) and, every `gif_every`-th, a palette
+    frame of TensorBoard's animated GIF. A failure stops recording, never the episode."""
+
+    def __init__(self, frame: Callable[[], np.ndarray], path: Path, fps: float, gif_every: int) -> None:
+        started = time.perf_counter()
+        self.path, self.fps, self.gif_every = path, fps, gif_every
+        self._frame = frame
+        self._partial = path.with_name("." + path.name)
+        self._mp4 = Mp4Writer(self._partial, fps)
+        self._gif: list[Image] = []
+        self.error: Exception | None = None
+        self.size = (0, 0)  # height, width
+        # Rendering and encoding (ffmpeg's start too): what this video adds to the evaluation.
+        self.seconds = time.perf_counter() - started
+
+    @property
+    def frames(self) -> int:
+        return self._mp4.frames
+
+    def record(self) -> None:
+        if self.error is not None:
+            return
+        started = time.perf_counter()
+        try:
+            frame = self._frame()
+            self.size = frame.shape[:2]
+            if self.frames % self.gif_every == 0:
+                self._gif.append(_palette(frame))
+            self._mp4.add(frame)
+        except Exception as err:  # noqa: BLE001 - no renderer, no GL, ffmpeg gone: no video
+            self.error = err
+        self.seconds += time.perf_counter() - started
+
+    def finish(self) -> bytes | None:
+        """Close the MP4 and put it in place; the GIF's bytes (None: the video failed, no file)."""
+        started = time.perf_counter()
+        try:
+            self._mp4.close()
+            if self.error is None and self.frames > 0:
+                os.replace(self._partial, self.path)
+                return _gif_bytes(self._gif, 1000.0 * self.gif_every / self.fps)
+            self.error = self.error or VideoError("the episode gave no frame")
+        except Exception as err:  # noqa: BLE001 - as in record
+            self.error = err
+        finally:
+            self.seconds += time.perf_counter() - started
+        self._partial.unlink(missing_ok=True)
+        return None
+
+
+def _palette(frame: np.ndarray) -> Image:
+    from PIL import Image
+
+    # FASTOCTREE: a few times quicker than the adaptive palette, as good for rendered scenes.
+    return Image.fromarray(frame).quantize(colors=256, method=Image.Quantize.FASTOCTREE)
+
+
+def _gif_bytes(frames: list[Image], frame_ms: float) -> bytes:
+    out = io.BytesIO()
+    frames[0].save(
+        out, format="GIF", save_all=True, append_images=frames[1:], duration=round(frame_ms), loop=0
+    )
+    return out.getvalue()
+
+
+class EvalVideos:
+    """An evaluator's videos: the first episode of an evaluation as RUN_DIR/videos/eval-<env
+    steps>.mp4 (H.264) and as TensorBoard's `eval/video` (an animated GIF: every k-th frame, at
+    most GIF_MAX_FRAMES) at that step. Frames come from `env`, the core's evaluation environment,
+    at most EVAL_WIDTH x EVAL_HEIGHT. The first video that cannot be made is said in the log and
+    ends the videos of this process; the evaluations go on as ever."""
+
+    def __init__(self, cfg: ExperimentConfig, env: Env, run_dir: Path) -> None:
+        self.cfg, self.env, self.run_dir = cfg, env, Path(run_dir)
+        self.tensorboard = AnimationLog(self.run_dir / "tensorboard", suffix=f".{os.getpid()}.videos")
+        self._frame: Callable[[], np.ndarray] | None = None
+        self._release: Callable[[], None] = lambda: None
+        self.off = False
+
+    def start(self, env_steps: int) -> EpisodeVideo | None:
+        if self.off:
+            return None
+        try:
+            frame = self._frames()
+            fps = float(getattr(self.env, "fps", DEFAULT_FPS))
+            gif_every = max(1, math.ceil((self.env.spec.max_episode_steps + 1) / GIF_MAX_FRAMES))
+            path = self.run_dir / "videos" / f"eval-{env_steps}.mp4"
+            return EpisodeVideo(frame, path, fps, gif_every)
+        except Exception as err:  # noqa: BLE001 - as in EpisodeVideo.record
+            self._stop(err)
+            return None
+
+    def finish(self, video: EpisodeVideo, env_steps: int) -> dict[str, Any]:
+        """The video's metric fields: where it is and what it cost (none when it failed)."""
+        gif = video.finish()
+        if gif is None:
+            self._stop(video.error)
+            return {}
+        try:
+            self.tensorboard.add(VIDEO_TAG, gif, *video.size, env_steps)
+        except Exception as err:  # noqa: BLE001 - the MP4 is there; TensorBoard goes without it
+            log.warning("eval video %s not in TensorBoard: %s", video.path, err)
+        log.info("eval video %s: %d frames in %.2fs", video.path, video.frames, video.seconds)
+        return {
+            "eval/video": str(video.path.relative_to(self.run_dir)),
+            "eval/video_s": round(video.seconds, 3),
+        }
+
+    def _frames(self) -> Callable[[], np.ndarray]:
+        if self._frame is None:  # a MuJoCo task's renderer is a second instance: made once
+            raw, self._release = frame_source(self.env, self.cfg, EVAL_WIDTH, EVAL_HEIGHT)
+            self._frame = lambda: reduced(raw(), EVAL_WIDTH, EVAL_HEIGHT)
+        return self._frame
+
+    def _stop(self, err: Exception | None) -> None:
+        log.warning("evaluation videos off for the rest of the run: %s", err)
+        self.off = True
+
+    def close(self) -> None:
+        self._release()
+        self.tensorboard.close()
+
+
+def evaluate(
+    core: ActorCore, episodes: int, env_steps: int, videos: EvalVideos | None
+) -> tuple[EvalResult, dict[str, Any]]:
+    """`core.evaluate`, its first episode recorded when `videos` is given (the evaluation's
+    video is due): the result and the video's metric fields. Actors and serial mode alike."""
+    video = videos.start(env_steps) if videos is not None else None
+    if video is None:
+        return core.evaluate(episodes, env_steps), {}
+    try:
+        result = core.evaluate(episodes, env_steps, video.record)
+    except BaseException:
+        video.finish()  # no half-written file stays behind
+        raise
+    return result, videos.finish(video, env_steps)

@@ -11,12 +11,14 @@ from zenpref.runtime.study_extended import EXTENDED, jobs
 from zenpref.runtime.sweep import BPREF_SEEDS
 
 
-def test_the_mistake_cells_come_first_in_each_seed_and_the_reference_pebble_last(tmp_path):
+def test_every_mistake_cell_comes_first_then_rune_and_qpa_and_the_reference_pebble_last(tmp_path):
     planned = jobs(EXTENDED, tmp_path)
     assert len(planned) == 5 * (2 * 2 + 3) + 5 and len({j.run_dir for j in planned}) == len(planned)
-    first_seed = planned[:7]
-    assert [j.run_dir.parent.name for j in first_seed[:4]] == ["mistake-0.3"] * 2 + ["mistake-0.1"] * 2
-    assert {j.cell.method for j in first_seed[4:]} == {"rune", "qpa", "rime"}
+    assert all(j.run_dir.parent.name.startswith("mistake") for j in planned[:20])
+    assert [j.cell.seed for j in planned[:20]] == sorted(j.cell.seed for j in planned[:20])  # seed-major
+    assert [j.run_dir.parent.name for j in planned[:4]] == ["mistake-0.3"] * 2 + ["mistake-0.1"] * 2
+    assert {j.cell.method for j in planned[20:30]} == {"rune", "qpa"}
+    assert {j.cell.method for j in planned[30:35]} == {"rime"}
     assert all(j.cell.method == "pebble" and j.run_dir.parent.name == "oracle" for j in planned[-5:])
     cfg = resolve("smoke", "rime", list(planned[0].overrides))
     assert (cfg.oracle.teacher, cfg.oracle.eps_mistake) == ("mistake", 0.3)
