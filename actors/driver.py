@@ -108,6 +108,9 @@ class ActorDriver:
         self._last_received, self._last_progress = -1, now
         self._last_flow_at = now
         self._rate_from = (0, now)
+        # The policy lag, the most since the last heartbeat (`policy_lag`); the version acted with.
+        self._held = (0, now)  # (version, since when)
+        self._lag_max = (0, 0.0)
 
     @property
     def received_from_me(self) -> int:
@@ -123,6 +126,7 @@ class ActorDriver:
         if fresh is not None:
             self.flow, self._last_flow_at = fresh, now
         flow = self.flow
+        self._note_lag(now, policy_version)
         if flow is None:
             return Wait(NO_FLOW_WAIT_S)
         if (
@@ -164,6 +168,27 @@ class ActorDriver:
             self.lost_steps += lost
             self.sent_steps = received_from_me
 
+    def _note_lag(self, now: float, held: int) -> None:
+        version, since = self._held
+        if held != version:
+            if version > 0:  # the old policy's whole time, up to the new one's arrival
+                self._lag_max = self._lag_max[0], max(self._lag_max[1], now - since)
+            self._held = (held, now)
+        versions, seconds = self.policy_lag(now, held)
+        self._lag_max = max(self._lag_max[0], versions), max(self._lag_max[1], seconds)
+
+    def policy_lag(self, now: float, held: int) -> tuple[int, float]:
+        """How stale the policy this actor acts with is: the versions it is behind the newest that
+        the learner's flow names, and the seconds it has acted with it (0 before the first policy).
+        While the learner updates, the seconds stay within `learner.publish_every_s` plus the time
+        weights take to come; they grow while it makes none (a feedback barrier, done) and while
+        this actor evaluates (it takes no weights then).
+        Flows go out between bursts of updates and weights as they are made, so the versions stay
+        at 0 unless weights are slow to come."""
+        versions = max(0, self.flow.policy_version - held) if self.flow is not None else 0
+        version, since = self._held
+        return versions, now - since if held > 0 and held == version else 0.0
+
     def _eval_due(self, flow: Flow) -> bool:
         # The last evaluation (at the run's total) waits for the learner's final policy.
         return bool(self.pending_evals) and (
@@ -195,6 +220,8 @@ class ActorDriver:
         steps_from, time_from = self._rate_from
         rate = (counters.env_steps - steps_from) / max(now - time_from, 1e-9)
         self._rate_from = (counters.env_steps, now)
+        self._note_lag(now, policy_version)
+        lag, self._lag_max = self._lag_max, (0, 0.0)
         fields = {
             "actor/env_steps": counters.env_steps,
             "actor/env_steps_per_s": rate,
@@ -202,6 +229,9 @@ class ActorDriver:
             "actor/episodes": counters.episodes_done,
             "actor/waiting_s": self.waited_s,
             "actor/lost_steps": self.lost_steps,
+            # The most since the last heartbeat: what `learner.publish_every_s` bounds.
+            "actor/policy_lag_versions": lag[0],
+            "actor/policy_age_s": lag[1],
             "policy_version": policy_version,
             "reward_version": self.flow.reward_version,
         }

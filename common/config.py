@@ -114,7 +114,15 @@ class LearnerConfig:
     updates_per_step: float = 1.0
     """SAC updates per env step (B-Pref: 1)."""
     publish_every: int = 1
-    """Publish policy weights every this many updates."""
+    """Publish policy weights every this many updates (serial mode: the only bound)."""
+    publish_every_s: float = 0.1
+    """Distributed runs: a policy goes out on an update that `publish_every` makes due only once
+    this many seconds have passed since the last one (both bounds must be due; the first policy,
+    the final one and a resumed learner's go out at once); 0: by `publish_every` alone. 0.1 s keeps
+    the published policy within 0.1 s plus about an update of the learner's weights (a couple of
+    updates at quadruped sizes on a CPU) and sends a 4.6 MB quadruped policy ten times a second
+    at most, not after every update. Serial mode ignores it: a time bound would tie its results
+    to the machine's speed."""
     max_steps_ahead: int = 1000
     """Flow control: how many env steps the actors may run ahead of the updates."""
     feedback_barrier: bool = True
@@ -459,6 +467,11 @@ def validate(cfg: ExperimentConfig) -> ExperimentConfig:
         problems.append("reward.partial_train_labels must be >= 1")
     if not cfg.oracle.answer_delay_s >= 0:
         problems.append("oracle.answer_delay_s must be >= 0 (seconds the scripted teacher takes)")
+    if not cfg.learner.publish_every_s >= 0:
+        problems.append(
+            f"learner.publish_every_s must be >= 0 (seconds between policy publications; 0: every "
+            f"publish_every updates), got {cfg.learner.publish_every_s}"
+        )
     if cfg.learner.reward_source == "env" and cfg.method != "sac-gt":
         problems.append("learner.reward_source=env is the sac-gt baseline only")
     positive = {

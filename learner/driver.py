@@ -11,6 +11,7 @@ tested by feeding it chunks, weights and clocks, without Zenoh.
 from __future__ import annotations
 
 import logging
+import math
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -29,6 +30,7 @@ UPDATE_BURST = 50  # updates between looks at the bus, so weights and flow stay 
 FLOW_PERIOD_S = 0.02  # the flow is republished this often: actors pace against it
 
 SendPolicy = Callable[[wire.Weights], None]
+Clock = Callable[[], float]
 
 
 @dataclass
@@ -50,7 +52,18 @@ class LearnerDriver:
     versions and relabelling, checkpoints due, the done moment, the metrics.
 
     `incarnation` tells actors that this learner (re)started; `now` is the shell's monotonic
-    clock at start, and every later `now` must come from the same clock.
+    clock at start, and every later `now` (and `clock`, if given) must come from the same clock.
+
+    Policy publication is paced by both `learner.publish_every` (updates) and
+    `learner.publish_every_s` (seconds). Asked after each update and at the end of each tick, a
+    policy goes out when all hold: an update was made since the last policy put out, the update
+    count is a multiple of `publish_every`, and at least `publish_every_s` has passed since the
+    last publication. The first policy goes out at once, the final one (at done) and a resumed
+    learner's (at start) always; one holding NaN or inf never does (the next update tries again,
+    the time bound not reset). So the published policy trails the learner's weights by at most
+    `publish_every_s` plus the time of `publish_every` updates and of the rest of a tick; the
+    heartbeat's `learner/policy_age_*` say by how much it did. publish_every_s=0: every
+    `publish_every`-th update, as serial mode publishes; publish_every=1: by time alone.
     """
 
     def __init__(
@@ -61,9 +74,14 @@ class LearnerDriver:
         now: float,
         update_burst: int = UPDATE_BURST,
         flow_period_s: float = FLOW_PERIOD_S,
+        clock: Clock | None = None,
     ) -> None:
         self.core, self.incarnation = core, incarnation
         self.update_burst, self.flow_period_s = update_burst, flow_period_s
+        # Read between the updates of a burst, which at quadruped sizes lasts seconds: the tick's
+        # `now` alone would let the time bound publish once a burst. None: `now` throughout.
+        self.clock = clock
+        self.publish_every_s = cfg.learner.publish_every_s
         self.total = cfg.schedule.total_env_steps
         self.checkpoint_every = cfg.reliability.checkpoint_every_steps
         # No env step before the reward service and the oracle are alive (they would miss
@@ -82,6 +100,11 @@ class LearnerDriver:
         self.next_checkpoint = self._checkpoint_after(core.env_steps)
         self._next_flow = -float("inf")
         self._rate_from = (0, now)
+        self._started_at = now
+        self._published = (-float("inf"), 0)  # (when, at which update) the newest policy went out
+        self._offered = 0  # the update count last put to publication (a NaN policy is not sent)
+        self._age_max = (0, 0.0)  # the most (updates, seconds) it trailed since the last heartbeat
+        self._trails_since: float | None = None  # when the first update not yet published was made
 
     # -- inputs --------------------------------------------------------------------------
     def observe(self, exp: Experience) -> None:
@@ -111,7 +134,7 @@ class LearnerDriver:
         """Before the first tick: the flow, and a resumed policy for late joiners and restarted
         actors at once."""
         if self.resumed and self.core.policy_version > 0:
-            self._publish_policy(send_policy)
+            self._publish_policy(send_policy, self._now(self._started_at))
         return LearnerOutgoing(flow=self.flow())
 
     def tick(
@@ -126,14 +149,19 @@ class LearnerDriver:
         burst = min(core.updates_owed(), self.update_burst)
         for _ in range(burst):
             self.last_metrics |= core.update()
-            if core.publish_due():
-                self._publish_policy(send_policy)
+            if self._trails_since is None:
+                self._trails_since = self._now(now)
+            self._publish_if_due(now, send_policy)
         out.idle = burst == 0
         if not self.done and core.env_steps >= self.total and core.updates_owed() == 0:
             self.done = True
-            self._publish_policy(send_policy)  # the final policy, which the last evaluation waits for
+            # The final policy, which the last evaluation waits for: whatever the time bound says.
+            self._publish_policy(send_policy, self._now(now))
             out.flow = self.flow()
             log.info("learner done: %d env steps, %d updates", core.env_steps, core.updates)
+        # Updates made within the time bound go out once it passes, though none follows (an idle
+        # learner waiting for steps): else the actors' policy would trail for as long as it waits.
+        self._publish_if_due(now, send_policy)
         if core.env_steps >= self.next_checkpoint:
             out.checkpoint = True
             self.next_checkpoint = self._checkpoint_after(core.env_steps)
@@ -173,6 +201,8 @@ class LearnerDriver:
         updates_from, time_from = self._rate_from
         rate = (core.updates - updates_from) / max(now - time_from, 1e-9)
         self._rate_from = (core.updates, now)
+        self._note_age(now)
+        age, self._age_max = self._age_max, (0, 0.0)
         fields = {f"learner/{k.replace('/', '_')}": v for k, v in self.last_metrics.items()}
         fields |= {
             "learner/updates": core.updates,
@@ -186,6 +216,10 @@ class LearnerDriver:
             "learner/over_budget_steps": self.over_budget,
             "learner/skipped_nonfinite": core.agent.skipped_nonfinite,
             "learner/nonfinite_policies": core.nonfinite_policies,
+            # How far the published policy trailed the learner's weights at most since the last
+            # heartbeat: the lag the pacing bounds (publish_every_s plus about an update).
+            "learner/policy_age_updates": age[0],
+            "learner/policy_age_s": age[1],
             "learner/actors": len(self.per_actor),
             "policy_version": core.policy_version,
             "reward_version": core.reward_version,
@@ -232,10 +266,36 @@ class LearnerDriver:
                 "reward v%d (%d labels): v%d already held, not relabelled", weights.version, self.labels, held
             )
 
-    def _publish_policy(self, send_policy: SendPolicy) -> None:
+    def _now(self, now: float) -> float:
+        return self.clock() if self.clock is not None else now
+
+    def _publish_if_due(self, now: float, send_policy: SendPolicy) -> None:
+        core = self.core
+        if core.updates == self._offered or not core.publish_due():
+            return  # no update since the last policy put out, or not one the count rule names
+        at = self._now(now)
+        # No policy out yet: the first goes out at once, whatever the time bound.
+        if core.policy_version == 0 or at - self._published[0] >= self.publish_every_s:
+            self._publish_policy(send_policy, at)
+
+    def _note_age(self, now: float) -> None:
+        """Widen the most the published policy has trailed by how far it trails at `now`: the
+        updates since it was made, and the seconds since the first of them (so an idle learner's
+        policy, which nothing has replaced, does not age)."""
+        if self._trails_since is None or not math.isfinite(self._published[0]):
+            return  # no update since, or no policy out yet: nothing trails
+        updates_max, seconds_max = self._age_max
+        updates = self.core.updates - self._published[1]
+        self._age_max = max(updates_max, updates), max(seconds_max, now - self._trails_since)
+
+    def _publish_policy(self, send_policy: SendPolicy, at: float) -> None:
+        self._offered = self.core.updates
         if (out := self.core.policy_weights()) is None:
+            # The time bound is not reset: the next update tries again, as it did per update.
             log.warning("policy weights hold NaN or inf: not published")
             return
+        self._note_age(at)  # the old policy's peak, just before the new one replaces it
+        self._published, self._trails_since = (at, self.core.updates), None
         arrays, version = out
         send_policy(
             wire.Weights("policy", version, arrays, env_steps=self.core.env_steps, labels=self.labels)

@@ -39,7 +39,7 @@ def run_learner(
     core = build.learner(cfg, spec)
     # A new incarnation at each start tells the actors that what this learner never took in
     # is no longer in flight.
-    driver = LearnerDriver(core, cfg, incarnation=time.time_ns(), now=time.monotonic())
+    driver = LearnerDriver(core, cfg, incarnation=time.time_ns(), now=time.monotonic(), clock=time.monotonic)
     checkpoints = Checkpointer(run_dir, "learner", cfg.to_json())
     if (saved := checkpoints.load()) is not None:
         core.load_state_dict(saved["core"])

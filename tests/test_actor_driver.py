@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from typing import Any
 
+import pytest
+
 from zenpref.actors.driver import (
     DONE_QUIET_S,
     LOST_AFTER_S,
@@ -193,9 +195,33 @@ def test_a_heartbeat_reports_the_counters_at_the_learners_count():
         "actor/episodes": 1,
         "actor/waiting_s": 0.0,
         "actor/lost_steps": 0,
+        "actor/policy_lag_versions": 0,  # weights newer than the flow (version 0) knows
+        "actor/policy_age_s": 2.0,  # version 5, held since the tick at 0.0
         "policy_version": 5,
         "reward_version": 3,
     }
     assert (
         d.heartbeat(4.0, Counters(env_steps=300, episodes_done=1), 5).fields["actor/env_steps_per_s"] == 50.0
     )
+
+
+def test_the_heartbeat_says_how_stale_the_policy_was_at_most_since_the_last_one():
+    d = driver()
+    d.tick(0.0, flow(policy_version=0), 0)
+    d.tick(5.0, flow(policy_version=1), 0)  # random actions before the first policy: not counted
+    assert d.policy_lag(5.0, 0) == (1, 0.0)
+    d.tick(5.1, None, 1)  # version 1 arrived
+    d.tick(5.2, flow(policy_version=1), 1)
+    assert d.policy_lag(5.2, 1) == (0, pytest.approx(0.1))
+    d.tick(5.4, None, 2)  # 2 came 0.3 s after 1, before any flow named it: not behind
+    d.tick(5.45, None, 3)
+    fields = d.heartbeat(5.5, Counters(), 3).fields
+    assert fields["actor/policy_lag_versions"] == 1  # the most: at 5.0
+    assert fields["actor/policy_age_s"] == pytest.approx(0.3)  # version 1's time
+    # The next heartbeat counts from the last one: version 3 held 0.55 s, 2 behind the flow at most.
+    d.tick(5.8, flow(policy_version=5), 3)
+    d.tick(6.0, None, 5)
+    fields = d.heartbeat(6.1, Counters(), 5).fields
+    assert fields["actor/policy_lag_versions"] == 2 and fields["actor/policy_age_s"] == pytest.approx(0.55)
+    fields = d.heartbeat(6.2, Counters(), 5).fields  # version 5, held since 6.0
+    assert fields["actor/policy_lag_versions"] == 0 and fields["actor/policy_age_s"] == pytest.approx(0.2)

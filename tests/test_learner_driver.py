@@ -26,7 +26,7 @@ from zenpref.common.ingest import Ingest
 from zenpref.common.reward_model import RewardEnsemble
 from zenpref.common.types import REWARD_VERSION_ENV, REWARD_VERSION_NONE
 from zenpref.common.weights import module_arrays
-from zenpref.learner.core import LearnerError
+from zenpref.learner.core import LearnerCore, LearnerError
 from zenpref.learner.driver import LearnerDriver
 from zenpref.runtime import build
 
@@ -34,7 +34,11 @@ SPEC = EnvSpec("test", 3, 2, 100, False)
 SEED, SLACK, TOTAL = 20, 30, 100
 
 
-def config(source: str = "model", barrier: bool = True, publish_every: int = 1) -> ExperimentConfig:
+def config(
+    source: str = "model", barrier: bool = True, publish_every: int = 1, publish_every_s: float = 0.0
+) -> ExperimentConfig:
+    """publish_every_s=0 by default: the count rule alone, which the tests before the time bound
+    count versions by."""
     learner = LearnerConfig(
         sac=SACConfig(hidden=16, depth=2, batch_size=8),
         replay_capacity=500,
@@ -43,6 +47,7 @@ def config(source: str = "model", barrier: bool = True, publish_every: int = 1) 
         feedback_barrier=barrier,
         max_steps_ahead=SLACK,
         publish_every=publish_every,
+        publish_every_s=publish_every_s,
     )
     return ExperimentConfig(
         schedule=ScheduleConfig(total_env_steps=TOTAL, seed_steps=SEED, unsup_steps=30),
@@ -52,9 +57,26 @@ def config(source: str = "model", barrier: bool = True, publish_every: int = 1) 
     )
 
 
-def driver(cfg: ExperimentConfig | None = None, now: float = 0.0) -> LearnerDriver:
+def driver(
+    cfg: ExperimentConfig | None = None, now: float = 0.0, clock: Clock | None = None
+) -> LearnerDriver:
     cfg = cfg or config()
-    return LearnerDriver(build.learner(cfg, SPEC), cfg, incarnation=7, now=now)
+    d = LearnerDriver(build.learner(cfg, SPEC), cfg, incarnation=7, now=now, clock=clock)
+    if clock is not None:
+        clock.core = d.core
+    return d
+
+
+class Clock:
+    """A fake monotonic clock: `now`, moved by hand, plus `per_update` seconds for each update the
+    driver's core has made (as time passes between the updates of a burst)."""
+
+    def __init__(self, now: float = 0.0, per_update: float = 0.0) -> None:
+        self.now, self.per_update = now, per_update
+        self.core: LearnerCore | None = None
+
+    def __call__(self) -> float:
+        return self.now + self.per_update * (self.core.updates if self.core is not None else 0)
 
 
 def reward_weights(version: int, labels: int = 0, seed: int = 0) -> wire.Weights:
@@ -281,3 +303,159 @@ def test_a_resumed_driver_goes_on_from_its_checkpoint_and_republishes_its_policy
     young = driver()
     young.load_state_dict({"labels": 0, "done": False, "per_actor": {}})
     assert young.start(sent).flow is not None and len(sent) == 1
+
+
+# -- policy publication paced by time (learner.publish_every_s) -------------------------------
+def test_the_first_policy_goes_out_at_once_and_the_next_not_before_the_time_bound():
+    clock = Clock(now=5.0)
+    d = driver(config(publish_every_s=1.0), now=5.0, clock=clock)
+    feed(d, SEED + 30)
+    sent = Sent()
+    d.tick(5.0, None, sent)  # a burst of 30 updates, all within the same instant
+    assert d.core.updates == 30 and sent.versions == [1]  # the first at once, at the first update
+    assert sent[0].env_steps == SEED + 30
+    fields = d.heartbeat(5.5, 0).fields  # 29 updates behind, since the first of them at 5.0
+    assert fields["learner/policy_age_updates"] == 29 and fields["learner/policy_age_s"] == 0.5
+    feed(d, 10, start=SEED + 30)
+    clock.now = 5.99  # just short of the bound: nothing
+    d.tick(5.99, None, sent)
+    assert d.core.updates == 40 and sent.versions == [1]
+    feed(d, 10, start=SEED + 40)
+    clock.now = 6.0  # the bound passed: the next update's policy goes out, one only
+    d.tick(6.0, None, sent)
+    assert d.core.updates == 50 and sent.versions == [1, 2]
+    # The most it trailed since the last heartbeat: just before update 41's policy replaced it.
+    fields = d.heartbeat(6.0, 0).fields
+    assert (fields["learner/policy_age_updates"], fields["learner/policy_age_s"]) == (40, 1.0)
+    fields = d.heartbeat(6.0, 0).fields  # now: 9 updates (42..50) at 6.0 behind
+    assert (fields["learner/policy_age_updates"], fields["learner/policy_age_s"]) == (9, 0.0)
+
+
+def test_the_time_bound_is_read_between_the_updates_of_a_burst():
+    # 0.3 s an update: a 10-update burst publishes at updates 1 (0.3 s), 5 (1.5 s) and 9 (2.7 s).
+    clock = Clock(per_update=0.3)
+    d = driver(config(publish_every_s=1.0), clock=clock)
+    feed(d, SEED + 10)
+    sent = Sent()
+    d.tick(0.0, None, sent)
+    assert d.core.updates == 10 and sent.versions == [1, 2, 3]
+    # Without a clock the tick's `now` holds for the whole burst: the first policy only.
+    still = driver(config(publish_every_s=1.0))
+    feed(still, SEED + 10)
+    sent = Sent()
+    still.tick(0.0, None, sent)
+    assert sent.versions == [1]
+
+
+def test_an_idle_learners_last_updates_go_out_once_the_bound_passes_and_then_nothing():
+    clock = Clock()
+    d = driver(config(publish_every_s=0.5), clock=clock)
+    feed(d, SEED + 10)
+    sent = Sent()
+    d.tick(0.0, None, sent)
+    assert d.core.updates == 10 and sent.versions == [1]  # updates 2..10 are within the bound
+    clock.now = 0.4
+    assert d.tick(0.4, None, sent).idle and sent.versions == [1]  # waiting for steps, within it
+    clock.now = 0.5  # the bound passed with no update owed: update 10's weights go out
+    assert d.tick(0.5, None, sent).idle and sent.versions == [1, 2]
+    fields = d.heartbeat(0.5, 0).fields
+    assert (fields["learner/policy_age_updates"], fields["learner/policy_age_s"]) == (9, 0.5)
+    clock.now = 10.0  # long past the bound, but no update since: nothing new to publish
+    d.tick(10.0, None, sent)
+    assert sent.versions == [1, 2]
+    fields = d.heartbeat(10.0, 0).fields  # nothing has replaced the policy: it does not age
+    assert (fields["learner/policy_age_updates"], fields["learner/policy_age_s"]) == (0, 0.0)
+    feed(d, 10, start=SEED + 10)
+    d.tick(10.0, None, sent)
+    assert d.core.updates == 20 and sent.versions == [1, 2, 3]  # the first update after it, at once
+
+
+def test_both_bounds_must_be_due_and_a_zero_time_bound_is_the_count_rule():
+    d = driver(config(publish_every=4, publish_every_s=1.0), clock=Clock(per_update=0.3))
+    feed(d, SEED + 20)
+    sent = Sent()
+    d.tick(0.0, None, sent)
+    # The first at update 1 (0.3 s). Update 4 (1.2 s) is due by count, not by time; update 5
+    # (1.5 s) by time, not by count; update 8 (2.4 s) by both, then 12 (3.6), 16 (4.8), 20 (6.0).
+    assert d.core.updates == 20 and sent.versions == [1, 2, 3, 4, 5]
+    counted = driver(config(publish_every=4, publish_every_s=0.0), clock=Clock(per_update=0.3))
+    feed(counted, SEED + 20)
+    sent = Sent()
+    counted.tick(0.0, None, sent)
+    assert sent.versions == [1, 2, 3, 4, 5, 6]  # 1, 4, 8, 12, 16, 20: as before the time bound
+
+
+def test_the_final_policy_goes_out_whatever_the_time_bound():
+    clock = Clock()
+    d = driver(config(publish_every_s=3600.0), clock=clock)
+    d.roles_alive({"reward", "oracle"})
+    feed(d, TOTAL)
+    sent = Sent()
+    d.tick(0.0, None, sent)
+    assert not d.done and sent.versions == [1]
+    d.tick(0.0, None, sent)
+    assert d.done and d.core.updates == 80 and sent.versions == [1, 2]  # the final one, at once
+    assert sent[-1].env_steps == TOTAL
+    assert d.heartbeat(0.0, 0).fields["learner/policy_age_updates"] == 79  # 2..80, by that bound
+    assert d.heartbeat(0.0, 0).fields["learner/policy_age_updates"] == 0
+
+
+def test_a_resumed_learner_republishes_at_once_and_counts_the_bound_from_there():
+    d = driver(config(publish_every_s=1.0))
+    feed(d, SEED + 10)
+    d.tick(0.0, None, Sent())
+    state = {"core": d.core.state_dict(), **d.state_dict(), "tracker": {"last": {}, "gaps": 0}}
+    clock = Clock(now=100.0)
+    twin = driver(config(publish_every_s=1.0), now=100.0, clock=clock)
+    twin.core.load_state_dict(state["core"])
+    twin.load_state_dict(state)
+    sent = Sent()
+    twin.start(sent)
+    assert sent.versions == [2]  # at once, whatever the bound
+    feed(twin, 10, start=SEED + 10)
+    clock.now = 100.5
+    twin.tick(100.5, None, sent)
+    assert sent.versions == [2]  # within the bound from the republication
+    feed(twin, 10, start=SEED + 20)
+    clock.now = 101.0
+    twin.tick(101.0, None, sent)
+    assert sent.versions == [2, 3]
+
+
+def test_nan_weights_are_never_published_and_the_next_update_tries_again():
+    clock = Clock()
+    d = driver(config(publish_every_s=1.0), clock=clock)
+    feed(d, SEED + 10)
+    sent = Sent()
+    d.tick(0.0, None, sent)
+    assert sent.versions == [1]
+    actor = d.core.agent.actor
+    healthy = {k: v.clone() for k, v in actor.state_dict().items()}
+    with torch.no_grad():
+        next(actor.parameters()).fill_(float("nan"))
+    clock.now = 1.0  # the bound passed: each update of this burst offers a NaN policy
+    feed(d, 10, start=SEED + 10)
+    d.tick(1.0, None, sent)
+    assert d.core.updates == 20 and sent.versions == [1]  # none sent, no version used
+    tried = d.core.nonfinite_policies
+    assert tried == 10
+    d.tick(1.0, None, sent)  # an idle tick: no update since, the same weights are not tried again
+    assert d.core.nonfinite_policies == tried
+    actor.load_state_dict(healthy)
+    feed(d, 10, start=SEED + 20)
+    d.tick(1.0, None, sent)  # no time passed, but none went out since 0.0: the next one goes
+    assert sent.versions == [1, 2] and all(np.isfinite(a).all() for a in sent[1].arrays.values())
+
+
+def test_serial_mode_publishes_by_count_alone_whatever_the_time_bound():
+    """runtime/serial.py asks the core's count rule, never the clock: one policy per update."""
+    cfg = config(publish_every_s=3600.0)
+    core = build.learner(cfg, SPEC)
+    for i, at in enumerate(range(0, SEED + 5, 10)):
+        core.observe(experience("a/0/0", at, 10, seed=at, actor_id="a", seq=i))
+    published = []
+    for _ in range(core.updates_owed()):
+        core.update()
+        if core.publish_due() and (weights := core.policy_weights()) is not None:
+            published.append(weights[1])
+    assert core.updates == 10 and published == list(range(1, 11))
