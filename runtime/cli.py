@@ -78,9 +78,23 @@ def run(
     http: str = HttpOpt,
     http_token: str = HttpTokenOpt,
     http_public: bool = HttpPublicOpt,
+    wandb: bool = typer.Option(
+        False, "--wandb", help="Also log every metrics record to Weights & Biases (files in RUN_DIR/wandb)."
+    ),
+    wandb_project: str = typer.Option("zenpref", help="The wandb project (with --wandb)."),
+    wandb_mode: str = typer.Option(
+        None,
+        help="online, or offline (no network; `wandb sync` later); implies --wandb. Default: WANDB_MODE, "
+        "else online.",
+    ),
 ) -> None:
     """Run an experiment: one process per role on this machine, over loopback Zenoh."""
     web = web_settings(http, http_token, http_public)
+    from zenpref.runtime.wandb_sink import WandbError, WandbSettings
+
+    if wandb_mode not in (None, "online", "offline", "disabled"):
+        fail(f"--wandb-mode is online, offline or disabled, not {wandb_mode}")
+    logged = WandbSettings(wandb_project, wandb_mode) if wandb or wandb_mode else None
     if oracle is not None:
         sets = [*sets, f"oracle.backend={oracle}"]
     if secure is not None:
@@ -125,7 +139,8 @@ def run(
             if serial:
                 from zenpref.runtime.serial import run_serial
 
-                result = run_serial(cfg, directory, progress=say, on_tick=bar.update if bar else None)
+                on_tick = bar.update if bar else None
+                result = run_serial(cfg, directory, progress=say, on_tick=on_tick, wandb_settings=logged)
             else:
                 from zenpref.runtime.launcher import launch
 
@@ -141,10 +156,11 @@ def run(
                     secure_dir=secure,
                     http=web,
                     status_lines=bar is None,
+                    wandb_settings=logged,
                 )
         if result.restarts:
             typer.echo(f"restarted roles: {result.restarts}")
-    except (FileExistsError, FileNotFoundError, ValueError) as err:
+    except (FileExistsError, FileNotFoundError, ValueError, WandbError) as err:
         fail(str(err))
     from zenpref.runtime.curves import plot_learning_curve
 

@@ -27,6 +27,7 @@ from zenpref.runtime.recorder import Recorder
 from zenpref.runtime.result import RunResult
 from zenpref.runtime.roles import role_process_main
 from zenpref.runtime.topology import RoleSpec, topology
+from zenpref.runtime.wandb_sink import WandbSettings, open_sink
 
 log = logging.getLogger("zenpref.launcher")
 
@@ -99,10 +100,12 @@ def launch(
     secure_dir: str | Path | None = None,
     http: WebSettings | None = None,
     status_lines: bool = True,
+    wandb_settings: WandbSettings | None = None,
 ) -> RunResult:
     """Run `cfg` in `run_dir` (new and empty; or, with `resume`, a killed run's directory,
     whose roles go on from their checkpoints). `status_lines`: say where the run stands every
-    2 s (off when a progress bar shows it through `on_tick`)."""
+    2 s (off when a progress bar shows it through `on_tick`). `wandb_settings`: also log every
+    metrics record to a wandb run."""
     run_dir = Path(run_dir)
     specs = topology(cfg, actors, http)
     secure = None if secure_dir is None else Secure(str(secure_dir), "router")
@@ -114,7 +117,7 @@ def launch(
     endpoint = listen or f"{'tls' if secure is not None else 'tcp'}/127.0.0.1:{free_port()}"
     result = RunResult(run_dir, endpoint=endpoint, resumed=resume)
     started = time.monotonic()
-    recorder = Recorder(run_dir)
+    recorder = Recorder(run_dir, open_sink(wandb_settings, cfg, run_dir, resume, say))
     # The launcher is a router, so that roles on other hosts reach every local role through it.
     router = BusSettings(mode="router", listen=(endpoint,), secure=secure)
     with Bus(router, cfg.name, "launcher", "launcher") as bus:

@@ -1,4 +1,5 @@
-"""The run directory's metrics: every record from the bus into metrics.jsonl and TensorBoard."""
+"""The run directory's metrics: every record from the bus into metrics.jsonl and TensorBoard
+(and, with `run --wandb`, a wandb run)."""
 
 from __future__ import annotations
 
@@ -7,19 +8,23 @@ from pathlib import Path
 from typing import Any
 
 from zenpref.common.metrics import MetricsFile
+from zenpref.runtime.wandb_sink import WandbSink
 
 log = logging.getLogger("zenpref.recorder")
 
 
 class Recorder:
-    def __init__(self, run_dir: Path) -> None:
+    def __init__(self, run_dir: Path, sink: WandbSink | None = None) -> None:
         self.file = MetricsFile(run_dir / "metrics.jsonl")
+        self.sink = sink
         self.latest: dict[str, dict[str, Any]] = {}  # by role instance
         self.evals: list[dict[str, Any]] = []
         self._tb = _tensorboard(run_dir / "tensorboard")
 
     def add(self, rec: dict[str, Any]) -> None:
         self.file.write(rec)
+        if self.sink is not None:
+            self.sink.write(rec)
         instance = str(rec.get("instance", rec["role"]))
         self.latest.setdefault(instance, {}).update(rec)
         if rec.get("eval/true_return") is not None:
@@ -35,6 +40,8 @@ class Recorder:
 
     def close(self) -> None:
         self.file.close()
+        if self.sink is not None:
+            self.sink.close()
         if self._tb is not None:
             self._tb.close()
 

@@ -29,6 +29,7 @@ from zenpref.reward_service.driver import RewardDriver
 from zenpref.runtime import build
 from zenpref.runtime import video as videos
 from zenpref.runtime.result import RunResult
+from zenpref.runtime.wandb_sink import MetricsTee, WandbSettings, WandbSink, open_sink
 
 LEARNER_LOG_EVERY = 1000
 TICK_EVERY = 100  # env steps between progress updates
@@ -64,6 +65,7 @@ class SerialRun:
         run_dir: Path,
         say: Callable[[str], None],
         on_tick: Callable[[RunResult], None] | None = None,
+        sink: WandbSink | None = None,
     ) -> None:
         self.cfg, self.say, self.on_tick = cfg, say, on_tick
         recording = cfg.schedule.video_every > 0
@@ -79,7 +81,7 @@ class SerialRun:
             self.oracle = build.oracle(cfg, spec.max_episode_steps, run_dir)
         self.answered: OrderedDict = OrderedDict()
         self.checkpoints = Checkpointer(run_dir, "reward", cfg.to_json())
-        self.metrics = MetricsFile(run_dir / "metrics.jsonl")
+        self.metrics = MetricsTee(MetricsFile(run_dir / "metrics.jsonl"), sink)
         self.result = RunResult(run_dir)
         self.next_eval = cfg.schedule.eval_every
 
@@ -187,10 +189,20 @@ def run_serial(
     run_dir: str | Path,
     progress: Callable[[str], None] | None = None,
     on_tick: Callable[[RunResult], None] | None = None,
+    wandb_settings: WandbSettings | None = None,
 ) -> RunResult:
+    """`wandb_settings`: also log every metrics record to a wandb run (`run --wandb`)."""
     run_dir = prepare(cfg, run_dir)
     torch.set_num_threads(cfg.threads or os.cpu_count() or 1)
     started = time.time()
-    result = SerialRun(cfg, run_dir, progress or (lambda _msg: None), on_tick).run()
+    say = progress or (lambda _msg: None)
+    sink = open_sink(wandb_settings, cfg, run_dir, False, say)
+    try:
+        serial = SerialRun(cfg, run_dir, say, on_tick, sink)
+    except BaseException:
+        if sink is not None:  # SerialRun.close() would have; it never got it
+            sink.close()
+        raise
+    result = serial.run()
     result.wall_s = time.time() - started
     return result
