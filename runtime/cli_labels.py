@@ -28,11 +28,27 @@ def export_labels(
     episodes: bool = typer.Option(
         True, help="Also write the bank's episodes (the triplet and action-distance losses' data)."
     ),
+    episodes_minari: str = typer.Option(
+        None,
+        "--episodes-minari",
+        help="Also write the bank's episodes as a local Minari dataset of this id ((namespace/)name-vN), "
+        "rewarded by the learned reward (not the task's).",
+    ),
+    minari_root: Path = typer.Option(
+        None, help="Where Minari datasets live (default: MINARI_DATASETS_PATH, else ~/.minari/datasets)."
+    ),
 ) -> None:
     """Write a run's preference pairs, votes, rounds and (by default) the bank's episodes."""
     from zenpref.reward_service.dataset import DatasetError, write
     from zenpref.reward_service.dataset_run import from_run
 
+    if episodes_minari is not None:
+        from zenpref.runtime.minari_export import MinariExportError, check_free
+
+        try:  # a taken or malformed name is refused before anything is written
+            check_free(episodes_minari, minari_root)
+        except MinariExportError as err:
+            fail(str(err))
     try:
         data = from_run(run_dir, episodes=episodes)
         write(file, data)
@@ -41,6 +57,23 @@ def export_labels(
     typer.echo(f"wrote {file}: {_summary(data)}, {file.stat().st_size:,} bytes")
     if episodes and data.episodes is None:
         typer.echo(f"(no episodes: {run_dir} has no reward checkpoint holding a bank)")
+    if episodes_minari is not None:
+        _export_minari(run_dir, episodes_minari, minari_root)
+
+
+def _export_minari(run_dir: Path, name: str, root: Path | None) -> None:
+    from zenpref.common.export import ExportError
+    from zenpref.runtime.minari_export import MinariExportError, write_minari
+
+    try:
+        done = write_minari(run_dir, name, root)
+    except (MinariExportError, ExportError, OSError) as err:
+        fail(str(err))
+    short = f"; {done.short} without their last step (not in the replay)" if done.short else ""
+    typer.echo(
+        f"wrote Minari dataset {done.name} ({done.path}): {done.episodes} episodes, {done.steps:,} steps, "
+        f"rewards from reward model v{done.reward_version}{short}"
+    )
 
 
 @labels_app.command("import")
