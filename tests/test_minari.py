@@ -119,3 +119,29 @@ def test_a_taken_or_malformed_name_is_refused_before_anything_is_written(run_dir
         assert code == 2 and says in out, out
         assert not (tmp_path / "b.h5").exists()
     assert (root / NAME / "data" / "main_data.hdf5").read_bytes() == before
+
+
+def test_an_episodes_ending_is_the_replay_row_of_its_last_step():
+    from zenpref.common.reward_model import RewardEnsemble
+    from zenpref.reward_service.bank import Episode
+    from zenpref.runtime.minari_export import endings, episode_buffer
+
+    rng = np.random.default_rng(0)
+    sa = rng.normal(size=(4, 5, 3)).astype(np.float32)  # 4 episodes of 5 steps, obs 2 + action 1
+    episodes = [Episode(f"a/0/0/{k}", sa[k]) for k in range(4)]
+    rows = np.concatenate([sa[0], sa[1], sa[2], sa[2][-1:]])  # episode 3 absent; 2's last step twice
+    buffer = {"obs": rows[:, :2], "action": rows[:, 2:], "next_obs": rng.normal(size=(len(rows), 2))}
+    buffer["next_obs"] = buffer["next_obs"].astype(np.float32)
+    buffer["not_done"] = np.ones((len(rows), 1), np.float32)
+    buffer["not_done"][9] = 0.0  # episode 1 ended in a terminal state
+    found = endings(episodes, 2, buffer)
+    assert not found[0].terminated and np.array_equal(found[0].final_obs, buffer["next_obs"][4])
+    assert found[1].terminated and np.array_equal(found[1].final_obs, buffer["next_obs"][9])
+    assert found[2] is None  # two rows with that step disagree: no guess
+    assert found[3] is None and endings(episodes, 2, None) == [None] * 4
+
+    model = RewardEnsemble(2, 1, 3, 8, 2)
+    terminal = episode_buffer(1, episodes[1], found[1], 2, model)
+    assert terminal.terminations[-1] and not terminal.truncations.any() and len(terminal.rewards) == 5
+    short = episode_buffer(3, episodes[3], None, 2, model)
+    assert short.observations.shape == (5, 2) and short.actions.shape == (4, 1) and short.truncations[-1]
