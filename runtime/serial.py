@@ -138,6 +138,8 @@ class SerialRun:
         learner = self.learner
         for _ in range(learner.updates_owed()):
             update_metrics = learner.update()
+            # By update count only (learner.publish_every_s is the distributed driver's): a time
+            # bound would make the actor's policy, and so the run, depend on the machine's speed.
             if learner.publish_due() and (weights := learner.policy_weights()) is not None:
                 self.actor.set_policy(*weights)
             if learner.updates % LEARNER_LOG_EVERY == 0:
