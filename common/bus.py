@@ -19,7 +19,7 @@ import zenoh
 
 from zenpref.common import wire
 from zenpref.common.metrics import record
-from zenpref.common.zenoh_config import BusSettings, zenoh_config
+from zenpref.common.zenoh_config import BusSettings, open_session
 
 T = TypeVar("T")
 log = logging.getLogger("zenpref.bus")
@@ -218,7 +218,7 @@ class Bus:
         self.keys = wire.Keys(run)
         self.role, self.instance = role, instance
         self.rejections = Rejections()
-        self.session = zenoh.open(zenoh_config(settings))
+        self.session = open_session(settings)
         self._closables: list[Any] = []
         self._token: Any = None
         self._metrics_pub = self.session.declare_publisher(

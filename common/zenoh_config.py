@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import json
+import logging
 import socket
+import time
 from dataclasses import dataclass
 
 import zenoh
@@ -12,6 +14,8 @@ from zenpref.common.security import Secure, zenoh_settings
 
 MODES = ("peer", "client", "router")
 BLOCK_WAIT_BEFORE_CLOSE_US = 5_000_000
+CONNECT_WAIT_S = 60.0  # how long a client waits for the router or peer it connects to
+log = logging.getLogger("zenpref.bus")
 
 
 @dataclass(frozen=True)
@@ -66,6 +70,23 @@ def zenoh_config(settings: BusSettings) -> zenoh.Config:
         # peers told of each other by gossip can link directly without leaving the host.
         conf.insert_json5("listen/endpoints", json.dumps([f"{settings.scheme}/127.0.0.1:0"]))
     return conf
+
+
+def open_session(settings: BusSettings, wait_s: float = CONNECT_WAIT_S) -> zenoh.Session:
+    """A Zenoh session on `settings`. A client (unlike a peer, which keeps trying in the
+    background) fails at once when nothing listens at its endpoints yet: e.g. a remote actor
+    started while the run it joins is still starting. It is tried again for up to `wait_s`."""
+    deadline = time.monotonic() + wait_s
+    delay = 0.25
+    while True:
+        try:
+            return zenoh.open(zenoh_config(settings))
+        except zenoh.ZError as err:
+            if settings.mode != "client" or time.monotonic() + delay > deadline:
+                raise
+            log.info("waiting for %s: %s", ", ".join(settings.connect), str(err).split("!")[0])
+            time.sleep(delay)
+            delay = min(2 * delay, 2.0)
 
 
 def free_port(host: str = "127.0.0.1") -> int:

@@ -13,7 +13,7 @@ import zenoh
 from zenpref.common import wire
 from zenpref.common.config import ORACLE_BACKENDS, ConfigError, ExperimentConfig
 from zenpref.common.presets import load_config
-from zenpref.common.zenoh_config import BusSettings, zenoh_config
+from zenpref.common.zenoh_config import BusSettings, open_session, zenoh_config
 from zenpref.runtime.cli_common import (
     CONNECT_HELP,
     LISTEN_HELP,
@@ -47,7 +47,7 @@ def fetch_config(settings: BusSettings, run: str, wait_s: float = 30.0) -> Exper
     """The run's config, from the learner's queryable; retried while the learner comes up."""
     keys = wire.Keys(run)
     deadline = time.monotonic() + wait_s
-    with zenoh.open(zenoh_config(settings)) as session:
+    with open_session(settings, wait_s) as session:
         while time.monotonic() < deadline:
             for reply in session.get(keys.config, timeout=2.0):
                 if reply.ok is not None:

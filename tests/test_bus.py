@@ -6,6 +6,7 @@ import threading
 import time
 
 import numpy as np
+import pytest
 import zenoh
 
 from tests.helpers import chunk, experience
@@ -14,7 +15,7 @@ from zenpref.actors import service as actor_service
 from zenpref.common import wire
 from zenpref.common.bus import Bus
 from zenpref.common.presets import resolve
-from zenpref.common.zenoh_config import BusSettings, zenoh_config
+from zenpref.common.zenoh_config import BusSettings, free_port, open_session, zenoh_config
 
 
 def test_inbox_delivers_every_chunk_in_order_and_counts_malformed_ones():
@@ -177,3 +178,23 @@ def test_a_blocked_put_gives_up_well_inside_the_lease():
     wait_us = json.loads(conf.get_json(block))
     lease_ms = json.loads(conf.get_json("transport/link/tx/lease"))
     assert wait_us / 1000 <= lease_ms / 2, (wait_us, lease_ms)
+
+
+def test_a_client_started_before_its_peer_listens_waits_for_it_and_connects():
+    # A remote actor started while the run it joins is still coming up: its session opens
+    # once the run listens, instead of failing at once as a Zenoh client does.
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    opened: list = []
+    client = threading.Thread(
+        target=lambda: opened.append(open_session(BusSettings(mode="client", connect=(endpoint,)), wait_s=20))
+    )
+    client.start()
+    time.sleep(1.5)
+    assert client.is_alive() and not opened  # nothing listens yet: still trying
+    with zenoh.open(zenoh_config(BusSettings(listen=(endpoint,)))):
+        client.join(timeout=20)
+        assert opened, "the client never connected"
+        opened[0].close()
+    with pytest.raises(zenoh.ZError):  # nobody, past the wait: the error, not a hang
+        open_session(BusSettings(mode="client", connect=(endpoint,)), wait_s=0.5)
