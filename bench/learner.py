@@ -93,6 +93,12 @@ def sb3_peer(cfg: ExperimentConfig, obs_dim: int, act_dim: int, device: str):  #
     return lambda: model.train(gradient_steps=1, batch_size=sac.batch_size)
 
 
+def sizes(cfg: ExperimentConfig, obs_dim: int, act_dim: int) -> dict:
+    """The shapes a SAC update bench ran at (its JSON's `sizes`)."""
+    sac = cfg.learner.sac
+    return {"obs": obs_dim, "act": act_dim, "hidden": sac.hidden, "depth": sac.depth, "batch": sac.batch_size}
+
+
 def measure(
     cfg: ExperimentConfig,
     obs_dim: int,
@@ -104,17 +110,10 @@ def measure(
     with_peer: bool = True,
 ) -> dict:
     core = ours(cfg, obs_dim, act_dim, precision, device)
-    sac = cfg.learner.sac
     out = {
         "bench": "learner",
         "preset": cfg.preset,
-        "sizes": {
-            "obs": obs_dim,
-            "act": act_dim,
-            "hidden": sac.hidden,
-            "depth": sac.depth,
-            "batch": sac.batch_size,
-        },
+        "sizes": sizes(cfg, obs_dim, act_dim),
         "precision": precision,
         "device": device,
         "machine": machine(),

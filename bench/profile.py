@@ -15,7 +15,7 @@ import torch
 from torch.profiler import ProfilerActivity, profile
 
 from zenpref.bench.common import machine, median_ms
-from zenpref.bench.learner import ours
+from zenpref.bench.learner import ours, sizes
 from zenpref.common.config import ExperimentConfig
 
 TOP = 12
@@ -44,17 +44,10 @@ def profile_update(
     calls = sum(e.count for e in events)
     inside_us = sum(e.self_cpu_time_total for e in events)
     ranked = sorted(events, key=lambda e: e.self_cpu_time_total, reverse=True)[:TOP]
-    sac = cfg.learner.sac
     return {
         "bench": "profile",
         "preset": cfg.preset,
-        "sizes": {
-            "obs": obs_dim,
-            "act": act_dim,
-            "hidden": sac.hidden,
-            "depth": sac.depth,
-            "batch": sac.batch_size,
-        },
+        "sizes": sizes(cfg, obs_dim, act_dim),
         "precision": precision,
         "device": device,
         "machine": machine(),

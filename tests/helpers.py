@@ -51,3 +51,24 @@ def episode_chunks(episode_id: str, length: int, chunk_len: int, **kw) -> list[E
         n = min(chunk_len, length - start)
         out.append(experience(episode_id, start, n, end=start + n >= length, seed=i, **kw))
     return out
+
+
+# A run of a few hundred steps with one feedback round and one evaluation (the wandb and Minari tests).
+SHORT_RUN = [
+    "schedule.total_env_steps=800",
+    "schedule.seed_steps=200",
+    "schedule.unsup_steps=200",
+    "reward.num_interact=400",
+    "schedule.eval_every=800",
+]
+
+
+def zenpref_cli(*args: object) -> tuple[int, str]:
+    """`zenpref ARGS` in process: its exit code and output (a crash fails the test, not a code)."""
+    from typer.testing import CliRunner
+
+    from zenpref.runtime.cli import app
+
+    result = CliRunner().invoke(app, [str(a) for a in args])
+    assert result.exception is None or isinstance(result.exception, SystemExit), result.exception
+    return result.exit_code, result.output

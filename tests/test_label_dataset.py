@@ -9,24 +9,19 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
-from typer.testing import CliRunner
 
+from tests.helpers import zenpref_cli as zenpref
 from zenpref.common.checkpoint import checkpoint_path, fingerprint, load
 from zenpref.common.metrics import read_metrics
 from zenpref.common.presets import resolve
 from zenpref.common.types import Answer, Query, SegmentRef, Vote
 from zenpref.reward_service.label_store import LabelStore
-from zenpref.runtime.cli import app
 from zenpref.runtime.serial import run_serial
 
 # `reward fit` may fall this far below the run's own held-out accuracy (see the test).
 FIT_TOLERANCE = 0.1
 
 
-def zenpref(*args: str) -> tuple[int, str]:
-    result = CliRunner().invoke(app, [str(a) for a in args])
-    assert result.exception is None or isinstance(result.exception, SystemExit), result.exception
-    return result.exit_code, result.output
 
 
 @pytest.fixture(scope="module")

@@ -15,28 +15,15 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
-from typer.testing import CliRunner
 
 import zenpref
+from tests.helpers import SHORT_RUN, zenpref_cli
 from zenpref.common.presets import resolve
-from zenpref.runtime.cli import app
 from zenpref.runtime.models import export_run, read_checkpoint
 from zenpref.runtime.serial import run_serial
 
 NAME = "zenpref-test/pendulum-v0"
-SHORT = [
-    "schedule.total_env_steps=800",
-    "schedule.seed_steps=200",
-    "schedule.unsup_steps=200",
-    "reward.num_interact=400",
-    "schedule.eval_every=800",
-]
-
-
-def zenpref_cli(*args: object) -> tuple[int, str]:
-    result = CliRunner().invoke(app, [str(a) for a in args])
-    assert result.exception is None or isinstance(result.exception, SystemExit), result.exception
-    return result.exit_code, result.output
+SHORT = SHORT_RUN
 
 
 @pytest.fixture(scope="module")

@@ -17,6 +17,7 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
+from tests.helpers import SHORT_RUN
 from zenpref.common.metrics import read_metrics
 from zenpref.common.presets import resolve
 from zenpref.runtime.cli import app
@@ -24,13 +25,7 @@ from zenpref.runtime.launcher import launch
 from zenpref.runtime.wandb_sink import ID_FILE, WandbSettings, row
 
 ZENPREF = str(Path(sys.executable).parent / "zenpref")
-SHORT = [
-    "schedule.total_env_steps=800",
-    "schedule.seed_steps=200",
-    "schedule.unsup_steps=200",
-    "reward.num_interact=400",
-    "schedule.eval_every=800",
-]
+SHORT = SHORT_RUN
 
 
 def wandb_env(tmp_path: Path) -> dict[str, str]:
