@@ -24,7 +24,7 @@ def sac_ms(hidden: int, depth: int, batch: int, obs_dim: int, act_dim: int, prec
         resolve("quadruped-walk", "ours").learner.sac, hidden=hidden, depth=depth, batch_size=batch
     )
     agent = SACAgent(obs_dim, act_dim, cfg, torch.device("cpu"), precision)
-    b = TransitionBatch(
+    b = TransitionBatch.of(
         torch.randn(batch, obs_dim), torch.rand(batch, act_dim) * 2 - 1, torch.randn(batch, 1),
         torch.randn(batch, obs_dim), torch.ones(batch, 1),
     )  # fmt: skip

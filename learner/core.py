@@ -151,7 +151,7 @@ class LearnerCore:
             reward = self._state_entropy_reward(batch.obs)
         elif self.cfg.rune_beta0 > 0:  # RUNE: beta_t at this update's env step
             beta = rune.bonus_weight(self.env_steps, self.cfg.rune_beta0, self.cfg.rune_decay)
-            reward = batch.reward + beta * torch.from_numpy(self.buffer.bonus[idx]).to(self.device)
+            reward = batch.reward + beta * batch.bonus
         else:
             reward = batch.reward
         return sac_update(self.agent, batch, reward, step)

@@ -20,21 +20,45 @@ class TransitionBatch(NamedTuple):
     reward: torch.Tensor  # [B, 1]
     next_obs: torch.Tensor
     not_done: torch.Tensor  # [B, 1]: 0 only at a true termination (time limits bootstrap)
+    obs_action: torch.Tensor  # [B, obs + act]: the critic's input, a view where the buffer packs them
+    bonus: torch.Tensor  # [B, 1]: RUNE's disagreement (zeros for every other method)
+
+    @classmethod
+    def of(
+        cls, obs: torch.Tensor, action: torch.Tensor, reward: torch.Tensor, next_obs: torch.Tensor,
+        not_done: torch.Tensor,
+    ) -> TransitionBatch:  # fmt: skip
+        """A batch from separate tensors (tests, benches); the buffer's own come from one gather."""
+        obs_action = torch.cat([obs, action], dim=-1)
+        return cls(obs, action, reward, next_obs, not_done, obs_action, torch.zeros_like(reward))
 
 
 class ReplayBuffer:
     """A ring of transitions. Every row records the policy version that acted and the
     reward-model version that labelled it; rewards are rewritten by `relabel`. `bonus` holds
-    RUNE's per-row disagreement beside the reward (zero for every other method)."""
+    RUNE's per-row disagreement beside the reward (zero for every other method).
+
+    The float columns of a row lie side by side in one array, obs and action first, so a batch
+    is one gather (not one per column) and the critic's input `[obs, action]` is a view of it
+    rather than a concatenation; `obs`, `action`, ... are views of their columns.
+    """
 
     def __init__(self, capacity: int, obs_dim: int, act_dim: int) -> None:
         self.capacity = capacity
-        self.obs = np.zeros((capacity, obs_dim), np.float32)
-        self.next_obs = np.zeros((capacity, obs_dim), np.float32)
-        self.action = np.zeros((capacity, act_dim), np.float32)
-        self.reward = np.zeros((capacity, 1), np.float32)
-        self.bonus = np.zeros((capacity, 1), np.float32)
-        self.not_done = np.zeros((capacity, 1), np.float32)
+        widths = {
+            "obs": obs_dim, "action": act_dim, "next_obs": obs_dim, "reward": 1, "bonus": 1, "not_done": 1,
+        }  # fmt: skip
+        self.columns: dict[str, slice] = {}
+        start = 0
+        for name, width in widths.items():
+            self.columns[name] = slice(start, start + width)
+            start += width
+        self.columns["obs_action"] = slice(0, obs_dim + act_dim)
+        self.rows = np.zeros((capacity, start), np.float32)
+        self.rows_t = torch.from_numpy(self.rows)  # the same memory, for torch's gather
+        self.obs, self.action, self.next_obs, self.reward, self.bonus, self.not_done = (
+            self.rows[:, self.columns[name]] for name in widths
+        )
         self.policy_version = np.zeros(capacity, np.int64)
         self.reward_version = np.full(capacity, REWARD_VERSION_NONE, np.int64)
         self.index = 0
@@ -80,12 +104,9 @@ class ReplayBuffer:
         return np.concatenate([uniform, newest])
 
     def batch(self, idx: np.ndarray, device: torch.device) -> TransitionBatch:
-        def t(a: np.ndarray) -> torch.Tensor:
-            return torch.from_numpy(a[idx]).to(device, non_blocking=True)
-
-        return TransitionBatch(
-            t(self.obs), t(self.action), t(self.reward), t(self.next_obs), t(self.not_done)
-        )
+        """The rows `idx` in one gather (and one transfer to `device`), split into column views."""
+        rows = self.rows_t.index_select(0, torch.from_numpy(idx)).to(device, non_blocking=True)
+        return TransitionBatch(**{name: rows[:, cols] for name, cols in self.columns.items()})
 
     def relabel(self, reward_fn: RewardFn, version: int, chunk: int) -> int:
         """Rewrite every row's reward with `reward_fn(obs, action)`, which gives the rewards or

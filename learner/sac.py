@@ -109,7 +109,7 @@ def sac_update(
         target_q = agent.critic_target(_sa(batch.next_obs, next_action)).min(dim=0).values.float()
     target_q = reward + batch.not_done * cfg.discount * (target_q - alpha * next_log_prob.float())
     with mixed:
-        q = agent.critic(_sa(batch.obs, batch.action)).float()  # [2, B, 1]
+        q = agent.critic(batch.obs_action).float()  # [2, B, 1]
     critic_loss = (q - target_q).pow(2).mean(dim=(1, 2)).sum()  # MSE per head, summed
     if not torch.isfinite(critic_loss):
         # A NaN reward or a diverged critic: skip the whole step rather than poison the weights.
@@ -136,12 +136,13 @@ def sac_update(
         if not torch.isfinite(actor_loss):
             agent.skipped_nonfinite += 1
             return metrics | {"learner/skipped_nonfinite": float(agent.skipped_nonfinite)}
-        agent.actor_opt.zero_grad(set_to_none=True)
-        actor_loss.backward()
-        agent.actor_opt.step()
         alpha_loss = (agent.alpha * (-log_prob - agent.target_entropy).detach()).mean()
+        # One backward for both: the actor loss holds alpha detached and the temperature loss
+        # log_prob detached, so each parameter gets exactly its own loss's gradient.
+        agent.actor_opt.zero_grad(set_to_none=True)
         agent.alpha_opt.zero_grad(set_to_none=True)
-        alpha_loss.backward()
+        (actor_loss + alpha_loss).backward()
+        agent.actor_opt.step()
         agent.alpha_opt.step()
         metrics.update(
             {

@@ -46,7 +46,7 @@ def test_ensemble_mlp_equals_separate_mlps_with_the_same_weights():
 
 def batch(n=64, obs=3, act=2):
     g = torch.Generator().manual_seed(1)
-    return TransitionBatch(
+    return TransitionBatch.of(
         torch.randn(n, obs, generator=g),
         torch.rand(n, act, generator=g) * 2 - 1,
         torch.randn(n, 1, generator=g),
