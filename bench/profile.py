@@ -10,6 +10,7 @@ so the "inside operators" share is not double-counted.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 
 import torch
 from torch.profiler import ProfilerActivity, profile
@@ -21,6 +22,9 @@ from zenpref.common.config import ExperimentConfig
 TOP = 12
 
 
+GEMMS = ("aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm")
+
+
 def profile_update(
     cfg: ExperimentConfig,
     obs_dim: int,
@@ -29,22 +33,12 @@ def profile_update(
     device: str = "cpu",
     updates: int = 20,
     warmup: int = 5,
+    with_peer: bool = False,
 ) -> dict:
+    """`with_peer`: profile SB3's `train()` step at the same sizes too, and give the ratio that
+    an update with nothing but its GEMMs would reach against it (the eager floor's ratio)."""
     core = ours(cfg, obs_dim, act_dim, precision, device)
-    unprofiled_ms = median_ms(core.update, updates, repeats=3, warmup=warmup)
-    activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device == "cuda" else [])
-    with profile(activities=activities) as prof:
-        started = time.perf_counter()
-        for _ in range(updates):
-            core.update()
-        if device == "cuda":
-            torch.cuda.synchronize()
-        wall_us = (time.perf_counter() - started) * 1e6
-    events = [e for e in prof.key_averages() if e.key.startswith("aten::")]
-    calls = sum(e.count for e in events)
-    inside_us = sum(e.self_cpu_time_total for e in events)
-    ranked = sorted(events, key=lambda e: e.self_cpu_time_total, reverse=True)[:TOP]
-    return {
+    out = {
         "bench": "profile",
         "preset": cfg.preset,
         "sizes": sizes(cfg, obs_dim, act_dim),
@@ -52,6 +46,33 @@ def profile_update(
         "device": device,
         "machine": machine(),
         "updates": updates,
+    } | profile_step(core.update, updates, warmup, device)
+    if with_peer:
+        from zenpref.bench.learner import sb3_peer
+
+        peer = profile_step(sb3_peer(cfg, obs_dim, act_dim, device), updates, warmup, device)
+        out["peer"] = {"name": "stable-baselines3 SAC.train()"} | peer
+        out["speedup_vs_peer"] = round(peer["ms_per_update"] / out["ms_per_update"], 2)
+        out["speedup_vs_peer_if_only_gemms"] = round(peer["ms_per_update"] / out["ms_in_gemms_per_update"], 2)
+    return out
+
+
+def profile_step(step: Callable[[], object], updates: int, warmup: int, device: str) -> dict:
+    unprofiled_ms = median_ms(step, updates, repeats=3, warmup=warmup)
+    activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device == "cuda" else [])
+    with profile(activities=activities) as prof:
+        started = time.perf_counter()
+        for _ in range(updates):
+            step()
+        if device == "cuda":
+            torch.cuda.synchronize()
+        wall_us = (time.perf_counter() - started) * 1e6
+    events = [e for e in prof.key_averages() if e.key.startswith("aten::")]
+    calls = sum(e.count for e in events)
+    inside_us = sum(e.self_cpu_time_total for e in events)
+    gemm_us = sum(e.self_cpu_time_total for e in events if e.key in GEMMS)
+    ranked = sorted(events, key=lambda e: e.self_cpu_time_total, reverse=True)[:TOP]
+    return {
         # The profiler adds its own cost per operator: the update's time without it is the
         # reference, and the share outside operators is taken against it.
         "ms_per_update": round(unprofiled_ms, 3),
@@ -59,6 +80,7 @@ def profile_update(
         "aten_calls_per_update": round(calls / updates, 1),
         "ms_inside_aten_per_update": round(inside_us / updates / 1000, 3),
         "share_outside_aten": round(max(0.0, 1 - inside_us / updates / 1000 / unprofiled_ms), 3),
+        "ms_in_gemms_per_update": round(gemm_us / updates / 1000, 3),
         "top_ops": [
             {
                 "op": e.key,

@@ -112,6 +112,7 @@ def profile(
     device: str = typer.Option("cpu", help="cpu or cuda."),
     threads: int = ThreadsOpt,
     updates: int = typer.Option(20, help="SAC updates under the profiler."),
+    peer: bool = typer.Option(False, "--peer", help="Profile SB3's SAC step too (the GEMM floor's ratio)."),
     json_out: bool = JsonOpt,
 ) -> None:
     """Where a SAC update's time goes: operators per update, time inside them, the top ones."""
@@ -121,7 +122,7 @@ def profile(
 
     torch.set_num_threads(threads)
     cfg, obs_dim, act_dim = _spec(preset)
-    _emit(profile_update(cfg, obs_dim, act_dim, precision, device, updates=updates), json_out)
+    _emit(profile_update(cfg, obs_dim, act_dim, precision, device, updates=updates, with_peer=peer), json_out)
 
 
 @bench_app.command("reward")
@@ -248,6 +249,27 @@ def e2e(
         typer.echo(json.dumps(result, indent=2))
         return
     print_rows(result["runs"], False)
+    typer.echo(json.dumps(result["summary"], indent=2))
+
+
+@bench_app.command("default-job")
+def default_job(
+    seeds: int = typer.Option(3, min=1, help="Seeds 1..N."),
+    ref: str = typer.Option(None, help="Also run this git revision (e.g. a2dc5e6), alternating."),
+    sets: list[str] = typer.Option([], "--set", help="Config overrides for both, SECTION.FIELD=VALUE."),
+    json_out: bool = JsonOpt,
+) -> None:
+    """`zenpref run` as a new user types it: wall time, final return and where the time went."""
+    from pathlib import Path
+
+    from zenpref.bench.default_job import measure
+
+    repo = Path(__file__).resolve().parents[1]
+    result = measure(repo, tuple(range(1, seeds + 1)), ref, tuple(sets))
+    if json_out:
+        typer.echo(json.dumps(result, indent=2))
+        return
+    print_rows([r | {"code": name} for name, rows in result["runs"].items() for r in rows], False)
     typer.echo(json.dumps(result["summary"], indent=2))
 
 

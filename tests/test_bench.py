@@ -2,10 +2,14 @@
 for assertions: nothing here checks a speed)."""
 
 import dataclasses
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 
-from zenpref.bench import actor, clips, learner, profile, reward, transport
+from tests.helpers import SHORT_RUN
+from zenpref.bench import actor, clips, default_job, learner, profile, reward, transport
 from zenpref.common.policy import SquashedGaussianActor
 from zenpref.common.presets import resolve
 from zenpref.common.weights import module_arrays
@@ -22,8 +26,12 @@ def test_learner_bench_measures_ours_and_stable_baselines3():
 
 
 def test_profile_bench_splits_an_update_into_operators_and_the_rest():
-    out = profile.profile_update(TINY, 3, 1, updates=2, warmup=1)
+    out = profile.profile_update(TINY, 3, 1, updates=2, warmup=1, with_peer=True)
     assert out["aten_calls_per_update"] > 10 and 0 <= out["share_outside_aten"] <= 1
+    assert 0 < out["ms_in_gemms_per_update"] <= out["ms_inside_aten_per_update"]
+    assert out["peer"]["aten_calls_per_update"] > 10
+    floor = out["peer"]["ms_per_update"] / out["ms_in_gemms_per_update"]
+    assert out["speedup_vs_peer_if_only_gemms"] == pytest.approx(floor, rel=0.02)
     top = out["top_ops"]
     assert top and all(op["op"].startswith("aten::") for op in top)
     assert [op["ms_per_update"] for op in top] == sorted((op["ms_per_update"] for op in top), reverse=True)
@@ -62,3 +70,28 @@ def test_clips_bench_renders_in_a_child_process_and_reports_each_part():
     assert "error" not in row, row
     assert row["gl"] in ("egl", "osmesa") and row["size"] == "64x48" and row["sheet_kb"] > 0
     assert row["render_ms_per_frame"] > 0 and row["query_ready_s"] > 0
+
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_a_revision_imports_from_its_own_tree_under_the_zenpref_name(tmp_path):
+    tree = tmp_path / "tree"
+    subprocess.run(["git", "-C", str(REPO), "worktree", "add", "--detach", str(tree), "HEAD"], check=True)
+    try:
+        path = default_job.package_dir(tree, tmp_path / "pkg")
+        code = "import zenpref, zenpref.learner.core as c; print(c.__file__); print(zenpref.load_policy)"
+        env = {"PYTHONPATH": str(path), "PATH": "/usr/bin:/bin"}
+        done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+        assert done.returncode == 0, done.stderr
+        assert Path(done.stdout.splitlines()[0]).resolve().is_relative_to(tree.resolve())
+    finally:
+        subprocess.run(["git", "-C", str(REPO), "worktree", "remove", "--force", str(tree)], check=True)
+
+
+def test_default_job_bench_times_a_run_and_reads_where_its_time_went():
+    out = default_job.measure(REPO, (1,), sets=tuple(SHORT_RUN))  # a revision's import: the test above
+    (run,) = out["runs"]["current"]
+    assert run["wall_s"] > run["start_up_s"] > 0
+    assert run["env_steps"] == 800 and run["final_return"] is not None and run["learner_updates"] > 0
+    assert out["summary"]["current"]["finished"] == 1 and "wall_ratio_current_over_ref" not in out["summary"]
