@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import typer
 
@@ -131,6 +132,11 @@ def reward(
     precision: str = PrecisionOpt,
     threads: int = ThreadsOpt,
     relabel_rows: int = typer.Option(1_000_000, help="Rows of the buffer to relabel."),
+    bpref: Path = typer.Option(
+        None,
+        "--bpref",
+        help="A checkout of rll-research/BPref: also time its own train_reward (calibration).",
+    ),
     json_out: bool = JsonOpt,
 ) -> None:
     """Ensemble training steps (CE only, all losses) and relabel rows/s vs a per-member loop."""
@@ -140,7 +146,9 @@ def reward(
 
     torch.set_num_threads(threads)
     cfg, obs_dim, act_dim = _spec(preset)
-    _emit(measure(cfg.reward, obs_dim, act_dim, precision, relabel_rows=relabel_rows), json_out)
+    _emit(
+        measure(cfg.reward, obs_dim, act_dim, precision, relabel_rows=relabel_rows, bpref_dir=bpref), json_out
+    )
 
 
 @bench_app.command("actor")
@@ -260,8 +268,6 @@ def default_job(
     json_out: bool = JsonOpt,
 ) -> None:
     """`zenpref run` as a new user types it: wall time, final return and where the time went."""
-    from pathlib import Path
-
     from zenpref.bench.default_job import measure
 
     repo = Path(__file__).resolve().parents[1]
