@@ -12,9 +12,9 @@ from zenpref.bench.common import RunSerial
 from zenpref.common.presets import resolve
 
 
-def _one(run_serial: RunSerial, job: tuple[str, str, int, str]) -> dict:
-    preset, method, seed, precision = job
-    sets = [f"{role}.precision={precision}" for role in ("learner", "reward", "actor")]
+def _one(run_serial: RunSerial, job: tuple[str, str, int, str, tuple[str, ...]]) -> dict:
+    preset, method, seed, precision, overrides = job
+    sets = [*overrides] + [f"{role}.precision={precision}" for role in ("learner", "reward", "actor")]
     cfg = resolve(preset, method, sets, seed=seed)
     with tempfile.TemporaryDirectory(prefix="zenpref-precision-") as tmp:
         result = run_serial(cfg, f"{tmp}/run")
@@ -28,9 +28,16 @@ def _one(run_serial: RunSerial, job: tuple[str, str, int, str]) -> dict:
 
 
 def measure(
-    run_serial: RunSerial, preset: str = "pendulum", method: str = "ours", seeds: int = 3, parallel: int = 2
+    run_serial: RunSerial,
+    preset: str = "pendulum",
+    method: str = "ours",
+    seeds: int = 3,
+    parallel: int = 2,
+    overrides: tuple[str, ...] = (),
 ) -> dict:
-    jobs = [(preset, method, seed, p) for seed in range(1, seeds + 1) for p in ("fp32", "bf16")]
+    """`overrides` (`--set`) reach any task, e.g. the CPU study's dm_control one:
+    `--preset smoke --set env.task=dmc:cartpole-swingup --set schedule.total_env_steps=40000`."""
+    jobs = [(preset, method, seed, p, overrides) for seed in range(1, seeds + 1) for p in ("fp32", "bf16")]
     with ProcessPoolExecutor(parallel) as pool:  # run_serial is a module-level function: it pickles
         runs = list(pool.map(partial(_one, run_serial), jobs))
     summary = {}
@@ -48,6 +55,7 @@ def measure(
         "bench": "precision",
         "preset": preset,
         "method": method,
+        "overrides": list(overrides),
         "runs": runs,
         "summary": summary,
     }

@@ -205,13 +205,14 @@ def precision_(
     preset: str = typer.Option("pendulum", help=f"Preset: {', '.join(PRESETS)}."),
     method: str = typer.Option("ours"),
     seeds: int = typer.Option(3, min=1),
+    sets: list[str] = typer.Option([], "--set", help="Config overrides, e.g. env.task=dmc:cartpole-swingup."),
     json_out: bool = JsonOpt,
 ) -> None:
     """Learning curves with fp32 and with bf16 on the same preset and seeds (serial runs)."""
     from zenpref.bench.precision import measure
     from zenpref.runtime.serial import run_serial
 
-    _emit(measure(run_serial, preset, method, seeds), json_out)
+    _emit(measure(run_serial, preset, method, seeds, overrides=tuple(sets)), json_out)
 
 
 @bench_app.command("recovery")
