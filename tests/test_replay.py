@@ -38,3 +38,18 @@ def test_sampled_batch_has_the_stored_transitions():
     assert np.allclose(batch.obs.numpy(), exp.obs[idx])
     assert np.allclose(batch.next_obs.numpy(), exp.next_obs[idx])
     assert batch.reward[:, 0].tolist() == [0.0, 3.0, 7.0]
+    assert np.allclose(batch.action.numpy(), exp.action[idx])
+    # One gather gives every column: the critic's input is [obs, action], the bonus column RUNE's.
+    assert np.array_equal(batch.obs_action.numpy(), np.concatenate([exp.obs[idx], exp.action[idx]], 1))
+    assert (batch.bonus == 0).all() and (batch.not_done == 1).all()
+
+
+def test_writing_one_column_leaves_its_neighbours_in_the_packed_row_alone():
+    buf = ReplayBuffer(8, 3, 2)
+    exp = experience(length=4)
+    buf.add(exp, np.ones(4, np.float32), 1, bonus=np.full(4, 2.0, np.float32))
+    buf.relabel(lambda obs, act: np.full(len(obs), 9.0, np.float32), version=2, chunk=2)
+    assert np.array_equal(buf.obs[:4], exp.obs) and np.array_equal(buf.action[:4], exp.action)
+    assert np.array_equal(buf.next_obs[:4], exp.next_obs)
+    assert (buf.reward[:4] == 9.0).all() and (buf.bonus[:4] == 2.0).all() and (buf.not_done[:4] == 1).all()
+    assert (buf.rows[4:] == 0).all()
