@@ -75,18 +75,13 @@ def test_clips_bench_renders_in_a_child_process_and_reports_each_part():
 REPO = Path(__file__).resolve().parents[1]
 
 
-def test_a_revision_imports_from_its_own_tree_under_the_zenpref_name(tmp_path):
-    tree = tmp_path / "tree"
-    subprocess.run(["git", "-C", str(REPO), "worktree", "add", "--detach", str(tree), "HEAD"], check=True)
-    try:
-        path = default_job.package_dir(tree, tmp_path / "pkg")
+def test_a_revision_imports_from_its_own_tree_under_the_zenpref_name():
+    with default_job.revision(REPO, "HEAD") as (tree, path):
         code = "import zenpref, zenpref.learner.core as c; print(c.__file__); print(zenpref.load_policy)"
         env = {"PYTHONPATH": str(path), "PATH": "/usr/bin:/bin"}
         done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
         assert done.returncode == 0, done.stderr
         assert Path(done.stdout.splitlines()[0]).resolve().is_relative_to(tree.resolve())
-    finally:
-        subprocess.run(["git", "-C", str(REPO), "worktree", "remove", "--force", str(tree)], check=True)
 
 
 def test_default_job_bench_times_a_run_and_reads_where_its_time_went():
