@@ -36,11 +36,18 @@ def revision(repo: Path, ref: str) -> Iterator[tuple[Path, Path]]:
     """(worktree, PYTHONPATH entry) of `ref`, removed afterwards."""
     with tempfile.TemporaryDirectory(prefix="zenpref-ref-") as tmp:
         tree = Path(tmp) / "tree"
-        subprocess.run(["git", "-C", str(repo), "worktree", "add", "--detach", str(tree), ref], check=True)
+        # Its "HEAD is now at" line would land in `--json`'s stdout: git's chatter is dropped.
+        subprocess.run(
+            ["git", "-C", str(repo), "worktree", "add", "--detach", str(tree), ref],
+            check=True, stdout=subprocess.DEVNULL,
+        )  # fmt: skip
         try:
             yield tree, package_dir(tree, Path(tmp) / "pkg")
         finally:
-            subprocess.run(["git", "-C", str(repo), "worktree", "remove", "--force", str(tree)], check=False)
+            subprocess.run(
+                ["git", "-C", str(repo), "worktree", "remove", "--force", str(tree)],
+                check=False, stdout=subprocess.DEVNULL,
+            )  # fmt: skip
 
 
 def package_dir(tree: Path, into: Path) -> Path:

@@ -75,8 +75,10 @@ def test_clips_bench_renders_in_a_child_process_and_reports_each_part():
 REPO = Path(__file__).resolve().parents[1]
 
 
-def test_a_revision_imports_from_its_own_tree_under_the_zenpref_name():
+def test_a_revision_imports_from_its_own_tree_under_the_zenpref_name(capfd: pytest.CaptureFixture[str]):
     with default_job.revision(REPO, "HEAD") as (tree, path):
+        # Nothing of git's on stdout, where `bench default-job --ref R --json` prints its JSON.
+        assert capfd.readouterr().out == ""
         code = "import zenpref, zenpref.learner.core as c; print(c.__file__); print(zenpref.load_policy)"
         env = {"PYTHONPATH": str(path), "PATH": "/usr/bin:/bin"}
         done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
