@@ -22,7 +22,10 @@ log = logging.getLogger("zenpref.actor")
 LOST_AFTER_S = 5.0  # sent steps the learner has not counted after this long are presumed lost
 DONE_QUIET_S = 30.0  # a done learner's flow silent this long: the run is over, stop was missed
 NO_FLOW_WAIT_S = 0.01  # the learner is not up yet: nothing to pace against
-PACE_WAIT_S = 0.002  # held back: look again soon, so that the actor sends as soon as it may
+# Held back: wait for the next flow or policy, which can end the hold, at most this long. The
+# shell sleeps until one arrives (`Bus.arrivals`), so the actor still sends as soon as it may,
+# without waking 500 times a second to look (it did, with a 2 ms poll: ~10 % of a core).
+PACE_WAIT_S = 0.05
 
 
 @dataclass(frozen=True)
@@ -32,7 +35,10 @@ class Step:
 
 @dataclass(frozen=True)
 class Wait:
+    """Wait at most `seconds`; with `until_input`, until a new value arrives if that is sooner."""
+
     seconds: float
+    until_input: bool = False
 
 
 @dataclass(frozen=True)
@@ -103,7 +109,8 @@ class ActorDriver:
         self.sent_steps = 0  # env steps sent, counted from what the current learner had taken in
         self.chunks_sent = 0
         self.lost_steps = 0
-        self.waited_s = 0.0
+        self.waited_s = 0.0  # held back by the learner's flow, by the tick clock
+        self._held_at: float | None = None
         self._learner_incarnation: int | None = None
         self._last_received, self._last_progress = -1, now
         self._last_flow_at = now
@@ -125,6 +132,9 @@ class ActorDriver:
         and the policy version the core now holds."""
         if fresh is not None:
             self.flow, self._last_flow_at = fresh, now
+        if self._held_at is not None:  # held back since the last tick: that long was waited
+            self.waited_s += now - self._held_at
+            self._held_at = None
         flow = self.flow
         self._note_lag(now, policy_version)
         if flow is None:
@@ -145,8 +155,8 @@ class ActorDriver:
             video = video_due(self.schedule, step_mark)
             return Evaluate(step_mark, self.schedule.eval_episodes, flow.labels, flow.reward_version, video)
         if self._held_back(flow, policy_version):
-            self.waited_s += PACE_WAIT_S
-            return Wait(PACE_WAIT_S)
+            self._held_at = now
+            return Wait(PACE_WAIT_S, until_input=True)
         return Step()
 
     def _track_in_flight(self, now: float, flow: Flow, fresh: bool) -> None:

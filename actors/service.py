@@ -91,10 +91,13 @@ class _ActorShell(RoleShell):
         log.info("actor %s up: %s, %d envs", self.core.actor_id, self.core.spec.task, self.cfg.actor.envs)
 
     def turn(self) -> str:
+        seen = self.bus.arrivals.count  # before the polls: what comes after them ends a wait
         self._take_policy()
         match self.driver.tick(time.monotonic(), self.flow.poll(), self.core.policy_version):
             case Stop(reason):
                 return reason
+            case Wait(seconds, until_input=True):
+                self.bus.arrivals.wait(seen, seconds)
             case Wait(seconds):
                 time.sleep(seconds)
             case Evaluate() as due:

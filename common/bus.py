@@ -57,6 +57,29 @@ class Rejections:
             return out
 
 
+class Arrivals:
+    """A count of every value that reaches a role's subscriptions, so that a role with nothing
+    to do sleeps until something comes (or a timeout) instead of waking every few ms to look.
+
+    A waiter reads `count` before it polls its inputs and passes it to `wait`: a value that
+    arrives between the poll and the wait has moved the count, so the wait returns at once.
+    """
+
+    def __init__(self) -> None:
+        self._cond = threading.Condition()
+        self.count = 0
+
+    def mark(self) -> None:
+        with self._cond:
+            self.count += 1
+            self._cond.notify_all()
+
+    def wait(self, seen: int, timeout: float) -> bool:
+        """Block up to `timeout` until a value arrives after `seen` was read; True if one has."""
+        with self._cond:
+            return self._cond.wait_for(lambda: self.count != seen, timeout)
+
+
 class Inbox(Generic[T]):
     """A reliable subscription: FIFO channel -> pump thread (decode, validate) -> bounded queue.
 
@@ -72,8 +95,10 @@ class Inbox(Generic[T]):
         rejections: Rejections,
         capacity: int = 20_000,
         check: Callable[[T, str], None] | None = None,
+        arrivals: Arrivals | None = None,
     ) -> None:
         self.key, self.capacity = key, capacity
+        self._arrivals = arrivals
         self._check = check  # a check of the decoded item against its key (WireError: rejected)
         self.received = 0
         self._items: deque[T] = deque()
@@ -105,6 +130,8 @@ class Inbox(Generic[T]):
                     self._cond.wait(0.1)
                 self._items.append(item)
                 self._cond.notify_all()
+            if self._arrivals is not None:
+                self._arrivals.mark()
 
     def __len__(self) -> int:
         return len(self._items)
@@ -142,8 +169,10 @@ class Latest(Generic[T]):
         key: str,
         decode: Callable[[bytes], T],
         rejections: Rejections,
+        arrivals: Arrivals | None = None,
     ) -> None:
         self.key, self._session = key, session
+        self._arrivals = arrivals
         self._decode, self._rejections = decode, rejections
         self._lock = threading.Lock()
         self._slot: zenoh.Sample | None = None
@@ -157,6 +186,8 @@ class Latest(Generic[T]):
             if self._slot is not None:
                 self.superseded += 1
             self._slot = sample
+        if self._arrivals is not None:
+            self._arrivals.mark()
 
     def fetch(self, timeout: float = 1.0) -> T | None:
         """Ask the publisher's queryable for the current value (late joiners start here)."""
@@ -218,6 +249,7 @@ class Bus:
         self.keys = wire.Keys(run)
         self.role, self.instance = role, instance
         self.rejections = Rejections()
+        self.arrivals = Arrivals()  # of every inbox and latest value declared here
         self.session = open_session(settings)
         self._closables: list[Any] = []
         self._token: Any = None
@@ -259,7 +291,7 @@ class Bus:
         capacity: int = 20_000,
         check: Callable[[T, str], None] | None = None,
     ) -> Inbox[T]:
-        box = Inbox(self.session, key, decode, self.rejections, capacity, check)
+        box = Inbox(self.session, key, decode, self.rejections, capacity, check, self.arrivals)
         self._closables.append(box)
         return box
 
@@ -268,7 +300,7 @@ class Bus:
         return self.inbox(self.keys.traj_all, decode, check=wire.check_sender)
 
     def latest(self, key: str, decode: Callable[[bytes], T]) -> Latest[T]:
-        value = Latest(self.session, key, decode, self.rejections)
+        value = Latest(self.session, key, decode, self.rejections, self.arrivals)
         self._closables.append(value)
         self._latest.append(value)
         return value

@@ -23,6 +23,7 @@ from zenpref.common.config import ActorConfig, ScheduleConfig
 from zenpref.common.wire import Flow
 
 ME = "actor-0"
+HELD = Wait(PACE_WAIT_S, until_input=True)  # held back: until a flow or policy comes, at most PACE_WAIT_S
 SCHEDULE = ScheduleConfig(
     total_env_steps=3000, seed_steps=100, unsup_steps=0, eval_every=1000, eval_episodes=2
 )
@@ -51,20 +52,23 @@ def test_pacing_holds_the_actor_back_until_the_learner_catches_up():
     d.chunk_sent(50)
     assert d.in_flight == 50
     # The learner's count plus what is in flight reaches the allowance: wait.
-    assert d.tick(0.01, None, 0) == Wait(PACE_WAIT_S)
-    assert d.tick(0.02, flow(received=100, allowance=150, mine=0), 0) == Wait(PACE_WAIT_S)
-    assert d.waited_s == 2 * PACE_WAIT_S
+    assert d.tick(0.01, None, 0) == HELD
+    assert d.tick(0.025, flow(received=100, allowance=150, mine=0), 0) == HELD
+    assert d.waited_s == pytest.approx(0.015)  # by the clock, from the first held tick
     # The learner took the chunk in and updated: the allowance moved on.
     assert d.tick(0.03, flow(received=150, allowance=200, mine=50), 0) == Step()
     assert d.in_flight == 0
+    assert d.waited_s == pytest.approx(0.02)  # the hold ended at this tick; stepping is not waiting
+    assert d.tick(0.5, None, 0) == Step()
+    assert d.waited_s == pytest.approx(0.02)
 
 
 def test_a_done_learner_or_a_stale_policy_holds_the_actor_back():
     d = driver(max_policy_lag=2)
     assert d.tick(0.0, flow(policy_version=3), 1) == Step()  # 2 behind: within the lag
-    assert d.tick(0.1, flow(policy_version=4), 1) == Wait(PACE_WAIT_S)  # 3 behind
+    assert d.tick(0.1, flow(policy_version=4), 1) == HELD  # 3 behind
     assert d.tick(0.2, None, 2) == Step()  # newer weights came
-    assert d.tick(0.3, flow(done=True), 2) == Wait(PACE_WAIT_S)
+    assert d.tick(0.3, flow(done=True), 2) == HELD
     assert driver().tick(0.0, flow(policy_version=99), 0) == Step()  # lag 0: never waits for weights
 
 
@@ -72,9 +76,9 @@ def test_sent_steps_the_learner_never_counts_are_presumed_lost_and_the_actor_goe
     d = driver()
     assert d.tick(0.0, flow(received=0, allowance=100), 0) == Step()
     d.chunk_sent(100)
-    assert d.tick(1.0, flow(received=0, allowance=100), 0) == Wait(PACE_WAIT_S)
+    assert d.tick(1.0, flow(received=0, allowance=100), 0) == HELD
     # No flow at all (a partition): nothing is presumed, however long, the actor just waits.
-    assert d.tick(LOST_AFTER_S + 10, None, 0) == Wait(PACE_WAIT_S)
+    assert d.tick(LOST_AFTER_S + 10, None, 0) == HELD
     assert d.lost_steps == 0 and d.in_flight == 100
     # A fresh flow that still has not counted them, past LOST_AFTER_S: lost, and sending resumes.
     assert d.tick(LOST_AFTER_S + 11, flow(received=0, allowance=100), 0) == Step()
@@ -88,8 +92,8 @@ def test_steps_the_learner_is_still_counting_are_not_lost():
     d.chunk_sent(50)
     d.chunk_sent(50)
     # Progress on this actor's count restarts the clock: slow is not lost.
-    assert d.tick(4.0, flow(received=50, allowance=100, mine=50), 0) == Wait(PACE_WAIT_S)
-    assert d.tick(4.0 + LOST_AFTER_S - 1, flow(received=50, allowance=100, mine=50), 0) == Wait(PACE_WAIT_S)
+    assert d.tick(4.0, flow(received=50, allowance=100, mine=50), 0) == HELD
+    assert d.tick(4.0 + LOST_AFTER_S - 1, flow(received=50, allowance=100, mine=50), 0) == HELD
     assert d.lost_steps == 0 and d.in_flight == 50
 
 
@@ -97,7 +101,7 @@ def test_a_restarted_learner_takes_nothing_in_flight_from_before():
     d = driver()
     d.tick(0.0, flow(received=0, allowance=100, learner_incarnation=1), 0)
     d.chunk_sent(100)
-    assert d.tick(0.1, flow(received=0, allowance=100, learner_incarnation=1), 0) == Wait(PACE_WAIT_S)
+    assert d.tick(0.1, flow(received=0, allowance=100, learner_incarnation=1), 0) == HELD
     # Its checkpoint had 40 of this actor's steps; what it never took in is not in flight.
     assert d.tick(0.2, flow(received=40, allowance=100, mine=40, learner_incarnation=2), 0) == Step()
     assert d.in_flight == 0 and d.lost_steps == 0
@@ -118,21 +122,21 @@ def test_the_evaluator_evaluates_at_each_eval_step_once():
     assert d.tick(0.5, flow(received=3000, done=True), 0) == Evaluate(3000, 2, 0, 0)
     d.evaluated(3000)
     assert d.evals_done == [1000, 2000, 3000] and d.pending_evals == []
-    assert d.tick(0.6, None, 0) == Wait(PACE_WAIT_S)  # done: nothing left but to wait for the stop
+    assert d.tick(0.6, None, 0) == HELD  # done: nothing left but to wait for the stop
 
 
 def test_only_the_evaluator_evaluates():
     d = driver(evaluator=False)
     assert d.tick(0.0, flow(received=2000), 0) == Step()
-    assert d.tick(0.1, flow(received=3000, done=True), 0) == Wait(PACE_WAIT_S)
+    assert d.tick(0.1, flow(received=3000, done=True), 0) == HELD
 
 
 def test_an_actor_stops_once_a_done_learner_falls_silent():
     d = driver()
-    assert d.tick(0.0, flow(done=True), 0) == Wait(PACE_WAIT_S)
-    assert d.tick(DONE_QUIET_S - 1, None, 0) == Wait(PACE_WAIT_S)
-    assert d.tick(DONE_QUIET_S - 0.5, flow(done=True), 0) == Wait(PACE_WAIT_S)  # still publishing
-    assert d.tick(DONE_QUIET_S + 1, None, 0) == Wait(PACE_WAIT_S)  # quiet counts from the last flow
+    assert d.tick(0.0, flow(done=True), 0) == HELD
+    assert d.tick(DONE_QUIET_S - 1, None, 0) == HELD
+    assert d.tick(DONE_QUIET_S - 0.5, flow(done=True), 0) == HELD  # still publishing
+    assert d.tick(DONE_QUIET_S + 1, None, 0) == HELD  # quiet counts from the last flow
     stop = d.tick(2 * DONE_QUIET_S, None, 0)
     assert isinstance(stop, Stop) and "silent for 30s" in stop.reason
 
@@ -140,10 +144,10 @@ def test_an_actor_stops_once_a_done_learner_falls_silent():
 def test_a_silent_learner_that_is_not_done_or_an_eval_pending_never_stops_the_actor():
     running = driver()
     running.tick(0.0, flow(received=0, allowance=0), 0)
-    assert running.tick(10 * DONE_QUIET_S, None, 0) == Wait(PACE_WAIT_S)  # a partition, not the end
+    assert running.tick(10 * DONE_QUIET_S, None, 0) == HELD  # a partition, not the end
     evaluator = driver(evaluator=True)
     evaluator.tick(0.0, flow(received=500, done=True), 0)
-    assert evaluator.tick(10 * DONE_QUIET_S, None, 0) == Wait(PACE_WAIT_S)
+    assert evaluator.tick(10 * DONE_QUIET_S, None, 0) == HELD
 
 
 def test_the_quiet_limit_is_the_drivers_argument():

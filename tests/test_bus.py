@@ -1,5 +1,6 @@
 """The service shell on real Zenoh sessions: reliable inboxes, rejection, late joiners, control."""
 
+import dataclasses
 import json
 import os
 import threading
@@ -79,6 +80,35 @@ def test_a_late_joiner_gets_the_latest_weights_at_once():
             late.close()
     finally:
         server_bus.close()
+
+
+def test_a_waiting_role_wakes_when_a_value_arrives_and_not_before():
+    (learner, actor), _endpoint = listening_and_connected("arrivals")
+    try:
+        flow_out = learner.serve_latest(learner.keys.flow)
+        flow_in = actor.latest(actor.keys.flow, wire.decode_flow)
+        flow = wire.Flow(
+            received=0, allowance=100, updates=0, policy_version=0, reward_version=0, labels=0, done=False,
+            per_actor={},
+        )  # fmt: skip
+        assert flow_in.poll() is None
+        seen = actor.arrivals.count
+        assert actor.arrivals.wait(seen, 0.2) is False  # nothing came: the full timeout, then False
+
+        # A value published while the role waits ends its wait (the timeout is far longer).
+        threading.Timer(0.2, lambda: flow_out.put(wire.encode_flow(flow))).start()
+        assert actor.arrivals.wait(seen, 60.0) is True
+        assert flow_in.poll() == flow
+
+        # One that came after the role read the count, before it began to wait: no wait at all.
+        seen = actor.arrivals.count
+        flow_out.put(wire.encode_flow(dataclasses.replace(flow, allowance=200)))
+        wait_until(lambda: actor.arrivals.count != seen)
+        assert actor.arrivals.wait(seen, 60.0) is True
+        assert flow_in.poll().allowance == 200
+    finally:
+        actor.close()
+        learner.close()
 
 
 def test_stop_reaches_every_role_and_liveliness_tracks_them():
