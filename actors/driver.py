@@ -10,11 +10,11 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
-from typing import Any
 
 from zenpref.common.config import ActorConfig, ScheduleConfig
 from zenpref.common.flow import may_send
-from zenpref.common.shell import Report
+from zenpref.common.report import Report
+from zenpref.common.state import ActorState
 from zenpref.common.wire import Flow
 
 log = logging.getLogger("zenpref.actor")
@@ -247,26 +247,22 @@ class ActorDriver:
         }
         return Report(self.flow.received, self.flow.labels, fields)
 
-    def state_dict(self, counters: Counters) -> dict[str, Any]:
-        """The checkpoint: the core's counters and the evaluations done (keys as before)."""
-        return {
-            "env_steps": counters.env_steps,
-            "episodes_done": counters.episodes_done,
-            "evals_done": list(self.evals_done),
-        }
+    def state(self, counters: Counters) -> ActorState:
+        """The checkpoint: the core's counters and the evaluations done."""
+        return ActorState(counters.env_steps, counters.episodes_done, list(self.evals_done))
 
-    def load_state_dict(self, state: dict[str, Any]) -> Counters:
+    def resume(self, state: ActorState) -> Counters:
         """Resume: evaluations done are not run again; returns the counters the core goes on from.
 
         The episodes in progress are not kept (a restarted actor starts fresh ones, under a new
         incarnation, so no sequence number is reused); nor is what was in flight, which the
         learner's flow tells anew.
         """
-        done = set(state["evals_done"])
+        done = set(state.evals_done)
         schedule = eval_steps(self.schedule) if self.evaluator else []
         self.pending_evals = [s for s in schedule if s not in done]
         self.evals_done = [s for s in schedule if s in done]
-        counters = Counters(state["env_steps"], state["episodes_done"])
+        counters = Counters(state.env_steps, state.episodes_done)
         # The steps before the restart were not taken at this run's rate.
         self._rate_from = (counters.env_steps, self._rate_from[1])
         return counters

@@ -7,8 +7,8 @@ driver's (`actors/driver.py`), and the core is built by `runtime/build.py`.
 from __future__ import annotations
 
 import logging
-import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import torch
 
@@ -24,15 +24,18 @@ from zenpref.actors.driver import (
     Wait,
 )
 from zenpref.common import wire
-from zenpref.common.bus import Bus
 from zenpref.common.checkpoint import Checkpointer
 from zenpref.common.config import ExperimentConfig
 from zenpref.common.metrics import eval_fields
 from zenpref.common.shell import RoleShell
+from zenpref.common.state import ActorState, load_state
+from zenpref.common.transport import Transport
 from zenpref.common.weights import WeightsError
-from zenpref.common.zenoh_config import BusSettings
 from zenpref.runtime import build
 from zenpref.runtime import video as videos
+
+if TYPE_CHECKING:
+    from zenpref.common.bus_settings import BusSettings
 
 log = logging.getLogger("zenpref.actor")
 
@@ -45,31 +48,43 @@ def run_actor(
     threads: int = 1,
     run_dir: str | Path | None = None,
 ) -> None:
+    from zenpref.common.bus import Bus  # Zenoh: only in a process that serves on it
+
     torch.set_num_threads(threads)
+    with Bus(settings, cfg.name, "actor", actor_id) as bus:
+        shell = open_actor(cfg, bus, actor_id, evaluator, run_dir)
+        try:
+            ended = shell.serve()
+            log.info("actor %s stopping: %s", actor_id, bus.stop_reason or ended)
+        finally:
+            shell.close()
+
+
+def open_actor(
+    cfg: ExperimentConfig,
+    bus: Transport,
+    actor_id: str,
+    evaluator: bool = False,
+    run_dir: str | Path | None = None,
+) -> ActorShell:
+    """The actor role on `bus`: its core, driver and checkpoint (resumed if one is there)."""
     recording = evaluator and cfg.schedule.video_every > 0
     if recording and run_dir is None:
         log.warning("actor %s: no run directory to keep evaluation videos in; none are made", actor_id)
         recording = False
-    core = build.actor(cfg, actor_id, videos=recording)
+    core = build.actor(cfg, actor_id, incarnation=bus.incarnation(), videos=recording)
     eval_videos = videos.EvalVideos(cfg, core.eval_env, Path(run_dir)) if recording else None
     # The limits are read from this module when the actor starts, so that a test can shorten them.
-    driver = ActorDriver(
-        actor_id, cfg.schedule, cfg.actor, evaluator, time.monotonic(), LOST_AFTER_S, DONE_QUIET_S
-    )
+    driver = ActorDriver(actor_id, cfg.schedule, cfg.actor, evaluator, bus.now(), LOST_AFTER_S, DONE_QUIET_S)
     checkpoints = Checkpointer(run_dir, actor_id, cfg.to_json())
-    if (saved := checkpoints.load()) is not None:
-        resumed = driver.load_state_dict(saved)
+    if (saved := load_state(checkpoints, ActorState)) is not None:
+        resumed = driver.resume(saved)
         core.resume(resumed.env_steps, resumed.episodes_done)
         log.info("actor %s resumed: %d env steps, %d episodes", actor_id, core.env_steps, core.episodes_done)
-    with Bus(settings, cfg.name, "actor", actor_id) as bus:
-        ended = _ActorShell(cfg, core, driver, checkpoints, bus, eval_videos).serve()
-        log.info("actor %s stopping: %s", actor_id, bus.stop_reason or ended)
-    if eval_videos is not None:
-        eval_videos.close()
-    core.close()
+    return ActorShell(cfg, core, driver, checkpoints, bus, eval_videos)
 
 
-class _ActorShell(RoleShell):
+class ActorShell(RoleShell):
     """The actor's subscriptions and publications around its core, doing what the driver says."""
 
     def __init__(
@@ -78,7 +93,7 @@ class _ActorShell(RoleShell):
         core: ActorCore,
         driver: ActorDriver,
         checkpoints: Checkpointer,
-        bus: Bus,
+        bus: Transport,
         eval_videos: videos.EvalVideos | None = None,
     ) -> None:
         super().__init__(bus, checkpoints, cfg.reliability.checkpoint_every_s)
@@ -93,13 +108,13 @@ class _ActorShell(RoleShell):
     def turn(self) -> str:
         seen = self.bus.arrivals.count  # before the polls: what comes after them ends a wait
         self._take_policy()
-        match self.driver.tick(time.monotonic(), self.flow.poll(), self.core.policy_version):
+        match self.driver.tick(self.bus.now(), self.flow.poll(), self.core.policy_version):
             case Stop(reason):
                 return reason
             case Wait(seconds, until_input=True):
                 self.bus.arrivals.wait(seen, seconds)
             case Wait(seconds):
-                time.sleep(seconds)
+                self.bus.sleep(seconds)
             case Evaluate() as due:
                 self._evaluate(due)
             case Step():
@@ -109,7 +124,7 @@ class _ActorShell(RoleShell):
     def heartbeat(self) -> tuple[int, int, dict] | None:
         if self.driver.flow is None:
             return None  # nothing to report before the learner's first flow: no step taken yet
-        report = self.driver.heartbeat(time.monotonic(), self._counters(), self.core.policy_version)
+        report = self.driver.heartbeat(self.bus.now(), self._counters(), self.core.policy_version)
         return report.env_steps, report.labels, report.fields
 
     def _take_policy(self) -> None:
@@ -136,5 +151,10 @@ class _ActorShell(RoleShell):
     def _counters(self) -> Counters:
         return Counters(self.core.env_steps, self.core.episodes_done)
 
-    def state(self) -> dict:
-        return self.driver.state_dict(self._counters())
+    def state(self) -> ActorState:
+        return self.driver.state(self._counters())
+
+    def close(self) -> None:
+        if self.eval_videos is not None:
+            self.eval_videos.close()
+        self.core.close()

@@ -8,76 +8,25 @@ ring of one (only the newest matters); queryables answer from stored bytes.
 from __future__ import annotations
 
 import logging
-import resource
 import threading
 import time
-from collections import Counter, deque
+from collections import deque
 from collections.abc import Callable
 from typing import Any, Generic, TypeVar
 
 import zenoh
 
 from zenpref.common import wire
-from zenpref.common.metrics import record
+from zenpref.common.transport import Arrivals, Every, Rejections, metrics_record
 from zenpref.common.zenoh_config import BusSettings, open_session
+
+__all__ = ["Arrivals", "Bus", "Every", "Inbox", "Latest", "LatestServer", "Rejections"]
 
 T = TypeVar("T")
 log = logging.getLogger("zenpref.bus")
 
 STOP_POLL_S = 2.0
 """How often a Bus asks for the run's stop (see `Bus._watch_stop`)."""
-
-
-class Rejections:
-    """Counts rejected messages by reason, thread-safely; their totals go into the metrics."""
-
-    def __init__(self) -> None:
-        self._lock = threading.Lock()
-        self.by_reason: Counter[str] = Counter()
-        self.last_detail = ""
-
-    def add(self, reason: str, detail: str) -> None:
-        with self._lock:
-            self.by_reason[reason] += 1
-            self.last_detail = detail[:200]
-            count = self.by_reason[reason]
-        # Hostile input must not fill the disk: the first few of each reason, then every 1000th.
-        if count <= 20 or count % 1000 == 0:
-            log.warning("rejected a message (%s #%d): %s", reason, count, detail[:200])
-
-    @property
-    def total(self) -> int:
-        with self._lock:
-            return sum(self.by_reason.values())
-
-    def fields(self) -> dict[str, int]:
-        with self._lock:
-            out = {f"wire/rejected_{reason}": n for reason, n in self.by_reason.items()}
-            out["wire/rejected"] = sum(self.by_reason.values())
-            return out
-
-
-class Arrivals:
-    """A count of every value that reaches a role's subscriptions, so that a role with nothing
-    to do sleeps until something comes (or a timeout) instead of waking every few ms to look.
-
-    A waiter reads `count` before it polls its inputs and passes it to `wait`: a value that
-    arrives between the poll and the wait has moved the count, so the wait returns at once.
-    """
-
-    def __init__(self) -> None:
-        self._cond = threading.Condition()
-        self.count = 0
-
-    def mark(self) -> None:
-        with self._cond:
-            self.count += 1
-            self._cond.notify_all()
-
-    def wait(self, seen: int, timeout: float) -> bool:
-        """Block up to `timeout` until a value arrives after `seen` was read; True if one has."""
-        with self._cond:
-            return self._cond.wait_for(lambda: self.count != seen, timeout)
 
 
 class Inbox(Generic[T]):
@@ -251,6 +200,7 @@ class Bus:
         self.rejections = Rejections()
         self.arrivals = Arrivals()  # of every inbox and latest value declared here
         self.session = open_session(settings)
+        self._incarnation = time.time_ns()
         self._closables: list[Any] = []
         self._token: Any = None
         self._metrics_pub = self.session.declare_publisher(
@@ -265,6 +215,17 @@ class Bus:
         self._closing = threading.Event()
         self._stop_watch = threading.Thread(target=self._watch_stop, name="zenpref-stop-watch", daemon=True)
         self._stop_watch.start()
+
+    # --- the clock ---------------------------------------------------------------------------
+    def now(self) -> float:
+        return time.monotonic()
+
+    def sleep(self, seconds: float) -> None:
+        time.sleep(seconds)
+
+    def incarnation(self) -> int:
+        """This process's start, as a number that grows with each restart of the role."""
+        return self._incarnation
 
     def ready(self) -> None:
         """Announce this instance (liveliness) once its subscriptions are declared.
@@ -315,6 +276,20 @@ class Bus:
         pub = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
         self._closables.append(pub)
         return pub
+
+    def queryable(self, key: str) -> ZenohQueryable:
+        """Requests on `key`, taken one at a time by the role's loop (never on Zenoh's threads)."""
+        server = ZenohQueryable(self.session.declare_queryable(key, zenoh.handlers.FifoChannel(256)))
+        self._closables.append(server)
+        return server
+
+    def query(self, key: str, payload: bytes, timeout: float) -> list[bytes]:
+        """Ask every queryable on `key`; the payloads of the replies that came within `timeout`."""
+        return [
+            reply.ok.payload.to_bytes()
+            for reply in self.session.get(key, payload=payload, timeout=timeout)
+            if reply.ok is not None
+        ]
 
     # --- control and metrics ------------------------------------------------------------------
     def _watch_stop(self) -> None:
@@ -367,16 +342,8 @@ class Bus:
         self._stop_server.put(wire.encode_control("stop", reason))
 
     def publish_metrics(self, env_steps: int, labels: int, fields: dict[str, Any]) -> dict[str, Any]:
-        # ru_maxrss is in KiB on Linux: the process's peak resident memory so far.
-        peak_mb = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
         superseded = sum(latest.superseded for latest in self._latest)
-        extra = {
-            "instance": self.instance,
-            **fields,
-            **self.rejections.fields(),
-            "wire/superseded": superseded,
-        }
-        rec = record(self.role, env_steps, labels, extra | {"proc/max_rss_mb": peak_mb})
+        rec = metrics_record(self.role, self.instance, env_steps, labels, fields, self.rejections, superseded)
         self._metrics_pub.put(wire.encode_metrics(rec))
         return rec
 
@@ -400,15 +367,34 @@ class Bus:
         self.close()
 
 
-class Every:
-    """True once per `period` seconds: heartbeats and periodic publications."""
+class ZenohQuery:
+    """One request to a queryable, as the transport-free `Query` reads it."""
 
-    def __init__(self, period: float) -> None:
-        self.period, self._next = period, 0.0
+    def __init__(self, query: zenoh.Query) -> None:
+        self._query = query
+        self.payload = query.payload.to_bytes() if query.payload is not None else None
 
-    def __call__(self) -> bool:
-        now = time.monotonic()
-        if now >= self._next:
-            self._next = now + self.period
-            return True
-        return False
+    def reply(self, payload: bytes) -> None:
+        self._query.reply(self._query.key_expr, payload)
+
+    def reply_err(self, payload: bytes) -> None:
+        self._query.reply_err(payload)
+
+    def __enter__(self) -> ZenohQuery:
+        self._query.__enter__()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._query.__exit__(*exc)  # the query is finalised: the asker's get() ends
+
+
+class ZenohQueryable:
+    def __init__(self, queryable: zenoh.Queryable) -> None:
+        self._queryable = queryable
+
+    def try_recv(self) -> ZenohQuery | None:
+        query = self._queryable.try_recv()
+        return ZenohQuery(query) if query is not None else None
+
+    def close(self) -> None:
+        self._queryable.undeclare()

@@ -114,20 +114,20 @@ class LearnerConfig:
     updates_per_step: float = 1.0
     """SAC updates per env step (B-Pref: 1)."""
     publish_every: int = 1
-    """Publish policy weights every this many updates (serial mode: the only bound)."""
+    """Publish policy weights on every this many-th update (and see `publish_every_s`)."""
     publish_every_s: float = 0.1
-    """Distributed runs: a policy goes out on an update that `publish_every` makes due only once
-    this many seconds have passed since the last one (both bounds must be due; the first policy,
-    the final one and a resumed learner's go out at once); 0: by `publish_every` alone. 0.1 s keeps
-    the published policy within 0.1 s plus about an update of the learner's weights (a couple of
-    updates at quadruped sizes on a CPU) and sends a 4.6 MB quadruped policy ten times a second
-    at most, not after every update. Serial mode ignores it: a time bound would tie its results
-    to the machine's speed."""
+    """A policy goes out on an update that `publish_every` makes due only once this many seconds
+    have passed since the last one (both bounds must be due; the first policy, the final one and
+    a resumed learner's go out at once); 0: by `publish_every` alone. 0.1 s keeps the published
+    policy within 0.1 s plus about an update of the learner's weights (a couple of updates at
+    quadruped sizes on a CPU) and sends a 4.6 MB quadruped policy ten times a second at most,
+    not after every update. Serial mode counts these seconds on its simulated clock
+    (`runtime/serial.py`), so a serial run still does not depend on the machine's speed."""
     max_steps_ahead: int = 1000
     """Flow control: how many env steps the actors may run ahead of the updates."""
     feedback_barrier: bool = True
-    """Hold the actors at a due feedback round until its reward model is out, as the serial
-    loop does; False lets them run on under the old reward while the round trains."""
+    """Hold the actors at a due feedback round until its reward model is out, as B-Pref's loop
+    does; False lets them run on under the old reward while the round trains."""
     relabel_chunk: int = 16384
     reward_source: RewardSource = "model"
     """model: the learned reward; env: the environment's reward (the sac-gt baseline only)."""

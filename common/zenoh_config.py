@@ -6,35 +6,17 @@ import json
 import logging
 import socket
 import time
-from dataclasses import dataclass
 
 import zenoh
 
-from zenpref.common.security import Secure, zenoh_settings
+from zenpref.common.bus_settings import MODES, BusSettings
+from zenpref.common.security import zenoh_settings
 
-MODES = ("peer", "client", "router")
+__all__ = ["MODES", "BusSettings", "open_session", "zenoh_config"]
+
 BLOCK_WAIT_BEFORE_CLOSE_US = 5_000_000
 CONNECT_WAIT_S = 60.0  # how long a client waits for the router or peer it connects to
 log = logging.getLogger("zenpref.bus")
-
-
-@dataclass(frozen=True)
-class BusSettings:
-    mode: str = "peer"
-    connect: tuple[str, ...] = ()
-    listen: tuple[str, ...] = ()
-    multicast_scouting: bool = False
-    """Off by default: zenpref roles find each other through explicit endpoints."""
-    config_file: str | None = None
-    """A Zenoh JSON5 config applied first (TLS, credentials, access control: see docs)."""
-    shared_memory: bool = False
-    """Zenoh's same-host shared-memory transport; off: it lost messages under load here."""
-    secure: Secure | None = None
-    """The secure profile (TLS, password, and on a router access control): common/security.py."""
-
-    @property
-    def scheme(self) -> str:
-        return "tls" if self.secure is not None else "tcp"
 
 
 def zenoh_config(settings: BusSettings) -> zenoh.Config:

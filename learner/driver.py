@@ -19,7 +19,8 @@ from typing import Any
 
 from zenpref.common import wire
 from zenpref.common.config import ExperimentConfig
-from zenpref.common.shell import Report
+from zenpref.common.report import Report
+from zenpref.common.state import LearnerState
 from zenpref.common.types import Experience
 from zenpref.common.weights import WeightsError
 from zenpref.learner.core import LearnerCore
@@ -228,15 +229,16 @@ class LearnerDriver:
         return Report(core.env_steps, self.labels, fields)
 
     # -- checkpoints ---------------------------------------------------------------------
-    def state_dict(self) -> dict[str, Any]:
-        """What the checkpoint holds beside the core's state and the ingest's (keys as before)."""
-        return {"labels": self.labels, "done": self.done, "per_actor": dict(self.per_actor)}
+    def state(self, tracker: dict[str, Any]) -> LearnerState:
+        """The learner's checkpoint: the core's state, the driver's counters, the ingest's `tracker`."""
+        return LearnerState(self.core.state_dict(), self.labels, self.done, dict(self.per_actor), tracker)
 
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Resume, after the core's own state is loaded: the next checkpoint counts from its env
-        steps, and `start` republishes its policy."""
-        self.labels, self.done = state["labels"], state["done"]
-        self.per_actor = Counter(state["per_actor"])
+    def resume(self, state: LearnerState) -> None:
+        """Resume the core and the driver: the next checkpoint counts from its env steps, and
+        `start` republishes its policy."""
+        self.core.load_state_dict(state.core)
+        self.labels, self.done = state.labels, state.done
+        self.per_actor = Counter(state.per_actor)
         self.resumed = True
         self.next_checkpoint = self._checkpoint_after(self.core.env_steps)
         # The updates before the restart were not made at this run's rate.

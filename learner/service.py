@@ -8,22 +8,25 @@ built by `runtime/build.py`.
 from __future__ import annotations
 
 import logging
-import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import torch
 
 from zenpref.common import wire
-from zenpref.common.bus import Bus, Every
 from zenpref.common.checkpoint import Checkpointer
 from zenpref.common.config import ExperimentConfig
 from zenpref.common.envs import probe_spec
 from zenpref.common.ingest import Ingest
 from zenpref.common.shell import RoleShell
-from zenpref.common.zenoh_config import BusSettings
+from zenpref.common.state import LearnerState, load_state
+from zenpref.common.transport import Every, Transport
 from zenpref.learner.core import LearnerError
 from zenpref.learner.driver import LearnerDriver, LearnerOutgoing
 from zenpref.runtime import build
+
+if TYPE_CHECKING:
+    from zenpref.common.bus_settings import BusSettings
 
 log = logging.getLogger("zenpref.learner")
 
@@ -34,26 +37,32 @@ IDLE_WAIT_S = 0.005  # no update owed: wait this long for chunks
 def run_learner(
     cfg: ExperimentConfig, settings: BusSettings, threads: int = 1, run_dir: str | Path | None = None
 ) -> None:
+    from zenpref.common.bus import Bus  # Zenoh: only in a process that serves on it
+
     torch.set_num_threads(threads)
+    with Bus(settings, cfg.name, "learner", "learner") as bus:
+        open_learner(cfg, bus, run_dir).serve()
+        log.info("learner stopping: %s", bus.stop_reason)
+
+
+def open_learner(cfg: ExperimentConfig, bus: Transport, run_dir: str | Path | None = None) -> LearnerShell:
+    """The learner role on `bus`: its core, driver, ingest and checkpoint (resumed if one is there)."""
     spec = probe_spec(cfg.env.task, cfg.env.metaworld_mode)
     core = build.learner(cfg, spec)
     # A new incarnation at each start tells the actors that what this learner never took in
     # is no longer in flight.
-    driver = LearnerDriver(core, cfg, incarnation=time.time_ns(), now=time.monotonic(), clock=time.monotonic)
+    driver = LearnerDriver(core, cfg, incarnation=bus.incarnation(), now=bus.now(), clock=bus.now)
     checkpoints = Checkpointer(run_dir, "learner", cfg.to_json())
-    if (saved := checkpoints.load()) is not None:
-        core.load_state_dict(saved["core"])
-        driver.load_state_dict(saved)
+    if (saved := load_state(checkpoints, LearnerState)) is not None:
+        driver.resume(saved)
         log.info("resumed from %s: %d env steps, %d updates", checkpoints.path, core.env_steps, core.updates)
     decode = wire.experience_decoder(cfg.learner.reward_source, spec.obs_dim, spec.act_dim)
-    with Bus(settings, cfg.name, "learner", "learner") as bus:
-        inbox = bus.trajectories(decode)
-        ingest = Ingest(inbox, driver.observe, bus.rejections, refuse=(LearnerError,), reason="truth")
-        if saved is not None:
-            ingest.load_state_dict(saved["tracker"])
-        log.info("learner up: %s, replay %d", spec.task, cfg.learner.replay_capacity)
-        LearnerShell(cfg, bus, driver, ingest, checkpoints).serve()
-        log.info("learner stopping: %s", bus.stop_reason)
+    inbox = bus.trajectories(decode)
+    ingest = Ingest(inbox, driver.observe, bus.rejections, refuse=(LearnerError,), reason="truth")
+    if saved is not None:
+        ingest.load_state_dict(saved.tracker)
+    log.info("learner up: %s, replay %d", spec.task, cfg.learner.replay_capacity)
+    return LearnerShell(cfg, bus, driver, ingest, checkpoints)
 
 
 class LearnerShell(RoleShell):
@@ -62,7 +71,7 @@ class LearnerShell(RoleShell):
     def __init__(
         self,
         cfg: ExperimentConfig,
-        bus: Bus,
+        bus: Transport,
         driver: LearnerDriver,
         ingest: Ingest,
         checkpoints: Checkpointer,
@@ -75,7 +84,7 @@ class LearnerShell(RoleShell):
         # Actors joining from other machines fetch the experiment's config from here.
         bus.serve_latest(bus.keys.config).put(wire.encode_config(cfg.to_json()))
         self.feedback_in = bus.latest(bus.keys.feedback, wire.decode_feedback)
-        self.alive_check = Every(ALIVE_CHECK_S)
+        self.alive_check = Every(ALIVE_CHECK_S, bus.now)
 
     def start(self) -> None:
         self.carry_out(self.driver.start(self.send_policy))
@@ -83,7 +92,7 @@ class LearnerShell(RoleShell):
     def turn(self) -> str:
         self._poll_gate()
         self.ingest.pump()
-        out = self.driver.tick(time.monotonic(), self.reward_in.poll(), self.send_policy)
+        out = self.driver.tick(self.bus.now(), self.reward_in.poll(), self.send_policy)
         self.carry_out(out)
         if out.idle:
             self.ingest.inbox.wait(IDLE_WAIT_S)
@@ -108,7 +117,7 @@ class LearnerShell(RoleShell):
             self.checkpoint()
 
     def heartbeat(self) -> tuple[int, int, dict]:
-        report = self.driver.heartbeat(time.monotonic(), self.ingest.gaps)
+        report = self.driver.heartbeat(self.bus.now(), self.ingest.gaps)
         return report.env_steps, report.labels, report.fields | self.checkpoints.fields("learner")
 
     def checkpoint(self) -> None:
@@ -117,6 +126,5 @@ class LearnerShell(RoleShell):
         ):  # else nothing is kept (and the buffer is not copied for nothing)
             super().checkpoint()
 
-    def state(self) -> dict:
-        driver = self.driver
-        return {"core": driver.core.state_dict(), **driver.state_dict(), "tracker": self.ingest.state_dict()}
+    def state(self) -> LearnerState:
+        return self.driver.state(self.ingest.state_dict())

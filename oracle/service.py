@@ -10,20 +10,19 @@ import logging
 from collections import OrderedDict
 from collections.abc import Callable
 from pathlib import Path
-
-import zenoh
+from typing import TYPE_CHECKING
 
 from zenpref.common import wire
-from zenpref.common.bus import Bus
 from zenpref.common.checkpoint import Checkpointer
 from zenpref.common.config import ExperimentConfig
 from zenpref.common.envs import probe_spec
 from zenpref.common.ingest import Ingest
 from zenpref.common.reward_model import RewardEnsemble
 from zenpref.common.shell import RoleShell
+from zenpref.common.state import OracleState, load_state
+from zenpref.common.transport import Query, Transport
 from zenpref.common.types import Answer
 from zenpref.common.weights import WeightsError, load_arrays
-from zenpref.common.zenoh_config import BusSettings
 from zenpref.oracle.answers import answer_batch
 from zenpref.oracle.clips import ClipRenderer, choose_gl_backend
 from zenpref.oracle.core import OracleBackend
@@ -31,6 +30,9 @@ from zenpref.oracle.human import HumanBackend
 from zenpref.oracle.web import LabellingServer
 from zenpref.oracle.web_settings import WebSettings
 from zenpref.runtime import build
+
+if TYPE_CHECKING:
+    from zenpref.common.bus_settings import BusSettings
 
 log = logging.getLogger("zenpref.oracle")
 
@@ -41,10 +43,25 @@ def run_oracle(
     run_dir: str | Path | None = None,
     web: WebSettings | None = None,
 ) -> None:
+    from zenpref.common.bus import Bus  # Zenoh: only in a process that serves on it
+
     if cfg.oracle.backend == "human":
         choose_gl_backend()  # before anything imports MuJoCo
+    with Bus(settings, cfg.name, "oracle", "oracle") as bus:
+        shell = open_oracle(cfg, bus, run_dir, web)
+        # The page (and its GL context) goes down however the loop ends, a Ctrl-C included.
+        with shell.page or contextlib.nullcontext():
+            shell.serve()
+        log.info("oracle stopping: %s", bus.stop_reason)
+
+
+def open_oracle(
+    cfg: ExperimentConfig, bus: Transport, run_dir: str | Path | None = None, web: WebSettings | None = None
+) -> OracleShell:
+    """The oracle role on `bus`: its backend (a script, or a person on the labelling page), its
+    ingest of the truth and its checkpoint (resumed if one is there)."""
     spec = probe_spec(cfg.env.task, cfg.env.metaworld_mode)
-    core = build.oracle(cfg, spec.max_episode_steps, run_dir)
+    core = build.oracle(cfg, spec.max_episode_steps, run_dir, clock=bus.now)
     page: LabellingServer | None = None
     if isinstance(core, HumanBackend):
         clips = ClipRenderer(cfg.env, cfg.oracle)
@@ -52,67 +69,57 @@ def run_oracle(
         about = {"name": cfg.name, "method": cfg.method, "task": cfg.env.task}
         page = LabellingServer(web or WebSettings(), core, clips, cfg.reward.max_feedback, about)
     checkpoints = Checkpointer(run_dir, "oracle", cfg.to_json())
-    # The page (and its GL context) goes down however the loop ends, a Ctrl-C included.
-    with Bus(settings, cfg.name, "oracle", "oracle") as bus, page or contextlib.nullcontext():
-        inbox = bus.trajectories(lambda p: wire.decode_trajectory(p, spec.obs_dim, spec.act_dim))
-        ingest = Ingest(inbox, core.observe, bus.rejections, (ValueError,), "truth", lambda c: c.experience)
-        shell = OracleShell(cfg, bus, core, ingest, checkpoints, page)
-        shell.resume()
-        shell.serve()
-        log.info("oracle stopping: %s", bus.stop_reason)
+    inbox = bus.trajectories(lambda p: wire.decode_trajectory(p, spec.obs_dim, spec.act_dim))
+    ingest = Ingest(inbox, core.observe, bus.rejections, (ValueError,), "truth", lambda c: c.experience)
+    shell = OracleShell(cfg, bus, core, ingest, checkpoints, page, spec.obs_dim, spec.act_dim)
+    shell.resume()
+    return shell
 
 
 class OracleShell(RoleShell):
     def __init__(
         self,
         cfg: ExperimentConfig,
-        bus: Bus,
+        bus: Transport,
         core: OracleBackend,
         ingest: Ingest,
         checkpoints: Checkpointer,
         page: LabellingServer | None,
+        obs_dim: int,
+        act_dim: int,
     ) -> None:
         super().__init__(bus, checkpoints, cfg.reliability.checkpoint_every_s)
         self.cfg, self.core, self.ingest, self.page = cfg, core, ingest, page
         self.answered: OrderedDict[str, Answer] = OrderedDict()
-        spec = probe_spec(cfg.env.task, cfg.env.metaworld_mode)
-        self.queryable = bus.session.declare_queryable(bus.keys.oracle, zenoh.handlers.FifoChannel(256))
+        self.queryable = bus.queryable(bus.keys.oracle)
         # Reward recovery needs the truth, so it is measured here: each new reward model is
         # scored against the true returns of recent segments.
         self.reward_in = bus.latest(bus.keys.reward_weights, lambda p: wire.decode_weights(p, "reward"))
-        self.model = RewardEnsemble.from_config(spec.obs_dim, spec.act_dim, cfg.reward)
+        self.model = RewardEnsemble.from_config(obs_dim, act_dim, cfg.reward)
         # The page's learning curve: the evaluator actor's records.
         self.evals = (
             bus.inbox(bus.keys.metrics("actor"), wire.decode_metrics, capacity=1000) if page else None
         )
 
     def resume(self) -> None:
-        if (saved := self.checkpoints.load()) is None:
+        if (saved := load_state(self.checkpoints, OracleState)) is None:
             return
         # The truth it had seen and the answers it gave: asked again, it answers the same.
-        self.core.load_state_dict(saved["core"])
-        self.answered.update(saved["answered"])
-        self.ingest.load_state_dict(saved["tracker"])
+        self.core.load_state_dict(saved.core)
+        self.answered.update(saved.answered)
+        self.ingest.load_state_dict(saved.tracker)
         log.info("oracle resumed from %s: %d answers", self.checkpoints.path, len(self.answered))
 
-    def state(self) -> dict:
-        return {
-            "core": self.core.state_dict(),
-            "answered": self.answered,
-            "tracker": self.ingest.state_dict(),
-        }
+    def state(self) -> OracleState:
+        return OracleState(self.core.state_dict(), self.answered, self.ingest.state_dict())
 
     def start(self) -> None:
         log.info("oracle up: %s", self.core.name)
 
     def turn(self) -> str:
         self.ingest.pump()
-        query = self.queryable.try_recv()
-        if query is None:
+        if not self.answer_one():
             self.ingest.inbox.wait(0.005)
-        else:
-            with query:
-                answer_query(query, self.core, self.answered, self.bus, self.ingest.pump)
         if (weights := self.reward_in.poll()) is not None:
             self.score(weights)
         if self.evals is not None and isinstance(self.core, HumanBackend):
@@ -121,8 +128,22 @@ class OracleShell(RoleShell):
                     self.core.heard_eval(int(rec["env_steps"]), float(rec["eval/true_return"]))
         return ""
 
+    def answer_one(self) -> bool:
+        """Answer the oldest request waiting, if there is one."""
+        query = self.queryable.try_recv()
+        if query is None:
+            return False
+        with query:
+            answer_query(query, self.core, self.answered, self.bus, self.ingest.pump)
+        return True
+
+    def answer_waiting(self) -> None:
+        """Every request waiting: what serial mode's transport asks of the oracle on a query."""
+        while self.answer_one():
+            pass
+
     def finish(self) -> None:
-        self.queryable.undeclare()
+        self.queryable.close()
 
     def score(self, weights: wire.Weights) -> None:
         """A new reward model: measure its recovery of the true reward, keep the truth now."""
@@ -158,18 +179,17 @@ class OracleShell(RoleShell):
 
 
 def answer_query(
-    query: zenoh.Query,
+    query: Query,
     core: OracleBackend,
     answered: OrderedDict,
-    bus: Bus,
+    bus: Transport,
     take_in: Callable[[], object],
 ) -> None:
-    payload = query.payload
     try:
-        queries = wire.decode_queries(payload.to_bytes() if payload is not None else b"")
+        queries = wire.decode_queries(query.payload or b"")
     except wire.WireError as err:
         bus.rejections.add(err.reason, f"oracle query: {err}")
         query.reply_err(str(err).encode())
         return
     batch = answer_batch(queries, core, answered, take_in)
-    query.reply(bus.keys.oracle, wire.encode_answers(batch))
+    query.reply(wire.encode_answers(batch))

@@ -21,6 +21,8 @@ import numpy as np
 from zenpref.common.checkpoint import Checkpointer, CheckpointError, checkpoint_path, fingerprint, load
 from zenpref.common.config import ConfigError, ExperimentConfig
 from zenpref.common.envs import EnvSpec
+from zenpref.common.seeds import REWARD_SEED
+from zenpref.common.state import RewardState, from_saved, to_saved
 from zenpref.reward_service.bank import Episode, TrajectoryBank
 from zenpref.reward_service.dataset import (
     FORMAT,
@@ -165,7 +167,7 @@ def _bank(run_dir: Path, cfg: ExperimentConfig) -> TrajectoryBank | None:
     error = None
     for text in texts:
         try:
-            return load(path, fingerprint(text))["core"]["bank"]
+            return from_saved(load(path, fingerprint(text)), RewardState, path).core["bank"]
         except CheckpointError as err:
             error = err
     raise DatasetError(str(error))
@@ -306,13 +308,14 @@ def _write_reward_checkpoint(run_dir: Path, cfg: ExperimentConfig, data: Prefere
     from zenpref.reward_service.core import RewardCore
 
     store = LabelStore(run_dir / "labels.sqlite")
-    core = RewardCore(file_spec(data), cfg.reward, cfg.schedule, store, seed=cfg.seed + 3)
+    core = RewardCore(file_spec(data), cfg.reward, cfg.schedule, store, seed=cfg.seed + REWARD_SEED)
     try:
         if data.episodes is not None:
             for episode_id, sa in episode_arrays(data.episodes):
                 core.bank.finished.append(Episode(episode_id, np.ascontiguousarray(sa, np.float32)))
         core.bank.steps_seen = sum(ep.sa.shape[0] for ep in core.bank.finished)
         core.untrained = core.labels
-        Checkpointer(run_dir, "reward", cfg.to_json()).save({"core": core.state_dict(), "tracker": {}})
+        state = RewardState(core.state_dict(), tracker={})
+        Checkpointer(run_dir, "reward", cfg.to_json()).save(to_saved(state))
     finally:
         core.store.close()

@@ -7,23 +7,26 @@ the ingest, the oracle's queryable, heartbeats and checkpoints.
 from __future__ import annotations
 
 import logging
-import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import torch
 
 from zenpref.common import wire
-from zenpref.common.bus import Bus
 from zenpref.common.checkpoint import Checkpointer
 from zenpref.common.config import ExperimentConfig
 from zenpref.common.envs import probe_spec
 from zenpref.common.ingest import Ingest
 from zenpref.common.shell import RoleShell
+from zenpref.common.state import RewardState, load_state
+from zenpref.common.transport import Transport
 from zenpref.common.types import Query
-from zenpref.common.zenoh_config import BusSettings
 from zenpref.reward_service.bank import BankError
 from zenpref.reward_service.driver import RewardDriver, RewardOutgoing
 from zenpref.runtime import build
+
+if TYPE_CHECKING:
+    from zenpref.common.bus_settings import BusSettings
 
 log = logging.getLogger("zenpref.reward")
 
@@ -33,21 +36,16 @@ QUERIES_PER_REQUEST = 500
 class OracleClient:
     """Asks the oracle about the open queries; idempotent, so asking again is always safe."""
 
-    def __init__(self, bus: Bus, timeout: float = 5.0) -> None:
+    def __init__(self, bus: Transport, timeout: float = 5.0) -> None:
         self.bus, self.timeout = bus, timeout
 
     def ask(self, queries: list[Query]) -> list[wire.AnswerBatch]:
         batches = []
         for start in range(0, len(queries), QUERIES_PER_REQUEST):
             part = queries[start : start + QUERIES_PER_REQUEST]
-            replies = self.bus.session.get(
-                self.bus.keys.oracle, payload=wire.encode_queries(part), timeout=self.timeout
-            )
-            for reply in replies:
-                if reply.ok is None:
-                    continue
+            for reply in self.bus.query(self.bus.keys.oracle, wire.encode_queries(part), self.timeout):
                 try:
-                    batches.append(wire.decode_answers(reply.ok.payload.to_bytes()))
+                    batches.append(wire.decode_answers(reply))
                 except wire.WireError as err:
                     self.bus.rejections.add(err.reason, f"oracle reply: {err}")
         return batches
@@ -56,29 +54,41 @@ class OracleClient:
 def run_reward(
     cfg: ExperimentConfig, settings: BusSettings, threads: int = 1, run_dir: str | Path = "."
 ) -> None:
+    from zenpref.common.bus import Bus  # Zenoh: only in a process that serves on it
+
     torch.set_num_threads(threads)
+    with Bus(settings, cfg.name, "reward", "reward") as bus:
+        shell = open_reward(cfg, bus, run_dir)
+        try:
+            shell.serve()
+            log.info("reward service stopping: %s", bus.stop_reason)
+        finally:
+            shell.close()
+
+
+def open_reward(cfg: ExperimentConfig, bus: Transport, run_dir: str | Path = ".") -> RewardShell:
+    """The reward service on `bus`: its core (and label store), driver, ingest and checkpoint."""
     spec = probe_spec(cfg.env.task, cfg.env.metaworld_mode)
     core = build.reward(cfg, spec, run_dir)
-    driver = RewardDriver(core, cfg.reward, now=time.monotonic())
+    driver = RewardDriver(core, cfg.reward, now=bus.now())
     checkpoints = Checkpointer(run_dir, "reward", cfg.to_json())
-    saved = checkpoints.load()
+    saved = load_state(checkpoints, RewardState)
     if saved is not None:
-        core.load_state_dict(saved["core"])
+        core.load_state_dict(saved.core)
         log.info("resumed from %s: reward v%d, %d labels", checkpoints.path, core.version, core.labels)
-    with Bus(settings, cfg.name, "reward", "reward") as bus:
-        inbox = bus.trajectories(lambda p: wire.decode_experience(p, spec.obs_dim, spec.act_dim))
-        ingest = Ingest(inbox, core.observe, bus.rejections, refuse=(BankError,), reason="bank")
-        if saved is not None:
-            ingest.load_state_dict(saved["tracker"])
-        RewardShell(bus, driver, ingest, checkpoints).serve()
-        log.info("reward service stopping: %s", bus.stop_reason)
-    core.store.close()
+    inbox = bus.trajectories(lambda p: wire.decode_experience(p, spec.obs_dim, spec.act_dim))
+    ingest = Ingest(inbox, core.observe, bus.rejections, refuse=(BankError,), reason="bank")
+    if saved is not None:
+        ingest.load_state_dict(saved.tracker)
+    return RewardShell(bus, driver, ingest, checkpoints)
 
 
 class RewardShell(RoleShell):
     """The loop around the driver: take input, tick, carry out what the tick says."""
 
-    def __init__(self, bus: Bus, driver: RewardDriver, ingest: Ingest, checkpoints: Checkpointer) -> None:
+    def __init__(
+        self, bus: Transport, driver: RewardDriver, ingest: Ingest, checkpoints: Checkpointer
+    ) -> None:
         super().__init__(bus, checkpoints)
         self.driver, self.ingest = driver, ingest
         self.weights_out = bus.serve_latest(bus.keys.reward_weights)
@@ -98,7 +108,7 @@ class RewardShell(RoleShell):
         self.ingest.pump()
         if (flow := self.flow_in.poll()) is not None:
             self.driver.on_flow(flow)
-        self.carry_out(self.driver.tick(time.monotonic(), self.oracle.ask))
+        self.carry_out(self.driver.tick(self.bus.now(), self.oracle.ask))
         if not self.driver.core.in_round:
             self.ingest.inbox.wait(0.01)
         return ""
@@ -121,5 +131,8 @@ class RewardShell(RoleShell):
         fields = driver.heartbeat_fields() | {"reward/seq_gaps": self.ingest.gaps}
         return driver.env_steps, driver.core.labels, fields | self.checkpoints.fields("reward")
 
-    def state(self) -> dict:
-        return {"core": self.driver.core.state_dict(), "tracker": self.ingest.state_dict()}
+    def state(self) -> RewardState:
+        return RewardState(self.driver.core.state_dict(), self.ingest.state_dict())
+
+    def close(self) -> None:
+        self.driver.core.store.close()

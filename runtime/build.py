@@ -4,7 +4,7 @@ the role services and serial mode alike (so the two cannot seed or size a core d
 from __future__ import annotations
 
 import time
-import zlib
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -12,19 +12,12 @@ import numpy as np
 from zenpref.actors.core import ActorCore
 from zenpref.common.config import ExperimentConfig
 from zenpref.common.envs import EnvSpec
+from zenpref.common.seeds import LEARNER_SEED, ORACLE_SEED, REWARD_SEED, actor_seed
 from zenpref.learner.core import LearnerCore
 from zenpref.oracle.core import OracleBackend, OracleCore
 from zenpref.reward_service.core import RewardCore
 from zenpref.reward_service.label_store import LabelStore
 from zenpref.runtime import initial, video
-
-# Each role's random streams start from the run's seed plus its own offset.
-LEARNER_SEED, REWARD_SEED, ORACLE_SEED = 2, 3, 4
-
-
-def actor_seed(seed: int, actor_id: str) -> int:
-    """Each actor's streams differ, and the same actor id reproduces its own."""
-    return (seed * 1_000_003 + zlib.crc32(actor_id.encode())) % 2**31
 
 
 def eval_env_seed(cfg: ExperimentConfig, actor_id: str = "actor-0") -> int:
@@ -67,9 +60,15 @@ def reward(cfg: ExperimentConfig, spec: EnvSpec, run_dir: str | Path) -> RewardC
     return core
 
 
-def oracle(cfg: ExperimentConfig, episode_length: int, run_dir: str | Path | None) -> OracleBackend:
+def oracle(
+    cfg: ExperimentConfig,
+    episode_length: int,
+    run_dir: str | Path | None,
+    clock: Callable[[], float] = time.monotonic,
+) -> OracleBackend:
+    """`clock`: the transport's, which a slow scripted teacher's delay is counted on."""
     if cfg.oracle.backend == "scripted":
-        return OracleCore(cfg.oracle, episode_length, seed=cfg.seed + ORACLE_SEED)
+        return OracleCore(cfg.oracle, episode_length, seed=cfg.seed + ORACLE_SEED, clock=clock)
     if cfg.oracle.backend == "human":
         from zenpref.oracle.human import HumanBackend
         from zenpref.oracle.journal import VoteJournal

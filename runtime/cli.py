@@ -58,7 +58,9 @@ def run(
     sets: list[str] = typer.Option([], "--set", help=SET_HELP),
     run_dir: Path = typer.Option(None, help="Run directory (default: runs/NAME-sSEED-TIME)."),
     name: str = typer.Option(None, help="Run name, the Zenoh key space (default: PRESET-METHOD)."),
-    serial: bool = typer.Option(False, help="Run every role's core in this process, in lock-step."),
+    serial: bool = typer.Option(
+        False, help="Every role in this process, in turn, over an in-memory bus (no Zenoh)."
+    ),
     actors: int = typer.Option(1, min=1, help="Actor processes."),
     listen: str = typer.Option(
         None, help="Endpoint to listen on, e.g. tcp/0.0.0.0:7447, so that remote actors can join."
@@ -117,8 +119,8 @@ def run(
     if resume is not None:
         if serial:
             fail(
-                "--resume continues a distributed run: the serial driver writes its checkpoints "
-                "only at the end (for export), not along the way, so it has nothing to resume from"
+                "--resume continues a distributed run; a serial run is a function of its seed "
+                "and config: run it again instead (drop --resume)"
             )
         cfg, directory = run_config(resume), resume
     else:

@@ -8,12 +8,11 @@ import time
 from pathlib import Path
 
 import typer
-import zenoh
 
 from zenpref.common import wire
+from zenpref.common.bus_settings import BusSettings
 from zenpref.common.config import ORACLE_BACKENDS, ConfigError, ExperimentConfig
 from zenpref.common.presets import load_config
-from zenpref.common.zenoh_config import BusSettings, open_session, zenoh_config
 from zenpref.runtime.cli_common import (
     CONNECT_HELP,
     LISTEN_HELP,
@@ -45,6 +44,8 @@ CheckpointDir = typer.Option(
 
 def fetch_config(settings: BusSettings, run: str, wait_s: float = 30.0) -> ExperimentConfig:
     """The run's config, from the learner's queryable; retried while the learner comes up."""
+    from zenpref.common.zenoh_config import open_session
+
     keys = wire.Keys(run)
     deadline = time.monotonic() + wait_s
     with open_session(settings, wait_s) as session:
@@ -202,6 +203,10 @@ def router(
     secure: Path = SecureOpt,
 ) -> None:
     """A Zenoh router for multi-machine runs (zenohd is not on PyPI; this is a Python router)."""
+    import zenoh
+
+    from zenpref.common.zenoh_config import zenoh_config
+
     settings = bus_settings([], listen, "router", zenoh_config_file, secure, "router")
     with zenoh.open(zenoh_config(settings)) as session:
         typer.echo(f"zenpref router {session.zid()} listening on {', '.join(listen)} (Ctrl-C to stop)")
@@ -221,6 +226,10 @@ def status(
     secure: Path = SecureOpt,
 ) -> None:
     """The live roles of a run (liveliness), with their latest rates and versions."""
+    import zenoh
+
+    from zenpref.common.zenoh_config import zenoh_config
+
     settings = bus_settings(connect, [], mode, zenoh_config_file, secure, "router")
     keys = wire.Keys(run)
     latest: dict[str, dict] = {}

@@ -26,6 +26,7 @@ from zenpref.oracle.web_settings import WebSettings
 from zenpref.runtime.recorder import Recorder
 from zenpref.runtime.result import RunResult
 from zenpref.runtime.roles import role_process_main
+from zenpref.runtime.run_state import prepare_run_dir, run_is_over, status_line, update_result
 from zenpref.runtime.topology import RoleSpec, topology
 from zenpref.runtime.wandb_sink import WandbSettings, open_sink
 
@@ -83,11 +84,6 @@ class Supervisor:
         return lost
 
 
-def final_eval_step(cfg: ExperimentConfig) -> int | None:
-    every, total = cfg.schedule.eval_every, cfg.schedule.total_env_steps
-    return (total // every) * every if total >= every else None
-
-
 def launch(
     cfg: ExperimentConfig,
     run_dir: str | Path,
@@ -117,7 +113,7 @@ def launch(
     endpoint = listen or f"{'tls' if secure is not None else 'tcp'}/127.0.0.1:{free_port()}"
     result = RunResult(run_dir, endpoint=endpoint, resumed=resume)
     started = time.monotonic()
-    recorder = Recorder(run_dir, open_sink(wandb_settings, cfg, run_dir, resume, say))
+    recorder = Recorder(run_dir, open_sink(wandb_settings, cfg, run_dir, resume, say), resume=resume)
     # The launcher is a router, so that roles on other hosts reach every local role through it.
     router = BusSettings(mode="router", listen=(endpoint,), secure=secure)
     with Bus(router, cfg.name, "launcher", "launcher") as bus:
@@ -150,24 +146,9 @@ def launch(
         alive.undeclare()
         result.rejected = bus.rejections.fields()
     recorder.close()
-    _update(result, recorder)
+    update_result(result, recorder)
     result.wall_s = time.monotonic() - started
     return result
-
-
-def prepare_run_dir(cfg: ExperimentConfig, run_dir: Path, resume: bool) -> None:
-    """A new run needs an empty directory; a resumed one its own config, unchanged."""
-    config_json = cfg.to_json()
-    if resume:
-        saved = run_dir / "config.json"
-        if not saved.exists():
-            raise FileNotFoundError(f"{run_dir} has no config.json: not a run directory to resume")
-        if ExperimentConfig.from_json(saved.read_text()).to_json() != config_json:
-            raise ValueError(f"the config differs from {saved}; resume with the run's own config")
-    elif run_dir.exists() and any(run_dir.iterdir()):
-        raise FileExistsError(f"run directory {run_dir} is not empty; choose a new one (or --resume it)")
-    run_dir.mkdir(parents=True, exist_ok=True)
-    (run_dir / "config.json").write_text(config_json)
 
 
 def role_settings(endpoint: str, secure: Secure | None) -> BusSettings:
@@ -178,14 +159,6 @@ def role_settings(endpoint: str, secure: Secure | None) -> BusSettings:
         connect=(endpoint.replace("0.0.0.0", "127.0.0.1"),),
         secure=secure,
     )
-
-
-def run_is_over(cfg: ExperimentConfig, result: RunResult, recorder: Recorder, procs: dict) -> bool:
-    """The learner is done and the final evaluation is in (or no evaluator is left to run it)."""
-    final_step = final_eval_step(cfg)
-    evaluator_alive = "actor-0" in procs and "actor-0" not in result.gave_up
-    final_in = final_step is None or any(e["env_steps"] >= final_step for e in recorder.evals)
-    return bool(recorder.value("learner", "learner/done")) and (final_in or not evaluator_alive)
 
 
 def watch(
@@ -206,7 +179,7 @@ def watch(
         for rec in metrics.drain():
             recorder.add(rec)
         _liveliness(alive, result, say)
-        _update(result, recorder)
+        update_result(result, recorder)
         if on_tick is not None:
             on_tick(result, supervisor.procs)
         if run_is_over(cfg, result, recorder, supervisor.procs):
@@ -219,7 +192,7 @@ def watch(
             say(f"timed out after {timeout_s:.0f}s")
             return
         if status is not None and tick():
-            status(_status_line(cfg, result, recorder))
+            status(status_line(cfg, result, recorder))
         metrics.wait(0.2)
 
 
@@ -259,28 +232,6 @@ def _liveliness(alive: zenoh.Subscriber, result: RunResult, say: Callable[[str],
                 result.left.append(name)
                 say(f"{parsed[0]} {name} left the run")
         sample = alive.try_recv()
-
-
-def _update(result: RunResult, recorder: Recorder) -> None:
-    result.env_steps = int(recorder.value("learner", "env_steps", 0))
-    result.updates = int(recorder.value("learner", "learner/updates", 0))
-    result.policy_version = int(recorder.value("learner", "policy_version", 0))
-    result.reward_version = int(recorder.value("reward", "reward_version", 0) or 0)
-    result.labels = int(recorder.value("reward", "labels", 0) or 0)
-    result.evals = sorted(recorder.evals, key=lambda r: r["env_steps"])
-
-
-def _status_line(cfg: ExperimentConfig, result: RunResult, recorder: Recorder) -> str:
-    last_eval = f"{recorder.evals[-1]['eval/true_return']:.1f}" if recorder.evals else "-"
-    labels = (
-        f" | labels {result.labels}/{cfg.reward.max_feedback} | reward v{result.reward_version}"
-        if cfg.uses_reward_model
-        else ""
-    )
-    return (
-        f"env steps {result.env_steps:,}/{cfg.schedule.total_env_steps:,}{labels} "
-        f"| policy v{result.policy_version} | updates {result.updates:,} | eval return {last_eval}"
-    )
 
 
 def _join(procs: dict[str, mp.Process], result: RunResult, grace_s: float = 20.0) -> None:

@@ -27,8 +27,9 @@ import torch
 
 from zenpref.common.config import ExperimentConfig
 from zenpref.common.reward_model import RewardEnsemble
+from zenpref.common.state import LearnerState, RewardState
 from zenpref.reward_service.bank import Episode
-from zenpref.runtime.models import read_checkpoint
+from zenpref.runtime.models import read_state
 
 
 class MinariExportError(ValueError):
@@ -161,10 +162,10 @@ def write_minari(run_dir: Path, name: str, root: Path | None = None) -> MinariSu
     from gymnasium import spaces
 
     cfg = ExperimentConfig.from_json((Path(run_dir) / "config.json").read_text())
-    reward = read_checkpoint(run_dir, "reward") if cfg.uses_reward_model else None
+    reward = read_state(run_dir, "reward", RewardState) if cfg.uses_reward_model else None
     if reward is None:
         raise MinariExportError(f"{run_dir} has no reward checkpoint: no learned reward to give the episodes")
-    core = reward["core"]
+    core = reward.core
     if int(core["version"]) == 0:
         raise MinariExportError(f"{run_dir}'s reward model has not been trained yet (version 0)")
     bank = core["bank"]
@@ -175,8 +176,8 @@ def write_minari(run_dir: Path, name: str, root: Path | None = None) -> MinariSu
     model = RewardEnsemble.from_config(obs_dim, act_dim, cfg.reward)
     model.load_state_dict(core["model"])
     model.eval()
-    learner = read_checkpoint(run_dir, "learner")
-    ends = endings(episodes, obs_dim, None if learner is None else learner["core"]["buffer"])
+    learner = read_state(run_dir, "learner", LearnerState)
+    ends = endings(episodes, obs_dim, None if learner is None else learner.core["buffer"])
     buffers = [
         episode_buffer(i, ep, end, obs_dim, model)
         for i, (ep, end) in enumerate(zip(episodes, ends, strict=True))

@@ -21,6 +21,7 @@ from zenpref.common.config import ExperimentConfig
 from zenpref.common.envs import EnvSpec, make_env
 from zenpref.common.policy import SquashedGaussianActor
 from zenpref.common.reward_model import RewardEnsemble
+from zenpref.common.state import LearnerState, RewardState, S, read_run_state
 from zenpref.common.weights import module_arrays
 from zenpref.runtime import build
 
@@ -33,16 +34,13 @@ class Exported:
     bytes: dict[str, int]  # file name -> size
 
 
-def read_checkpoint(run_dir: Path, instance: str) -> dict[str, Any] | None:
-    """A role's checkpointed state, without the config-fingerprint check that guards resuming:
-    an export reads only networks, whose shapes are checked when they are loaded."""
-    path = checkpoint.checkpoint_path(run_dir, instance)
-    if not path.exists():
-        return None
-    blob = torch.load(path, map_location="cpu", weights_only=False)
-    if not isinstance(blob, dict) or blob.get("format") != checkpoint.FORMAT:
-        raise export.ExportError(f"{path}: not a zenpref checkpoint of format {checkpoint.FORMAT}")
-    return blob["state"]
+def read_state(run_dir: Path, instance: str, kind: type[S]) -> S | None:
+    """A role's checkpointed state (`common/state.py`), without the config-fingerprint check that
+    guards resuming: an export reads only networks, whose shapes are checked when they are loaded."""
+    try:
+        return read_run_state(run_dir, instance, kind)
+    except checkpoint.CheckpointError as err:
+        raise export.ExportError(str(err)) from err
 
 
 def arrays(state_dict: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
@@ -91,8 +89,8 @@ def reward_part(
 ) -> tuple[dict[str, np.ndarray] | None, dict[str, Any] | None]:
     """The reward service's ensemble and its model.json entry; none for a run without a trained
     one (sac-gt, or stopped before its first feedback round: version 0 has learned nothing)."""
-    reward = read_checkpoint(run_dir, "reward") if cfg.uses_reward_model else None
-    held = int(reward["core"]["version"]) if reward is not None else 0
+    reward = read_state(run_dir, "reward", RewardState) if cfg.uses_reward_model else None
+    held = int(reward.core["version"]) if reward is not None else 0
     if version is not None and version != held:
         raise export.ExportError(
             f"{run_dir} holds reward model v{held} only (a checkpoint keeps the latest), not v{version}"
@@ -100,8 +98,8 @@ def reward_part(
     if reward is None or held == 0:
         return None, None
     # Checkpoints from before the reward state counted its labels have no "labels".
-    entry = export.reward_meta(cfg.reward, held, int(reward["core"].get("labels", 0)))
-    return arrays(reward["core"]["model"]), entry
+    entry = export.reward_meta(cfg.reward, held, int(reward.core.get("labels", 0)))
+    return arrays(reward.core["model"]), entry
 
 
 def export_run(run_dir: Path, out_dir: Path, version: int | None = None) -> Exported:
@@ -114,10 +112,10 @@ def export_run(run_dir: Path, out_dir: Path, version: int | None = None) -> Expo
     if out_dir.exists() and any(out_dir.iterdir()) and not export.is_export(out_dir):
         raise export.ExportError(f"{out_dir} is not empty and not an export; choose a new directory")
     cfg = ExperimentConfig.from_json(config_file.read_text())
-    learner = read_checkpoint(run_dir, "learner")
+    learner = read_state(run_dir, "learner", LearnerState)
     if learner is None:
         raise export.ExportError(f"{run_dir} has no learner checkpoint (checkpoints/learner.ckpt) yet")
-    core, counters = learner["core"], learner["core"]["counters"]
+    core, counters = learner.core, learner.core["counters"]
     policy = export.policy_meta(cfg.learner.sac, int(counters["policy_version"]), int(counters["updates"]))
     reward_arrays, reward_entry = reward_part(cfg, run_dir, version)
     run = {"run_dir": str(run_dir.resolve()), "env_steps": int(counters["env_steps"])}

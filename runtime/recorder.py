@@ -7,18 +7,23 @@ import logging
 from pathlib import Path
 from typing import Any
 
-from zenpref.common.metrics import MetricsFile
+from zenpref.common.metrics import MetricsFile, read_metrics
 from zenpref.runtime.wandb_sink import WandbSink
 
 log = logging.getLogger("zenpref.recorder")
 
 
 class Recorder:
-    def __init__(self, run_dir: Path, sink: WandbSink | None = None) -> None:
-        self.file = MetricsFile(run_dir / "metrics.jsonl")
-        self.sink = sink
+    def __init__(self, run_dir: Path, sink: WandbSink | None = None, resume: bool = False) -> None:
+        path = run_dir / "metrics.jsonl"
         self.latest: dict[str, dict[str, Any]] = {}  # by role instance
         self.evals: list[dict[str, Any]] = []
+        if resume and path.exists():
+            # The evaluations filed before the run was killed are never run again: without them
+            # a run killed after its final evaluation would wait for that one for good.
+            self.evals = [rec for rec in read_metrics(path) if rec.get("eval/true_return") is not None]
+        self.file = MetricsFile(path)
+        self.sink = sink
         self._tb = _tensorboard(run_dir / "tensorboard")
 
     def add(self, rec: dict[str, Any]) -> None:

@@ -9,8 +9,8 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
+from zenpref.common.bus_settings import BusSettings
 from zenpref.common.config import ExperimentConfig
-from zenpref.common.zenoh_config import BusSettings
 from zenpref.runtime.topology import RoleSpec
 
 

@@ -47,13 +47,16 @@ class Study:
 # preset's 20 epochs of 64 and 20 updates were zenpref's own choice; the typo is a bug that
 # zenpref's default fixes, but with the correct moments zenpref's pebble ended far below
 # B-Pref's on this cell and with B-Pref's it does not (docs/reference.md, "What the differences
-# cost"), so the study's baseline takes B-Pref's.
+# cost"), so the study's baseline takes B-Pref's. B-Pref acts with the newest policy, so a policy
+# goes out after every update (no time bound; serial mode's clock would otherwise hold it back
+# for 0.1 simulated seconds, up to a chunk's worth of updates).
 BPREF_PEBBLE = (
     "reward.max_epochs=200",
     "reward.batch_pairs=128",
     "learner.reset_updates=100",
     "schedule.eval_every=5000",
     "reward.bpref_entropy_moments=true",
+    "learner.publish_every_s=0",
 )
 CARTPOLE = StudyTask(
     name="cartpole-swingup",

@@ -20,6 +20,7 @@ from zenpref.actors.driver import (
     eval_steps,
 )
 from zenpref.common.config import ActorConfig, ScheduleConfig
+from zenpref.common.state import ActorState
 from zenpref.common.wire import Flow
 
 ME = "actor-0"
@@ -160,28 +161,27 @@ def test_a_resumed_evaluator_goes_on_from_its_checkpoint_and_never_evaluates_twi
     d = driver(evaluator=True)
     d.tick(0.0, flow(received=1000), 0)
     d.evaluated(1000)
-    state = d.state_dict(Counters(env_steps=1200, episodes_done=3))
-    assert state == {"env_steps": 1200, "episodes_done": 3, "evals_done": [1000]}
+    state = d.state(Counters(env_steps=1200, episodes_done=3))
+    assert state == ActorState(env_steps=1200, episodes_done=3, evals_done=[1000])
 
     resumed = driver(evaluator=True, now=50.0)
-    assert resumed.load_state_dict(state) == Counters(1200, 3)
+    assert resumed.resume(state) == Counters(1200, 3)
     assert resumed.pending_evals == [2000, 3000] and resumed.evals_done == [1000]
     assert resumed.tick(50.0, flow(received=1500), 0) == Step()  # 1000 is not asked again
     assert resumed.tick(50.1, flow(received=2000), 0) == Evaluate(2000, 2, 0, 0)
     resumed.evaluated(2000)
-    assert resumed.state_dict(Counters(2100, 4))["evals_done"] == [1000, 2000]
+    assert resumed.state(Counters(2100, 4)).evals_done == [1000, 2000]
     # The first heartbeat's rate counts only the steps taken since the resume.
     assert resumed.heartbeat(52.0, Counters(1300, 3), 0).fields["actor/env_steps_per_s"] == 50.0
 
 
-def test_a_checkpoint_written_before_the_driver_is_read():
-    # The keys the shell wrote before the driver existed, and a plain actor that resumes one.
-    saved = {"env_steps": 800, "episodes_done": 2, "evals_done": [1000, 2000]}
+def test_an_evaluators_checkpoint_resumes_a_plain_actor_with_no_evaluation_to_run():
+    saved = ActorState(env_steps=800, episodes_done=2, evals_done=[1000, 2000])
     plain = driver(evaluator=False)
-    assert plain.load_state_dict(saved) == Counters(800, 2)
-    assert plain.pending_evals == [] and plain.state_dict(Counters(800, 2))["evals_done"] == []
+    assert plain.resume(saved) == Counters(800, 2)
+    assert plain.pending_evals == [] and plain.state(Counters(800, 2)).evals_done == []
     evaluator = driver(evaluator=True)
-    evaluator.load_state_dict(saved)
+    evaluator.resume(saved)
     assert evaluator.pending_evals == [3000]
 
 

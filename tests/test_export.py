@@ -17,8 +17,9 @@ from zenpref.common.envs import make_env, probe_spec
 from zenpref.common.metrics import read_metrics
 from zenpref.common.presets import resolve
 from zenpref.common.reward_model import RewardEnsemble
+from zenpref.common.state import RewardState
 from zenpref.runtime import build
-from zenpref.runtime.models import export_initial, export_run, read_checkpoint
+from zenpref.runtime.models import export_initial, export_run, read_state
 from zenpref.runtime.serial import run_serial
 
 STEPS = 2000
@@ -89,7 +90,7 @@ def test_load_policy_in_a_fresh_process_reproduces_the_runs_evaluation(exported)
 
 def test_load_reward_matches_the_reward_services_model(exported):
     cfg, run_dir, done = exported
-    state = read_checkpoint(run_dir, "reward")["core"]
+    state = read_state(run_dir, "reward", RewardState).core
     model = RewardEnsemble.from_config(3, 1, cfg.reward)
     model.load_state_dict(state["model"])
     rng = np.random.default_rng(0)

@@ -224,9 +224,8 @@ def test_fit_reaches_the_runs_heldout_accuracy(run_dir, exported, tmp_path):
     and the bank as it was at the end rather than at each round), and the run's figure comes
     from 100 pairs, so its binomial standard error near 0.8 is 0.04; 0.1 is 2.5 of them. Measured
     on this run size: the run 0.76, the fit 0.76-0.80 over seeds 0-4 (docs/formats.md)."""
-    heldout = [
-        r["reward/heldout_accuracy"] for r in read_metrics(run_dir / "metrics.jsonl") if r["role"] == "reward"
-    ]
+    records = read_metrics(run_dir / "metrics.jsonl")  # the trained models' records, not heartbeats
+    heldout = [r["reward/heldout_accuracy"] for r in records if r.get("reward/heldout_accuracy") is not None]
     code, out = zenpref("reward", "fit", "--labels", exported, "--out", tmp_path / "model", "--json")
     assert code == 0, out
     report = json.loads(out.strip().splitlines()[-1])

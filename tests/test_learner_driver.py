@@ -284,11 +284,10 @@ def test_a_resumed_driver_goes_on_from_its_checkpoint_and_republishes_its_policy
     d = driver()
     feed(d, 60)
     d.tick(0.0, reward_weights(2, labels=8), Sent())
-    state = {"core": d.core.state_dict(), **d.state_dict(), "tracker": {"last": {}, "gaps": 0}}
-    assert set(state) == {"core", "labels", "done", "per_actor", "tracker"}  # the checkpoint's keys
+    state = d.state({"last": {}, "gaps": 0})
+    assert (state.labels, state.done, state.per_actor) == (8, False, {"a": 60})
     twin = driver(now=100.0)
-    twin.core.load_state_dict(state["core"])
-    twin.load_state_dict(state)
+    twin.resume(state)
     assert (twin.labels, twin.done, twin.per_actor) == (8, False, {"a": 60})
     assert twin.next_checkpoint == 80  # counted from the resumed env steps, not from 0
     sent = Sent()
@@ -301,7 +300,7 @@ def test_a_resumed_driver_goes_on_from_its_checkpoint_and_republishes_its_policy
     # A fresh learner, or a resumed one with no policy yet, publishes only its flow.
     assert driver().start(sent).flow is not None and len(sent) == 1
     young = driver()
-    young.load_state_dict({"labels": 0, "done": False, "per_actor": {}})
+    young.resume(driver().state({}))
     assert young.start(sent).flow is not None and len(sent) == 1
 
 
@@ -404,11 +403,10 @@ def test_a_resumed_learner_republishes_at_once_and_counts_the_bound_from_there()
     d = driver(config(publish_every_s=1.0))
     feed(d, SEED + 10)
     d.tick(0.0, None, Sent())
-    state = {"core": d.core.state_dict(), **d.state_dict(), "tracker": {"last": {}, "gaps": 0}}
+    state = d.state({"last": {}, "gaps": 0})
     clock = Clock(now=100.0)
     twin = driver(config(publish_every_s=1.0), now=100.0, clock=clock)
-    twin.core.load_state_dict(state["core"])
-    twin.load_state_dict(state)
+    twin.resume(state)
     sent = Sent()
     twin.start(sent)
     assert sent.versions == [2]  # at once, whatever the bound
@@ -445,17 +443,3 @@ def test_nan_weights_are_never_published_and_the_next_update_tries_again():
     feed(d, 10, start=SEED + 20)
     d.tick(1.0, None, sent)  # no time passed, but none went out since 0.0: the next one goes
     assert sent.versions == [1, 2] and all(np.isfinite(a).all() for a in sent[1].arrays.values())
-
-
-def test_serial_mode_publishes_by_count_alone_whatever_the_time_bound():
-    """runtime/serial.py asks the core's count rule, never the clock: one policy per update."""
-    cfg = config(publish_every_s=3600.0)
-    core = build.learner(cfg, SPEC)
-    for i, at in enumerate(range(0, SEED + 5, 10)):
-        core.observe(experience("a/0/0", at, 10, seed=at, actor_id="a", seq=i))
-    published = []
-    for _ in range(core.updates_owed()):
-        core.update()
-        if core.publish_due() and (weights := core.policy_weights()) is not None:
-            published.append(weights[1])
-    assert core.updates == 10 and published == list(range(1, 11))

@@ -19,7 +19,8 @@ import pytest
 import zenpref
 from tests.helpers import SHORT_RUN, zenpref_cli
 from zenpref.common.presets import resolve
-from zenpref.runtime.models import export_run, read_checkpoint
+from zenpref.common.state import LearnerState, RewardState
+from zenpref.runtime.models import export_run, read_state
 from zenpref.runtime.serial import run_serial
 
 NAME = "zenpref-test/pendulum-v0"
@@ -35,7 +36,7 @@ def run_dir(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def bank(run_dir) -> list:
-    return list(read_checkpoint(run_dir, "reward")["core"]["bank"].finished)
+    return list(read_state(run_dir, "reward", RewardState).core["bank"].finished)
 
 
 @pytest.fixture
@@ -57,7 +58,7 @@ def test_the_dataset_holds_the_banks_episodes_with_the_learned_rewards(run_dir, 
     assert "learned reward" in dataset.storage.metadata["description"]
     exported = export_run(run_dir, tmp_path / "model")
     reward = zenpref.load_reward(exported.out_dir)
-    replay = read_checkpoint(run_dir, "learner")["core"]["buffer"]
+    replay = read_state(run_dir, "learner", LearnerState).core["buffer"]
     with h5py.File(tmp_path / "l.h5", "r") as f:
         file_obs = f["episodes/obs"][()]
     for k, (episode, banked) in enumerate(zip(dataset.iterate_episodes(), bank, strict=True)):

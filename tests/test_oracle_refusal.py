@@ -5,8 +5,6 @@ import threading
 import time
 from collections import OrderedDict
 
-import zenoh
-
 from tests.helpers import chunk, episode_chunks
 from tests.zenoh_peers import listening_and_connected
 from zenpref.common.config import OracleConfig, RewardConfig, ScheduleConfig
@@ -73,7 +71,7 @@ def test_a_refused_answer_is_reported_kept_open_and_asked_again(tmp_path):
     asked = core.make_queries(core.queries_due(60), 60)
     bad = teacher.bad = asked[0].query_id
     answered: OrderedDict = OrderedDict()
-    queryable = oracle_bus.session.declare_queryable(oracle_bus.keys.oracle, zenoh.handlers.FifoChannel(8))
+    queryable = oracle_bus.queryable(oracle_bus.keys.oracle)
     try:
         for attempt in range(2):
             batch = ask_once(OracleClient(reward_bus), queryable, core.open_queries(), teacher, answered,
@@ -90,6 +88,6 @@ def test_a_refused_answer_is_reported_kept_open_and_asked_again(tmp_path):
         assert set(teacher.refused) == {bad}, "the oracle keeps a record of what it could not send"
         assert core.labels == 3 and core.store.count() == (3, 0)
     finally:
-        queryable.undeclare()
+        queryable.close()
         for bus in (oracle_bus, reward_bus):
             bus.close()

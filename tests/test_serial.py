@@ -1,4 +1,5 @@
-"""The serial driver: deterministic for a seed, and it learns on the smoke preset."""
+"""Serial mode: the role shells over the in-memory bus, deterministic for a seed, and it learns
+on the smoke preset."""
 
 import json
 
@@ -18,9 +19,24 @@ def test_same_seed_gives_the_same_run(tmp_path):
     assert a.labels == b.labels > 0 and a.reward_version == b.reward_version >= 2
 
     def timeless(run_dir):
-        return [{k: v for k, v in r.items() if k != "time"} for r in read_metrics(run_dir / "metrics.jsonl")]
+        # What the wall clock or the process measures: when a record was made, peak memory and
+        # how long a checkpoint write took. Everything else is a function of the seed.
+        def kept(key: str) -> bool:
+            return key != "time" and not key.startswith("proc/") and not key.endswith("/checkpoint_s")
+
+        return [{k: v for k, v in r.items() if kept(k)} for r in read_metrics(run_dir / "metrics.jsonl")]
 
     assert timeless(a.run_dir) == timeless(b.run_dir)
+
+
+def test_policies_go_out_by_the_learners_own_rule_on_the_simulated_clock(tmp_path):
+    """No count rule of its own: with the time bound the learner's driver publishes less often
+    than once an update, without it once an update, as a distributed learner does."""
+    sets = ["schedule.total_env_steps=1200", "schedule.eval_every=1200"]
+    paced = run_serial(resolve("smoke", "sac-gt", sets), tmp_path / "paced")
+    every = run_serial(resolve("smoke", "sac-gt", [*sets, "learner.publish_every_s=0"]), tmp_path / "every")
+    assert every.policy_version >= every.updates > 0  # (and the policy before any update)
+    assert 0 < paced.policy_version < paced.updates // 5
 
 
 def test_refuses_to_write_into_a_used_run_directory(tmp_path):
@@ -49,7 +65,7 @@ def test_smoke_preset_learns_from_scripted_preferences(tmp_path):
     config = json.loads((tmp_path / "run" / "config.json").read_text())
     assert config["method"] == "ours" and config["preset"] == "smoke"
     records = read_metrics(tmp_path / "run" / "metrics.jsonl")
-    reward_records = [r for r in records if r["role"] == "reward"]
+    reward_records = [r for r in records if r["role"] == "reward" and "reward/accuracy" in r]  # trained
     assert {"reward/ce_loss", "reward/triplet_loss", "reward/ad_loss", "reward/accuracy"} <= set(
         reward_records[-1]
     )
