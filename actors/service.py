@@ -1,7 +1,7 @@
 """The actor's service shell: policy weights and flow in, trajectory chunks and metrics out.
 
 Only plumbing lives here (the bus, heartbeats, checkpoint writes); what to do when is the
-driver's (`actors/driver.py`), and the core is built by `runtime/build.py`.
+driver's (`actors/driver.py`), and the core is built by `actors/build.py`.
 """
 
 from __future__ import annotations
@@ -12,6 +12,8 @@ from typing import TYPE_CHECKING
 
 import torch
 
+from zenpref.actors import video as videos
+from zenpref.actors.build import actor_core
 from zenpref.actors.core import ActorCore
 from zenpref.actors.driver import (
     DONE_QUIET_S,
@@ -31,8 +33,6 @@ from zenpref.common.shell import RoleShell
 from zenpref.common.state import ActorState, load_state
 from zenpref.common.transport import Transport
 from zenpref.common.weights import WeightsError
-from zenpref.runtime import build
-from zenpref.runtime import video as videos
 
 if TYPE_CHECKING:
     from zenpref.common.bus_settings import BusSettings
@@ -72,7 +72,7 @@ def open_actor(
     if recording and run_dir is None:
         log.warning("actor %s: no run directory to keep evaluation videos in; none are made", actor_id)
         recording = False
-    core = build.actor(cfg, actor_id, incarnation=bus.incarnation(), videos=recording)
+    core = actor_core(cfg, actor_id, incarnation=bus.incarnation(), videos=recording)
     eval_videos = videos.EvalVideos(cfg, core.eval_env, Path(run_dir)) if recording else None
     # The limits are read from this module when the actor starts, so that a test can shorten them.
     driver = ActorDriver(actor_id, cfg.schedule, cfg.actor, evaluator, bus.now(), LOST_AFTER_S, DONE_QUIET_S)

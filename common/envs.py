@@ -7,6 +7,7 @@ float32 observations, and separates *terminated* (a true end: do not bootstrap) 
 
 from __future__ import annotations
 
+import functools
 import os
 from dataclasses import dataclass
 from typing import Protocol
@@ -98,8 +99,11 @@ def make_env(task: str, seed: int, metaworld_mode: MetaWorldMode = "bpref") -> E
     return GymEnv(name, seed)
 
 
+@functools.cache
 def probe_spec(task: str, metaworld_mode: MetaWorldMode = "bpref") -> EnvSpec:
-    """The spec of a task, from a throwaway instance."""
+    """The spec of a task, from a throwaway instance: made once per process (a serial run's four
+    roles, or a role and the tools beside it, ask the same question; a Meta-World task takes
+    seconds to build). The spec is frozen, so every caller may hold the same one."""
     env = make_env(task, seed=0, metaworld_mode=metaworld_mode)
     try:
         return env.spec

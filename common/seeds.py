@@ -1,5 +1,5 @@
 """Where each role's random streams start: the run's seed plus the role's own offset. Every
-place that seeds a core reads it here (runtime/build.py, and `labels import`'s reward core), so
+place that seeds a core reads it here (each role's `build.py`, and `labels import`'s reward core), so
 that two of them never seed a role differently."""
 
 from __future__ import annotations

@@ -2,7 +2,7 @@
 
 Every decision of the protocol is the driver's (driver.py); this file moves bytes: the bus,
 the ingest, the subscriptions and publications, heartbeats and checkpoint writes. The core is
-built by `runtime/build.py`.
+built by `learner/build.py`.
 """
 
 from __future__ import annotations
@@ -21,9 +21,9 @@ from zenpref.common.ingest import Ingest
 from zenpref.common.shell import RoleShell
 from zenpref.common.state import LearnerState, load_state
 from zenpref.common.transport import Every, Transport
+from zenpref.learner.build import learner_core
 from zenpref.learner.core import LearnerError
 from zenpref.learner.driver import LearnerDriver, LearnerOutgoing
-from zenpref.runtime import build
 
 if TYPE_CHECKING:
     from zenpref.common.bus_settings import BusSettings
@@ -48,7 +48,7 @@ def run_learner(
 def open_learner(cfg: ExperimentConfig, bus: Transport, run_dir: str | Path | None = None) -> LearnerShell:
     """The learner role on `bus`: its core, driver, ingest and checkpoint (resumed if one is there)."""
     spec = probe_spec(cfg.env.task, cfg.env.metaworld_mode)
-    core = build.learner(cfg, spec)
+    core = learner_core(cfg, spec)
     # A new incarnation at each start tells the actors that what this learner never took in
     # is no longer in flight.
     driver = LearnerDriver(core, cfg, incarnation=bus.incarnation(), now=bus.now(), clock=bus.now)

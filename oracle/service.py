@@ -24,12 +24,12 @@ from zenpref.common.transport import Query, Transport
 from zenpref.common.types import Answer
 from zenpref.common.weights import WeightsError, load_arrays
 from zenpref.oracle.answers import answer_batch
+from zenpref.oracle.build import oracle_backend
 from zenpref.oracle.clips import ClipRenderer, choose_gl_backend
 from zenpref.oracle.core import OracleBackend
 from zenpref.oracle.human import HumanBackend
 from zenpref.oracle.web import LabellingServer
 from zenpref.oracle.web_settings import WebSettings
-from zenpref.runtime import build
 
 if TYPE_CHECKING:
     from zenpref.common.bus_settings import BusSettings
@@ -61,7 +61,7 @@ def open_oracle(
     """The oracle role on `bus`: its backend (a script, or a person on the labelling page), its
     ingest of the truth and its checkpoint (resumed if one is there)."""
     spec = probe_spec(cfg.env.task, cfg.env.metaworld_mode)
-    core = build.oracle(cfg, spec.max_episode_steps, run_dir, clock=bus.now)
+    core = oracle_backend(cfg, spec.max_episode_steps, run_dir, clock=bus.now)
     page: LabellingServer | None = None
     if isinstance(core, HumanBackend):
         clips = ClipRenderer(cfg.env, cfg.oracle)

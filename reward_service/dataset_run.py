@@ -302,7 +302,7 @@ def _label(value: float) -> float | None:
 
 def _write_reward_checkpoint(run_dir: Path, cfg: ExperimentConfig, data: PreferenceData) -> None:
     """The reward service's checkpoint as a resumed run reads it: the bank holds the file's
-    episodes, and the model (a fresh one, seeded as runtime/build.py seeds it, never from
+    episodes, and the model (a fresh one, seeded as reward_service/build.py seeds it, never from
     reward.init: the file holds labels, not a model) counts every label as not trained on yet,
     so a resumed run trains on them at once instead of at its next feedback round."""
     from zenpref.reward_service.core import RewardCore

@@ -22,8 +22,8 @@ from zenpref.common.state import RewardState, load_state
 from zenpref.common.transport import Transport
 from zenpref.common.types import Query
 from zenpref.reward_service.bank import BankError
+from zenpref.reward_service.build import reward_core
 from zenpref.reward_service.driver import RewardDriver, RewardOutgoing
-from zenpref.runtime import build
 
 if TYPE_CHECKING:
     from zenpref.common.bus_settings import BusSettings
@@ -69,7 +69,7 @@ def run_reward(
 def open_reward(cfg: ExperimentConfig, bus: Transport, run_dir: str | Path = ".") -> RewardShell:
     """The reward service on `bus`: its core (and label store), driver, ingest and checkpoint."""
     spec = probe_spec(cfg.env.task, cfg.env.metaworld_mode)
-    core = build.reward(cfg, spec, run_dir)
+    core = reward_core(cfg, spec, run_dir)
     driver = RewardDriver(core, cfg.reward, now=bus.now())
     checkpoints = Checkpointer(run_dir, "reward", cfg.to_json())
     saved = load_state(checkpoints, RewardState)

@@ -44,10 +44,10 @@ def play(
     """Run the policy on its task and print the returns; --video records the episodes."""
     import torch
 
+    from zenpref.actors.video import VideoError
     from zenpref.common.export import ExportError
     from zenpref.runtime.play import VideoOptions
     from zenpref.runtime.play import play as run_play
-    from zenpref.runtime.video import VideoError
 
     # One observation at a time: a second thread only adds synchronisation (3x slower for
     # quadruped's 1024-wide policy on a busy 2-core machine).

@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from zenpref.actors.build import eval_env_seed
 from zenpref.common import checkpoint, export
 from zenpref.common.config import ExperimentConfig
 from zenpref.common.envs import EnvSpec, make_env
@@ -23,7 +24,6 @@ from zenpref.common.policy import SquashedGaussianActor
 from zenpref.common.reward_model import RewardEnsemble
 from zenpref.common.state import LearnerState, RewardState, S, read_run_state
 from zenpref.common.weights import module_arrays
-from zenpref.runtime import build
 
 
 @dataclass(frozen=True)
@@ -74,7 +74,7 @@ def meta(
         "act_dim": spec.act_dim,
         "max_episode_steps": spec.max_episode_steps,
         "action": action | {"policy_range": [-1.0, 1.0]},
-        "eval_env_seed": build.eval_env_seed(cfg),
+        "eval_env_seed": eval_env_seed(cfg),
         "policy": policy,
         "reward": reward,
         "run": {"name": cfg.name, "method": cfg.method, "preset": cfg.preset, "seed": cfg.seed}

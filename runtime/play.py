@@ -19,12 +19,12 @@ from pathlib import Path
 
 import numpy as np
 
+from zenpref.actors import video as videos
+from zenpref.actors.build import eval_env_seed
 from zenpref.common import export
 from zenpref.common.config import ExperimentConfig
 from zenpref.common.envs import Env
 from zenpref.common.load import Policy
-from zenpref.runtime import build
-from zenpref.runtime import video as videos
 
 
 @dataclass(frozen=True)
@@ -105,7 +105,7 @@ def play(
         directory = policy_dir(Path(source), stack)
         meta = export.read_meta(directory)
         cfg = ExperimentConfig.from_json(json.dumps(meta["config"]))
-        env_seed = build.eval_env_seed(cfg) if seed is None else seed
+        env_seed = eval_env_seed(cfg) if seed is None else seed
         env = videos.open_env(cfg, env_seed, video is not None)
         stack.callback(env.close)
         policy = Policy(directory, deterministic=deterministic, seed=env_seed)

@@ -58,31 +58,3 @@ def _tensorboard(path: Path) -> Any:
         log.info("tensorboardX not installed: no TensorBoard event files")
         return None
     return SummaryWriter(str(path), flush_secs=10)
-
-
-class AnimationLog:
-    """Animated GIFs as TensorBoard image summaries: what SummaryWriter.add_video writes, without
-    the moviepy it needs only to make the GIF. In an event file of its own (`suffix`) beside the
-    launcher's, as TensorBoard reads every file of a directory; made at the first GIF, so a
-    process that never writes one leaves none."""
-
-    def __init__(self, path: Path, suffix: str) -> None:
-        self.path, self.suffix = path, suffix
-        self._writer: Any = None
-
-    def add(self, tag: str, gif: bytes, height: int, width: int, step: int) -> None:
-        try:
-            from tensorboardX import FileWriter
-            from tensorboardX.proto.summary_pb2 import Summary
-        except ImportError:
-            log.info("tensorboardX not installed: %s not in TensorBoard", tag)
-            return
-        if self._writer is None:
-            self._writer = FileWriter(str(self.path), filename_suffix=self.suffix)
-        image = Summary.Image(height=height, width=width, colorspace=3, encoded_image_string=gif)
-        self._writer.add_summary(Summary(value=[Summary.Value(tag=tag, image=image)]), step)
-        self._writer.flush()  # one summary per evaluation: on disk at once, not at the next flush
-
-    def close(self) -> None:
-        if self._writer is not None:
-            self._writer.close()

@@ -19,12 +19,12 @@ from pathlib import Path
 import numpy as np
 from scipy import stats
 
+from zenpref.actors.build import eval_env_seed
 from zenpref.bench import bpref_peer as peer
 from zenpref.common import export
 from zenpref.common.config import ExperimentConfig
 from zenpref.common.envs import Env, make_env
 from zenpref.common.load import load_policy, load_reward
-from zenpref.runtime import build
 from zenpref.runtime.play import policy_dir
 
 REFERENCES = ("zero", "random")
@@ -117,7 +117,7 @@ def rate(
             reward, version = load_reward(reward_dir), meta["reward"]["version"]
             task, env_seed, mode = (
                 task or cfg.env.task,
-                build.eval_env_seed(cfg) + seed,
+                eval_env_seed(cfg) + seed,
                 cfg.env.metaworld_mode,
             )
         env = make_env(task, env_seed, mode)

@@ -12,12 +12,12 @@ import pytest
 from PIL import Image
 from tensorboardX.proto.event_pb2 import Event
 
+from zenpref.actors import video as videos
+from zenpref.actors.build import actor_core
 from zenpref.actors.driver import video_due
 from zenpref.common.config import ConfigError, ScheduleConfig
 from zenpref.common.metrics import read_metrics
 from zenpref.common.presets import resolve
-from zenpref.runtime import build
-from zenpref.runtime import video as videos
 from zenpref.runtime.launcher import launch
 from zenpref.runtime.serial import run_serial
 
@@ -99,8 +99,8 @@ def test_a_negative_video_every_is_refused():
 
 def test_recording_changes_no_return_and_records_the_first_episode_only(tmp_path):
     cfg = resolve("smoke", "sac-gt", ["schedule.video_every=1"])
-    plain = build.actor(cfg, "actor-0", incarnation=0)
-    filmed = build.actor(cfg, "actor-0", incarnation=0, videos=True)
+    plain = actor_core(cfg, "actor-0", incarnation=0)
+    filmed = actor_core(cfg, "actor-0", incarnation=0, videos=True)
     recorder = videos.EvalVideos(cfg, filmed.eval_env, tmp_path)
     try:
         result, fields = videos.evaluate(filmed, 2, 7, recorder)
@@ -115,7 +115,7 @@ def test_recording_changes_no_return_and_records_the_first_episode_only(tmp_path
 
 def test_a_task_that_cannot_render_evaluates_on_without_videos(tmp_path):
     cfg = resolve("smoke", "sac-gt", ["schedule.video_every=1"])
-    core = build.actor(cfg, "actor-0", incarnation=0)  # a plain Gym environment: no renderer
+    core = actor_core(cfg, "actor-0", incarnation=0)  # a plain Gym environment: no renderer
     recorder = videos.EvalVideos(cfg, core.eval_env, tmp_path)
     try:
         result, fields = videos.evaluate(core, 1, 7, recorder)

@@ -12,13 +12,15 @@ import numpy as np
 import pytest
 import torch
 
+from zenpref.actors.build import actor_core, eval_env_seed
 from zenpref.common import export
 from zenpref.common.envs import make_env, probe_spec
 from zenpref.common.metrics import read_metrics
 from zenpref.common.presets import resolve
 from zenpref.common.reward_model import RewardEnsemble
 from zenpref.common.state import RewardState
-from zenpref.runtime import build
+from zenpref.learner.build import learner_core
+from zenpref.reward_service.build import reward_core
 from zenpref.runtime.models import export_initial, export_run, read_state
 from zenpref.runtime.serial import run_serial
 
@@ -141,8 +143,8 @@ def test_a_run_starts_from_exported_models(exported, tmp_path):
     directory = str(done.out_dir)
     started = resolve("smoke", "ours", [f"learner.init={directory}", f"reward.init={directory}"])
     spec = probe_spec(started.env.task)
-    learner = build.learner(started, spec)
-    reward = build.reward(started, spec, tmp_path)
+    learner = learner_core(started, spec)
+    reward = reward_core(started, spec, tmp_path)
     policy, _ = export.policy_net(directory)
     ensemble, _ = export.reward_net(directory)
     for mine, theirs in ((learner.agent.actor, policy), (reward.model, ensemble)):
@@ -150,11 +152,11 @@ def test_a_run_starts_from_exported_models(exported, tmp_path):
             torch.testing.assert_close(mine.state_dict()[key], value, rtol=0, atol=0)
     reward.store.close()
     # Without init the same seed builds other weights: the init is what made them equal.
-    fresh = build.learner(resolve("smoke", "ours"), spec)
+    fresh = learner_core(resolve("smoke", "ours"), spec)
     assert not torch.equal(fresh.agent.actor.trunk[0].weight, policy.trunk[0].weight)
     bigger = resolve("smoke", "ours", [f"reward.init={directory}", "reward.hidden=32"])
     with pytest.raises(export.ExportError, match="sizes differ"):
-        build.reward(bigger, spec, tmp_path / "other")
+        reward_core(bigger, spec, tmp_path / "other")
 
 
 def test_a_serial_run_with_both_inits_runs(exported, tmp_path):
@@ -165,9 +167,9 @@ def test_a_serial_run_with_both_inits_runs(exported, tmp_path):
 
 def test_the_eval_seed_is_the_one_actor_0_evaluates_on():
     cfg = resolve("smoke", "ours", ["actor.envs=3"])
-    actor = build.actor(cfg, "actor-0", incarnation=0)
+    actor = actor_core(cfg, "actor-0", incarnation=0)
     try:
-        ours = make_env(cfg.env.task, build.eval_env_seed(cfg))
+        ours = make_env(cfg.env.task, eval_env_seed(cfg))
         for _ in range(3):  # the episodes continue one stream
             np.testing.assert_array_equal(actor.eval_env.reset(), ours.reset())
     finally:
@@ -201,7 +203,7 @@ def test_reward_probe_rates_each_policys_episodes_by_the_learned_and_the_true_re
     rated = rate(done.out_dir, ["zero", str(done.out_dir)], episodes=1)
     assert rated["task"] == cfg.env.task and rated["reward_version"] >= 1
     assert [row["policy"] for row in rated["policies"]] == ["zero", str(done.out_dir)]
-    env = make_env(cfg.env.task, build.eval_env_seed(cfg), cfg.env.metaworld_mode)
+    env = make_env(cfg.env.task, eval_env_seed(cfg), cfg.env.metaworld_mode)
     reward, policy = load_reward(done.out_dir), load_policy(done.out_dir)
     for row, act in zip(rated["policies"], [lambda _o: np.zeros(1, np.float32), policy], strict=True):
         obs, actions, rewards = rollout(env, act)

@@ -26,9 +26,9 @@ from zenpref.common.ingest import Ingest
 from zenpref.common.reward_model import RewardEnsemble
 from zenpref.common.types import REWARD_VERSION_ENV, REWARD_VERSION_NONE
 from zenpref.common.weights import module_arrays
+from zenpref.learner.build import learner_core
 from zenpref.learner.core import LearnerCore, LearnerError
 from zenpref.learner.driver import LearnerDriver
-from zenpref.runtime import build
 
 SPEC = EnvSpec("test", 3, 2, 100, False)
 SEED, SLACK, TOTAL = 20, 30, 100
@@ -61,7 +61,7 @@ def driver(
     cfg: ExperimentConfig | None = None, now: float = 0.0, clock: Clock | None = None
 ) -> LearnerDriver:
     cfg = cfg or config()
-    d = LearnerDriver(build.learner(cfg, SPEC), cfg, incarnation=7, now=now, clock=clock)
+    d = LearnerDriver(learner_core(cfg, SPEC), cfg, incarnation=7, now=now, clock=clock)
     if clock is not None:
         clock.core = d.core
     return d
@@ -186,7 +186,7 @@ def test_chunks_past_the_budget_are_counted_not_taken_and_refused_ones_reported(
 
 
 def test_updates_owed_run_in_bursts_and_each_due_policy_is_sent_at_once():
-    d = LearnerDriver(build.learner(config(), SPEC), config(), incarnation=7, now=0.0, update_burst=4)
+    d = LearnerDriver(learner_core(config(), SPEC), config(), incarnation=7, now=0.0, update_burst=4)
     sent = Sent()
     assert d.tick(0.0, None, sent).idle and sent == []  # seed steps: nothing owed yet
     feed(d, SEED + 10)  # 10 updates owed at one per step

@@ -1,0 +1,37 @@
+"""An actor's core from the run's config: its seed, sizes and evaluation environment."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from zenpref.actors import video
+from zenpref.actors.core import ActorCore
+from zenpref.common.config import ExperimentConfig
+from zenpref.common.seeds import actor_seed
+
+
+def eval_env_seed(cfg: ExperimentConfig, actor_id: str = "actor-0") -> int:
+    """The seed of an actor's evaluation environment, drawn as ActorCore draws it (after its
+    `envs` training environments), so that `zenpref play` replays the run's evaluation episodes."""
+    return int(np.random.SeedSequence(actor_seed(cfg.seed, actor_id)).generate_state(cfg.actor.envs + 2)[-2])
+
+
+def actor_core(
+    cfg: ExperimentConfig, actor_id: str, incarnation: int | None = None, videos: bool = False
+) -> ActorCore:
+    """`videos`: this actor records evaluation videos, so its evaluation environment renders."""
+    # Before the core makes any environment: MuJoCo takes its GL backend when first imported.
+    make_eval_env = video.eval_env_factory(cfg) if videos else None
+    return ActorCore(
+        actor_id,
+        cfg.env,
+        cfg.actor,
+        cfg.learner.sac,
+        actor_seed(cfg.seed, actor_id),
+        incarnation=time.time_ns() if incarnation is None else incarnation,
+        # A person labels from clips rendered of these states; a script needs none.
+        record_physics=cfg.oracle.backend == "human",
+        make_eval_env=make_eval_env,
+    )
