@@ -124,7 +124,7 @@ def compare(cfg: ExperimentConfig, envs: int, steps: int, repeats: int) -> dict:
 def measure(
     cfg: ExperimentConfig, envs: tuple[int, ...] = (1, 4, 16), steps: int = 4000, repeats: int = 3
 ) -> dict:
-    torch.set_num_threads(1)  # an actor process gets one thread (runtime/topology.py)
+    torch.set_num_threads(1)  # an actor process gets one thread (runtime/run/topology.py)
     rows = [compare(cfg, n, steps, repeats) for n in envs]
     sac = cfg.learner.sac
     policy = f"{sac.hidden}x{sac.depth}"

@@ -9,7 +9,7 @@ seed by seed, alternating which goes first. Results go to one JSON file after ev
 cut-short bench resumes where it stopped.
 
 bench/ never imports runtime/: the zenpref side arrives as a command builder from
-runtime/cli_bench.py.
+runtime/cli/bench.py.
 """
 
 from __future__ import annotations

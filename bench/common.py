@@ -17,15 +17,15 @@ from zenpref.common.config import ExperimentConfig
 
 
 # runtime/ imports bench/ (`zenpref bench`, the study pages), so bench/ never imports runtime/:
-# the benchmarks that time whole runs are handed the entry points by runtime/cli_bench.py.
+# the benchmarks that time whole runs are handed the entry points by runtime/cli/bench.py.
 class RunSerial(Protocol):
-    """`zenpref.runtime.serial.run_serial`: every role's core in one process."""
+    """`zenpref.runtime.run.serial.run_serial`: every role's core in one process."""
 
     def __call__(self, cfg: ExperimentConfig, run_dir: str | Path) -> Any: ...
 
 
 class Launch(Protocol):
-    """`zenpref.runtime.launcher.launch`: one process per role on one Zenoh bus."""
+    """`zenpref.runtime.run.launcher.launch`: one process per role on one Zenoh bus."""
 
     def __call__(
         self, cfg: ExperimentConfig, run_dir: str | Path, *, actors: int = 1, timeout_s: float | None = None

@@ -28,7 +28,7 @@ from pathlib import Path
 
 from zenpref.bench.common import machine
 
-CLI = "from zenpref.runtime.cli import main; main()"
+CLI = "from zenpref.runtime.cli.app import main; main()"
 
 
 @contextmanager

@@ -122,7 +122,7 @@ class LearnerConfig:
     policy within 0.1 s plus about an update of the learner's weights (a couple of updates at
     quadruped sizes on a CPU) and sends a 4.6 MB quadruped policy ten times a second at most,
     not after every update. Serial mode counts these seconds on its simulated clock
-    (`runtime/serial.py`), so a serial run still does not depend on the machine's speed."""
+    (`runtime/run/serial.py`), so a serial run still does not depend on the machine's speed."""
     max_steps_ahead: int = 1000
     """Flow control: how many env steps the actors may run ahead of the updates."""
     feedback_barrier: bool = True

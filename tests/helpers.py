@@ -67,7 +67,7 @@ def zenpref_cli(*args: object) -> tuple[int, str]:
     """`zenpref ARGS` in process: its exit code and output (a crash fails the test, not a code)."""
     from typer.testing import CliRunner
 
-    from zenpref.runtime.cli import app
+    from zenpref.runtime.cli.app import app
 
     result = CliRunner().invoke(app, [str(a) for a in args])
     assert result.exception is None or isinstance(result.exception, SystemExit), result.exception

@@ -14,9 +14,9 @@ import pytest
 
 from zenpref.bench import bpref_peer as peer
 from zenpref.common.presets import resolve
-from zenpref.runtime import bpref_peer as cell
-from zenpref.runtime import bpref_peer_page
-from zenpref.runtime.study import CARTPOLE, budget_overrides
+from zenpref.runtime.study import bpref_peer as cell
+from zenpref.runtime.study import bpref_peer_page
+from zenpref.runtime.study.study import CARTPOLE, budget_overrides
 
 
 def bpref_tree(root: Path, skip: str = "") -> Path:

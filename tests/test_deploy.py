@@ -9,7 +9,7 @@ import pytest
 import typer
 import yaml
 
-from zenpref.runtime.cli import app
+from zenpref.runtime.cli.app import app
 
 DEPLOY = Path(__file__).resolve().parents[1] / "deploy"
 COMMAND = typer.main.get_command(app)

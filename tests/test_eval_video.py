@@ -18,8 +18,8 @@ from zenpref.actors.driver import video_due
 from zenpref.common.config import ConfigError, ScheduleConfig
 from zenpref.common.metrics import read_metrics
 from zenpref.common.presets import resolve
-from zenpref.runtime.launcher import launch
-from zenpref.runtime.serial import run_serial
+from zenpref.runtime.run.launcher import launch
+from zenpref.runtime.run.serial import run_serial
 
 PENDULUM_FRAMES = 200 + 1  # the reset's frame and one per step, as `zenpref play --video` records
 # sac-gt: the video is the actor's alone, and a run without reward service or oracle is quickest.

@@ -21,8 +21,8 @@ from zenpref.common.reward_model import RewardEnsemble
 from zenpref.common.state import RewardState
 from zenpref.learner.build import learner_core
 from zenpref.reward_service.build import reward_core
-from zenpref.runtime.models import export_initial, export_run, read_state
-from zenpref.runtime.serial import run_serial
+from zenpref.runtime.artefacts.export import export_initial, export_run, read_state
+from zenpref.runtime.run.serial import run_serial
 
 STEPS = 2000
 
@@ -185,7 +185,7 @@ def test_import_zenpref_gives_the_api_and_keeps_the_sub_packages(tmp_path):
     code = (
         "import sys, zenpref; assert callable(zenpref.load_policy) and callable(zenpref.load_reward);"
         "assert 'torch' not in sys.modules;"
-        "import zenpref.common.config, zenpref.runtime.cli; print('ok')"
+        "import zenpref.common.config, zenpref.runtime.cli.app; print('ok')"
     )
     out = subprocess.run(
         [sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=120
@@ -197,7 +197,7 @@ def test_reward_probe_rates_each_policys_episodes_by_the_learned_and_the_true_re
     """`zenpref bench reward-probe`: the learned return it reports is the exported reward summed
     over the very episode it reports the true return of (replayed here from the same seed)."""
     from zenpref.common.load import load_policy, load_reward
-    from zenpref.runtime.reward_probe import rate, rollout
+    from zenpref.runtime.artefacts.reward_probe import rate, rollout
 
     cfg, _run_dir, done = exported
     rated = rate(done.out_dir, ["zero", str(done.out_dir)], episodes=1)

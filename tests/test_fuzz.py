@@ -16,7 +16,7 @@ from zenpref.common.presets import resolve
 from zenpref.common.reward_model import RewardEnsemble
 from zenpref.common.weights import WeightsError, load_arrays
 from zenpref.common.zenoh_config import BusSettings, zenoh_config
-from zenpref.runtime.launcher import launch
+from zenpref.runtime.run.launcher import launch
 
 OBS, ACT = 3, 1  # Pendulum-v1
 PER_TOPIC = 1000

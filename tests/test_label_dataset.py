@@ -16,7 +16,7 @@ from zenpref.common.metrics import read_metrics
 from zenpref.common.presets import resolve
 from zenpref.common.types import Answer, Query, SegmentRef, Vote
 from zenpref.reward_service.label_store import LabelStore
-from zenpref.runtime.serial import run_serial
+from zenpref.runtime.run.serial import run_serial
 
 # `reward fit` may fall this far below the run's own held-out accuracy (see the test).
 FIT_TOLERANCE = 0.1
@@ -252,7 +252,7 @@ def test_fit_without_episodes_says_what_the_losses_need(run_dir, tmp_path):
 
 
 def test_docs_describe_every_attribute_and_column():
-    from zenpref.reward_service.dataset import ATTRS, SCHEMA
+    from zenpref.runtime.artefacts.label_file import ATTRS, SCHEMA
 
     text = (Path(__file__).parent.parent / "docs" / "formats.md").read_text()
     section = text[text.index("## Preference datasets") :]

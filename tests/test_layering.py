@@ -36,7 +36,7 @@ for name in (
     "actors.core", "actors.driver", "actors.service", "learner.core", "learner.driver",
     "learner.service", "reward_service.core", "reward_service.driver", "reward_service.service",
     "oracle.core", "oracle.answers", "oracle.service", "common.shell", "common.memory_bus",
-    "common.state", "runtime.serial", "runtime.cli",
+    "common.state", "runtime.run.serial", "runtime.cli.app",
 ):
     importlib.import_module("zenpref." + name)
 print("zenoh" in sys.modules)

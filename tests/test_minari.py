@@ -20,8 +20,8 @@ import zenpref
 from tests.helpers import SHORT_RUN, zenpref_cli
 from zenpref.common.presets import resolve
 from zenpref.common.state import LearnerState, RewardState
-from zenpref.runtime.models import export_run, read_state
-from zenpref.runtime.serial import run_serial
+from zenpref.runtime.artefacts.export import export_run, read_state
+from zenpref.runtime.run.serial import run_serial
 
 NAME = "zenpref-test/pendulum-v0"
 SHORT = SHORT_RUN
@@ -112,7 +112,7 @@ def test_a_taken_or_malformed_name_is_refused_before_anything_is_written(run_dir
 def test_an_episodes_ending_is_the_replay_row_of_its_last_step():
     from zenpref.common.reward_model import RewardEnsemble
     from zenpref.reward_service.bank import Episode
-    from zenpref.runtime.minari_export import endings, episode_buffer
+    from zenpref.runtime.artefacts.minari import endings, episode_buffer
 
     rng = np.random.default_rng(0)
     sa = rng.normal(size=(4, 5, 3)).astype(np.float32)  # 4 episodes of 5 steps, obs 2 + action 1

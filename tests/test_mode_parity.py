@@ -12,8 +12,8 @@ import pytest
 
 from zenpref.common.metrics import read_metrics
 from zenpref.common.presets import resolve
-from zenpref.runtime.launcher import launch
-from zenpref.runtime.serial import run_serial
+from zenpref.runtime.run.launcher import launch
+from zenpref.runtime.run.serial import run_serial
 
 pytestmark = pytest.mark.slow
 

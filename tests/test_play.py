@@ -14,8 +14,8 @@ import pytest
 
 from zenpref.common.metrics import read_metrics
 from zenpref.common.presets import resolve
-from zenpref.runtime.models import export_initial, export_run
-from zenpref.runtime.serial import run_serial
+from zenpref.runtime.artefacts.export import export_initial, export_run
+from zenpref.runtime.run.serial import run_serial
 
 ZENPREF = str(Path(sys.executable).parent / "zenpref")
 

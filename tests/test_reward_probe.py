@@ -3,7 +3,7 @@ export in test_export.py)."""
 
 import numpy as np
 
-from zenpref.runtime.reward_probe import CARTPOLE_STATES, cartpole_states
+from zenpref.runtime.artefacts.reward_probe import CARTPOLE_STATES, cartpole_states
 
 
 def test_the_cartpole_table_rates_each_still_state_and_the_margin_of_the_better_rail_end():

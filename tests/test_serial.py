@@ -8,7 +8,7 @@ import pytest
 from zenpref.common.baselines import random_policy_return
 from zenpref.common.metrics import read_metrics
 from zenpref.common.presets import resolve
-from zenpref.runtime.serial import run_serial
+from zenpref.runtime.run.serial import run_serial
 
 
 def test_same_seed_gives_the_same_run(tmp_path):

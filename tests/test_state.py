@@ -23,8 +23,8 @@ from zenpref.common.state import (
     to_saved,
 )
 from zenpref.learner.service import open_learner
-from zenpref.runtime.launcher import launch
-from zenpref.runtime.models import export_run
+from zenpref.runtime.artefacts.export import export_run
+from zenpref.runtime.run.launcher import launch
 
 FIXTURE = Path(__file__).parent / "data" / "checkpoint-v1"
 KINDS = {"actor-0": ActorState, "learner": LearnerState, "reward": RewardState, "oracle": OracleState}

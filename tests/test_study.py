@@ -9,11 +9,11 @@ import pytest
 
 from tests.test_results import GRID, clone_with_returns
 from zenpref.common.presets import resolve
-from zenpref.runtime import study_page
-from zenpref.runtime.analysis import load_runs
-from zenpref.runtime.study import CPU_STUDY, Study, StudyTask, budget_overrides, jobs
-from zenpref.runtime.study_verdicts import judge, plain_words, verdicts
-from zenpref.runtime.sweep import Job, run_jobs
+from zenpref.runtime.study import study_page
+from zenpref.runtime.study.analysis import load_runs
+from zenpref.runtime.study.study import CPU_STUDY, Study, StudyTask, budget_overrides, jobs
+from zenpref.runtime.study.study_verdicts import judge, plain_words, verdicts
+from zenpref.runtime.study.sweep import Job, run_jobs
 
 SMALL = Study(
     main=StudyTask("toy", "smoke", ("schedule.total_env_steps=2000",), budgets=(20, 40, 80), rounds=10),
@@ -122,7 +122,7 @@ def test_a_study_of_other_seeds_is_the_same_study_with_more_cells(tmp_path):
 
 
 def test_holms_correction_adjusts_each_p_value_for_the_family_and_keeps_the_order():
-    from zenpref.runtime.study_verdicts import holm
+    from zenpref.runtime.study.study_verdicts import holm
 
     assert holm([0.01, 0.04, 0.03]) == pytest.approx([0.03, 0.06, 0.06])
     assert holm([0.5]) == [0.5] and holm([0.9, 0.3]) == [0.9, 0.6]  # never above 1, never out of order

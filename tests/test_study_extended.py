@@ -6,9 +6,9 @@ from dataclasses import replace
 
 from tests.test_results import GRID, clone_with_returns
 from zenpref.common.presets import resolve
-from zenpref.runtime import study_extended_page
-from zenpref.runtime.study_extended import EXTENDED, jobs
-from zenpref.runtime.sweep import BPREF_SEEDS
+from zenpref.runtime.study import study_extended_page
+from zenpref.runtime.study.study_extended import EXTENDED, jobs
+from zenpref.runtime.study.sweep import BPREF_SEEDS
 
 
 def test_every_mistake_cell_comes_first_then_rune_and_qpa_and_the_reference_pebble_last(tmp_path):

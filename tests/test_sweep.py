@@ -1,11 +1,11 @@
-"""runtime/sweep.py: which finished cells a resumed grid keeps."""
+"""runtime/study/sweep.py: which finished cells a resumed grid keeps."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
 from zenpref.common.presets import resolve
-from zenpref.runtime.sweep import Cell, Job, finished_as_planned
+from zenpref.runtime.study.sweep import Cell, Job, finished_as_planned
 
 
 def finished(run_dir: Path, job: Job, name: str = "smoke-pebble-s7-120000") -> None:

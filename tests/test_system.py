@@ -12,7 +12,7 @@ from zenpref.common.baselines import random_policy_return
 from zenpref.common.metrics import read_metrics
 from zenpref.common.presets import resolve
 from zenpref.reward_service.label_store import LabelStore
-from zenpref.runtime.launcher import launch
+from zenpref.runtime.run.launcher import launch
 
 pytestmark = pytest.mark.slow
 ZENPREF = str(Path(sys.executable).parent / "zenpref")

@@ -20,9 +20,9 @@ from typer.testing import CliRunner
 from tests.helpers import SHORT_RUN
 from zenpref.common.metrics import read_metrics
 from zenpref.common.presets import resolve
-from zenpref.runtime.cli import app
-from zenpref.runtime.launcher import launch
-from zenpref.runtime.wandb_sink import ID_FILE, WandbSettings, row
+from zenpref.runtime.cli.app import app
+from zenpref.runtime.run.launcher import launch
+from zenpref.runtime.run.wandb_sink import ID_FILE, WandbSettings, row
 
 ZENPREF = str(Path(sys.executable).parent / "zenpref")
 SHORT = SHORT_RUN
@@ -124,8 +124,8 @@ def test_a_distributed_run_logs_every_record_the_launcher_records(tmp_path, monk
 
 def test_without_the_flag_nothing_imports_wandb():
     code = (
-        "import sys, zenpref.runtime.cli, zenpref.runtime.launcher, zenpref.runtime.serial, "
-        "zenpref.runtime.recorder; assert 'wandb' not in sys.modules, 'wandb imported'"
+        "import sys, zenpref.runtime.cli.app, zenpref.runtime.run.launcher, zenpref.runtime.run.serial, "
+        "zenpref.runtime.run.recorder; assert 'wandb' not in sys.modules, 'wandb imported'"
     )
     subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
 

@@ -8,7 +8,7 @@ if [ -d .whl ]; then
     for pkg in actors bench common learner oracle reward_service runtime; do
         ln -sfn "$PWD/$pkg" ".gpu-src/zenpref/$pkg"
     done
-    ZENPREF="python3 -m zenpref.runtime.cli"
+    ZENPREF="python3 -m zenpref.runtime.cli.app"
 else
     ./dev.sh zenpref --help >/dev/null  # sets up .venv
     ZENPREF=.venv/bin/zenpref

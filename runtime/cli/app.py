@@ -1,0 +1,239 @@
+"""The `zenpref` command line: each command builds a config and calls one `run` function."""
+
+from __future__ import annotations
+
+import contextlib
+import sys
+import time
+from pathlib import Path
+
+import typer
+
+from zenpref.common.config import METHODS, ConfigError, ExperimentConfig
+from zenpref.common.presets import PRESETS, resolve
+from zenpref.runtime.cli import bench as cli_bench
+from zenpref.runtime.cli import certs as cli_certs
+from zenpref.runtime.cli import labels as cli_labels
+from zenpref.runtime.cli import models as cli_models
+from zenpref.runtime.cli import results as cli_results
+from zenpref.runtime.cli import roles as cli_roles
+from zenpref.runtime.cli.common import (
+    SET_HELP,
+    HttpOpt,
+    HttpPublicOpt,
+    HttpTokenOpt,
+    fail,
+    web_settings,
+)
+
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    help="zenpref: preference-based RL (PEBBLE + unlabeled-data losses) over Eclipse Zenoh.",
+)
+# What `zenpref run` runs with no arguments: the method learning on Pendulum in minutes.
+DEFAULT_PRESET = "pendulum"
+PRESET_HELP = f"Preset: {', '.join(PRESETS)}."
+METHOD_HELP = f"Method: {', '.join(METHODS)}."
+
+
+def build_config(
+    preset: str, method: str, seed: int | None, steps: int | None, sets: list[str], name: str | None
+) -> ExperimentConfig:
+    overrides = list(sets)
+    if steps is not None:
+        overrides.append(f"schedule.total_env_steps={steps}")
+    try:
+        return resolve(preset, method, overrides, seed=seed, name=name or f"{preset}-{method}")
+    except ConfigError as err:
+        fail(str(err))
+        raise  # unreachable: fail() exits
+
+
+def default_run_dir(cfg: ExperimentConfig) -> Path:
+    return Path("runs") / f"{cfg.name}-s{cfg.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
+
+
+@app.command()
+def run(
+    preset: str = typer.Option(DEFAULT_PRESET, help=PRESET_HELP),
+    method: str = typer.Option("ours", help=METHOD_HELP),
+    seed: int = typer.Option(None, help="Experiment seed (default: the preset's)."),
+    steps: int = typer.Option(None, help="Total env steps (default: the preset's)."),
+    sets: list[str] = typer.Option([], "--set", help=SET_HELP),
+    run_dir: Path = typer.Option(None, help="Run directory (default: runs/NAME-sSEED-TIME)."),
+    name: str = typer.Option(None, help="Run name, the Zenoh key space (default: PRESET-METHOD)."),
+    serial: bool = typer.Option(
+        False, help="Every role in this process, in turn, over an in-memory bus (no Zenoh)."
+    ),
+    actors: int = typer.Option(1, min=1, help="Actor processes."),
+    listen: str = typer.Option(
+        None, help="Endpoint to listen on, e.g. tcp/0.0.0.0:7447, so that remote actors can join."
+    ),
+    timeout: float = typer.Option(None, help="Give up after this many seconds."),
+    device: str = typer.Option(None, help="cpu or cuda for the learner and the reward service."),
+    precision: str = typer.Option(None, help="fp32 or bf16 for learner, reward service and actors."),
+    resume: Path = typer.Option(
+        None, "--resume", help="Continue the killed run in RUN_DIR from its checkpoints and config.json."
+    ),
+    secure: Path = typer.Option(
+        None, "--secure", help="Secure profile from `zenpref certs DIR`: TLS, passwords, access control."
+    ),
+    oracle: str = typer.Option(
+        None, "--oracle", help="Who labels: scripted (the teacher preset) or human (a web page at --http)."
+    ),
+    http: str = HttpOpt,
+    http_token: str = HttpTokenOpt,
+    http_public: bool = HttpPublicOpt,
+    wandb: bool = typer.Option(
+        False, "--wandb", help="Also log every metrics record to Weights & Biases (files in RUN_DIR/wandb)."
+    ),
+    wandb_project: str = typer.Option("zenpref", help="The wandb project (with --wandb)."),
+    wandb_mode: str = typer.Option(
+        None,
+        help="online, or offline (no network; `wandb sync` later); implies --wandb. Default: WANDB_MODE, "
+        "else online.",
+    ),
+) -> None:
+    """Run an experiment: one process per role on this machine, over loopback Zenoh."""
+    web = web_settings(http, http_token, http_public)
+    from zenpref.runtime.run.wandb_sink import WandbError, WandbSettings
+
+    if wandb_mode not in (None, "online", "offline", "disabled"):
+        fail(f"--wandb-mode is online, offline or disabled, not {wandb_mode}")
+    logged = WandbSettings(wandb_project, wandb_mode) if wandb or wandb_mode else None
+    if oracle is not None:
+        sets = [*sets, f"oracle.backend={oracle}"]
+    if secure is not None:
+        from zenpref.common.security import Secure, SecurityError, actor_names, check_actors
+
+        try:  # every local actor speaks as its own identity: refuse before anything starts
+            Secure(str(secure), "router").check(router=True)
+            check_actors(secure, actor_names(actors))
+        except SecurityError as err:
+            fail(str(err))
+        if listen is not None and not listen.startswith("tls/"):
+            fail(f"--secure needs a tls/ endpoint to listen on, got {listen}")
+    if device is not None:
+        sets = [*sets, f"learner.device={device}", f"reward.device={device}"]
+    if precision is not None:
+        sets = [
+            *sets,
+            *(f"{role}.precision={precision}" for role in ("learner", "reward", "actor")),
+        ]
+    if resume is not None:
+        if serial:
+            fail(
+                "--resume continues a distributed run; a serial run is a function of its seed "
+                "and config: run it again instead (drop --resume)"
+            )
+        cfg, directory = run_config(resume), resume
+    else:
+        cfg = build_config(preset, method, seed, steps, sets, name)
+        directory = run_dir or default_run_dir(cfg)
+    how = "serial, one process" if serial else f"{actors} actor(s), one process per role"
+    how += f", resuming {directory}" if resume is not None else ""
+    steps_text = f"{cfg.schedule.total_env_steps:,} env steps"
+    typer.echo(f"zenpref: {cfg.method} on {cfg.env.task}, {steps_text}, {how}")
+    if cfg.oracle.backend == "human" and cfg.uses_reward_model and not serial:
+        typer.echo(f"labelling page: http://{web.host}:{web.port}/ (the run goes on while people label)")
+    from zenpref.runtime.run.progress import RunProgress, wanted
+
+    bar = RunProgress(cfg) if wanted() else None
+    say = bar.say if bar is not None else typer.echo
+    try:
+        with bar or contextlib.nullcontext():
+            if serial:
+                from zenpref.runtime.run.serial import run_serial
+
+                on_tick = bar.update if bar else None
+                result = run_serial(cfg, directory, progress=say, on_tick=on_tick, wandb_settings=logged)
+            else:
+                from zenpref.runtime.run.launcher import launch
+
+                result = launch(
+                    cfg,
+                    directory,
+                    actors=actors,
+                    listen=listen,
+                    progress=say,
+                    timeout_s=timeout,
+                    on_tick=bar.update if bar else None,
+                    resume=resume is not None,
+                    secure_dir=secure,
+                    http=web,
+                    status_lines=bar is None,
+                    wandb_settings=logged,
+                )
+        if result.restarts:
+            typer.echo(f"restarted roles: {result.restarts}")
+    except (FileExistsError, FileNotFoundError, ValueError, WandbError) as err:
+        fail(str(err))
+    from zenpref.runtime.study.curves import plot_learning_curve
+
+    figure = plot_learning_curve(Path(directory), f"{cfg.method} on {cfg.env.task}")
+    outcome = "done" if result.finished else "stopped"
+    typer.echo(
+        f"{outcome} in {result.wall_s:.0f}s: {result.env_steps:,} env steps, {result.updates:,} "
+        f"updates, {result.labels} labels, final eval return {result.final_return:.1f}"
+    )
+    typer.echo(f"run directory: {directory}")
+    if figure is not None:
+        typer.echo(f"learning curve: {figure}")
+    if not result.finished:
+        typer.echo(f"the run did not finish; the role logs are in {Path(directory) / 'logs'}", err=True)
+        raise typer.Exit(1)
+
+
+def run_config(run_dir: Path) -> ExperimentConfig:
+    """The config of an existing run directory, or a clear error."""
+    config_file = run_dir / "config.json"
+    if not config_file.exists():
+        fail(f"{run_dir} is not a run directory: it has no config.json")
+    try:
+        return ExperimentConfig.from_json(config_file.read_text())
+    except (ConfigError, ValueError) as err:
+        fail(f"{config_file}: {err}")
+        raise  # unreachable: fail() exits
+
+
+@app.command()
+def config(
+    preset: str = typer.Option(DEFAULT_PRESET, help=PRESET_HELP),
+    method: str = typer.Option("ours", help=METHOD_HELP),
+    seed: int = typer.Option(None),
+    sets: list[str] = typer.Option([], "--set", help=SET_HELP),
+) -> None:
+    """Print the resolved config as JSON: what a run with these options would use."""
+    typer.echo(build_config(preset, method, seed, None, sets, None).to_json())
+
+
+@app.command()
+def presets() -> None:
+    """List the presets and methods."""
+    for preset_name in PRESETS:
+        cfg = resolve(preset_name, "ours")
+        typer.echo(
+            f"{preset_name:16s} {cfg.env.task:24s} {cfg.schedule.total_env_steps:>9,} steps, "
+            f"{cfg.reward.max_feedback:>6,} labels"
+        )
+    typer.echo(f"methods: {', '.join(METHODS)}")
+
+
+cli_roles.register(app)
+cli_certs.register(app)
+cli_results.register(app)
+cli_bench.register(app)
+cli_models.register(app)
+cli_labels.register(app)
+
+
+def main() -> None:
+    try:
+        app()
+    except KeyboardInterrupt:
+        sys.exit(130)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,415 @@
+"""`zenpref bench ...`: measurements that print figures (nothing here asserts a speed)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import typer
+
+from zenpref.common.presets import PRESETS
+
+bench_app = typer.Typer(no_args_is_help=True, help="Benchmarks and measurements (figures only).")
+
+
+def print_rows(rows: list[dict], as_json: bool) -> None:
+    if as_json:
+        typer.echo(json.dumps(rows, indent=2))
+        return
+    columns = list(dict.fromkeys(key for row in rows for key in row))
+    typer.echo(" | ".join(columns))
+    for row in rows:
+        typer.echo(" | ".join(str(row.get(c, "")) for c in columns))
+
+
+@bench_app.command("losses")
+def losses(
+    preset: str = typer.Option("quadruped-walk", help=f"Preset: {', '.join(PRESETS)}."),
+    episodes: int = typer.Option(20, help="Random-policy episodes in the bank."),
+    labels: int = typer.Option(200, help="Scripted-oracle labels to train on."),
+    epochs: int = typer.Option(20),
+    seed: int = typer.Option(0),
+    threads: int = typer.Option(2),
+    json_out: bool = typer.Option(False, "--json", help="Print JSON instead of a table."),
+) -> None:
+    """Magnitudes of the CE, triplet and action-distance terms under several AD scalings."""
+    from zenpref.bench.losses import measure
+
+    print_rows(measure(preset, episodes, labels, epochs, seed, threads), json_out)
+
+
+PresetOpt = typer.Option(
+    "quadruped-walk", "--preset", help=f"Network sizes and batch from: {', '.join(PRESETS)}."
+)
+JsonOpt = typer.Option(False, "--json", help="Print one JSON object.")
+PrecisionOpt = typer.Option("bf16", help="fp32 or bf16 (mixed precision).")
+ThreadsOpt = typer.Option(2, help="torch threads (the issue's targets are for two).")
+
+
+def _spec(preset: str) -> tuple:
+    from zenpref.common.envs import probe_spec
+    from zenpref.common.presets import resolve
+
+    cfg = resolve(preset, "ours")
+    spec = probe_spec(cfg.env.task, cfg.env.metaworld_mode)
+    return cfg, spec.obs_dim, spec.act_dim
+
+
+def _emit(result: dict, as_json: bool) -> None:
+    if as_json:
+        typer.echo(json.dumps(result))
+        return
+    for key, value in result.items():
+        if isinstance(value, list) and value and isinstance(value[0], dict):
+            typer.echo(f"{key}:")
+            print_rows(value, False)
+        else:
+            typer.echo(f"{key}: {value}")
+
+
+@bench_app.command("clips")
+def clips(
+    tasks: list[str] = typer.Option(
+        ["dmc:cartpole-swingup", "dmc:quadruped-walk", "metaworld:sweep-into"], "--task", help="Repeatable."
+    ),
+    frames: int = typer.Option(50, help="Frames per clip (the judged segment length)."),
+    width: int = typer.Option(320),
+    height: int = typer.Option(240),
+    json_out: bool = typer.Option(False, "--json", help="Print JSON instead of a table."),
+) -> None:
+    """The labelling page's clips: ms per frame to render from a state and to encode, per task."""
+    from zenpref.bench.clips import measure
+
+    print_rows(measure(tasks, frames, width, height), json_out)
+
+
+@bench_app.command("learner")
+def learner(
+    preset: str = PresetOpt,
+    precision: str = PrecisionOpt,
+    device: str = typer.Option("cpu", help="cpu or cuda."),
+    threads: int = ThreadsOpt,
+    repeats: int = typer.Option(5),
+    no_peer: bool = typer.Option(False, "--no-peer", help="Skip Stable-Baselines3."),
+    json_out: bool = JsonOpt,
+) -> None:
+    """SAC updates/s at the preset's sizes, against Stable-Baselines3's SAC train()."""
+    import torch
+
+    from zenpref.bench.learner import measure
+
+    torch.set_num_threads(threads)
+    cfg, obs_dim, act_dim = _spec(preset)
+    _emit(
+        measure(cfg, obs_dim, act_dim, precision, device, repeats=repeats, with_peer=not no_peer),
+        json_out,
+    )
+
+
+@bench_app.command("profile")
+def profile(
+    preset: str = PresetOpt,
+    precision: str = typer.Option("fp32", help="fp32 or bf16."),
+    device: str = typer.Option("cpu", help="cpu or cuda."),
+    threads: int = ThreadsOpt,
+    updates: int = typer.Option(20, help="SAC updates under the profiler."),
+    peer: bool = typer.Option(False, "--peer", help="Profile SB3's SAC step too (the GEMM floor's ratio)."),
+    json_out: bool = JsonOpt,
+) -> None:
+    """Where a SAC update's time goes: operators per update, time inside them, the top ones."""
+    import torch
+
+    from zenpref.bench.profile import profile_update
+
+    torch.set_num_threads(threads)
+    cfg, obs_dim, act_dim = _spec(preset)
+    _emit(profile_update(cfg, obs_dim, act_dim, precision, device, updates=updates, with_peer=peer), json_out)
+
+
+@bench_app.command("reward")
+def reward(
+    preset: str = PresetOpt,
+    precision: str = PrecisionOpt,
+    threads: int = ThreadsOpt,
+    relabel_rows: int = typer.Option(1_000_000, help="Rows of the buffer to relabel."),
+    bpref: Path = typer.Option(
+        None,
+        "--bpref",
+        help="A checkout of rll-research/BPref: also time its own train_reward (calibration).",
+    ),
+    json_out: bool = JsonOpt,
+) -> None:
+    """Ensemble training steps (CE only, all losses) and relabel rows/s vs a per-member loop."""
+    import torch
+
+    from zenpref.bench.reward import measure
+
+    torch.set_num_threads(threads)
+    cfg, obs_dim, act_dim = _spec(preset)
+    _emit(
+        measure(cfg.reward, obs_dim, act_dim, precision, relabel_rows=relabel_rows, bpref_dir=bpref), json_out
+    )
+
+
+@bench_app.command("actor")
+def actor(
+    preset: str = PresetOpt,
+    envs: list[int] = typer.Option([1, 4, 16], "--envs", help="Environments per actor (repeatable)."),
+    steps: int = typer.Option(4000),
+    precision: str = typer.Option("fp32", help="Policy inference: fp32 or bf16."),
+    json_out: bool = JsonOpt,
+) -> None:
+    """One actor's env steps/s (policy, chunks, publishing) against bare random stepping."""
+    import dataclasses
+
+    from zenpref.bench.actor import measure
+
+    cfg, _, _ = _spec(preset)
+    cfg = dataclasses.replace(cfg, actor=dataclasses.replace(cfg.actor, precision=precision))
+    _emit(measure(cfg, tuple(envs), steps) | {"precision": precision}, json_out)
+
+
+@bench_app.command("transport")
+def transport(
+    preset: str = PresetOpt,
+    actors: list[int] = typer.Option([1, 2, 4, 8, 16], "--actors", help="Actor processes (repeatable)."),
+    seconds: float = typer.Option(5.0),
+    json_out: bool = JsonOpt,
+) -> None:
+    """Trajectory steps/s into the learner's buffer; weight-broadcast latency to 1 and 8."""
+    import torch
+
+    from zenpref.bench.transport import measure
+    from zenpref.common.policy import SquashedGaussianActor
+    from zenpref.common.weights import module_arrays
+
+    cfg, obs_dim, act_dim = _spec(preset)
+    policy = SquashedGaussianActor(obs_dim, act_dim, cfg.learner.sac.hidden, cfg.learner.sac.depth)
+    torch.set_num_threads(1)
+    _emit(measure(obs_dim, act_dim, module_arrays(policy), tuple(actors), seconds), json_out)
+
+
+@bench_app.command("scaling")
+def scaling(threads: int = ThreadsOpt, json_out: bool = JsonOpt) -> None:
+    """How cost grows: SAC with batch and width, relabel with replay size, rounds with labels."""
+    import torch
+
+    from zenpref.bench.scaling import measure
+
+    torch.set_num_threads(threads)
+    _emit(measure(), json_out)
+
+
+@bench_app.command("precision")
+def precision_(
+    preset: str = typer.Option("pendulum", help=f"Preset: {', '.join(PRESETS)}."),
+    method: str = typer.Option("ours"),
+    seeds: int = typer.Option(3, min=1),
+    sets: list[str] = typer.Option([], "--set", help="Config overrides, e.g. env.task=dmc:cartpole-swingup."),
+    json_out: bool = JsonOpt,
+) -> None:
+    """Learning curves with fp32 and with bf16 on the same preset and seeds (serial runs)."""
+    from zenpref.bench.precision import measure
+    from zenpref.runtime.run.serial import run_serial
+
+    _emit(measure(run_serial, preset, method, seeds, overrides=tuple(sets)), json_out)
+
+
+@bench_app.command("recovery")
+def recovery(
+    seeds: int = typer.Option(5, min=1),
+    labels: list[int] = typer.Option([25, 50, 100, 200, 400], "--labels", help="Label counts (repeatable)."),
+    per_level: int = typer.Option(6, help="Episodes per noise level in each bank."),
+    variants: list[str] = typer.Option(
+        ["pebble", "triplet", "ad", "ours", "surf"], "--variant", help="Loss variants (repeatable)."
+    ),
+    ad: list[str] = typer.Option(
+        ["capped"], "--ad", help="Readings of the action-distance loss: capped, paper, paper+dh (repeatable)."
+    ),
+    json_out: bool = JsonOpt,
+) -> None:
+    """Reward recovery offline: accuracy and return correlation per loss variant and label count."""
+    from zenpref.bench.recovery import AD_READINGS, VARIANTS, measure
+
+    for name, known in (*((v, VARIANTS) for v in variants), *((a, tuple(AD_READINGS)) for a in ad)):
+        if name not in known:
+            raise typer.BadParameter(f"{name!r} is not one of {', '.join(known)}")
+    result = measure(label_counts=tuple(labels), seeds=seeds, per_level=per_level, variants=tuple(variants),
+                     say=typer.echo, ad_readings=tuple(ad))  # fmt: skip
+    _emit(result, json_out)
+
+
+@bench_app.command("e2e")
+def e2e(
+    preset: str = typer.Option("smoke", help=f"Preset: {', '.join(PRESETS)}."),
+    method: str = typer.Option("ours"),
+    seeds: int = typer.Option(3, min=1, help="Seeds 1..N, each run both ways."),
+    actors: int = typer.Option(1, min=1),
+    sets: list[str] = typer.Option([], "--set", help="Config overrides, SECTION.FIELD=VALUE."),
+    json_out: bool = typer.Option(False, "--json"),
+) -> None:
+    """Wall time and final return of the same budget, serial driver vs distributed run."""
+    from zenpref.bench.e2e import measure
+    from zenpref.runtime.run.launcher import launch
+    from zenpref.runtime.run.serial import run_serial
+
+    result = measure(run_serial, launch, preset, method, tuple(range(1, seeds + 1)), actors, tuple(sets))
+    if json_out:
+        typer.echo(json.dumps(result, indent=2))
+        return
+    print_rows(result["runs"], False)
+    typer.echo(json.dumps(result["summary"], indent=2))
+
+
+@bench_app.command("default-job")
+def default_job(
+    seeds: int = typer.Option(3, min=1, help="Seeds 1..N."),
+    ref: str = typer.Option(None, help="Also run this git revision (e.g. a2dc5e6), alternating."),
+    sets: list[str] = typer.Option([], "--set", help="Config overrides for both, SECTION.FIELD=VALUE."),
+    json_out: bool = JsonOpt,
+) -> None:
+    """`zenpref run` as a new user types it: wall time, final return and where the time went."""
+    from zenpref.bench.default_job import measure
+
+    repo = Path(__file__).resolve().parents[1]
+    result = measure(repo, tuple(range(1, seeds + 1)), ref, tuple(sets))
+    if json_out:
+        typer.echo(json.dumps(result, indent=2))
+        return
+    print_rows([r | {"code": name} for name, rows in result["runs"].items() for r in rows], False)
+    typer.echo(json.dumps(result["summary"], indent=2))
+
+
+@bench_app.command("load")
+def load_(
+    actors: int = typer.Option(16, min=1),
+    seconds: float = typer.Option(120.0, min=10.0, help="How long the load is held."),
+    json_out: bool = JsonOpt,
+) -> None:
+    """Many actors on a tiny task for a bounded time: throughput, sequence gaps, peak memory."""
+    from zenpref.bench.load import measure
+    from zenpref.runtime.run.launcher import launch
+
+    _emit(measure(launch, actors, seconds), json_out)
+
+
+def register(app: typer.Typer) -> None:
+    app.add_typer(bench_app, name="bench")
+
+
+@bench_app.command("bpref-peer")
+def bpref_peer(
+    bpref: Path = typer.Option(..., "--bpref", help="A checkout of rll-research/BPref (f3ece2e)."),
+    seeds: str = typer.Option(
+        "12345,23451,34512,45123,51234",
+        help="Comma-separated seeds (B-Pref's list: docs/results/bpref-peer.md).",
+    ),
+    labels: str = typer.Option("40", help="Comma-separated label budgets."),
+    methods: str = typer.Option("pebble", help="zenpref methods beside B-Pref's (pebble, ours, ...)."),
+    bpref_methods: str = typer.Option(
+        "pebble", help="B-Pref's: pebble (train_PEBBLE.py), sac-gt (train_SAC.py); empty: none."
+    ),
+    work: Path = typer.Option(Path("grid/bpref-peer"), help="Run directories and the patched B-Pref tree."),
+    out: Path = typer.Option(
+        Path("docs/results/bpref-peer.json"), help="The results file (resumed if present)."
+    ),
+    venv: Path = typer.Option(None, help="B-Pref's own venv (default WORK/venv; created if missing)."),
+    parallel: int = typer.Option(2, help="Runs at a time (one core each)."),
+    zenpref_set: list[str] = typer.Option([], "--set", help="Extra zenpref overrides (a probe; recorded)."),
+) -> None:
+    """B-Pref's own train_PEBBLE.py / train_SAC.py beside `zenpref run --serial` on the CPU study's
+    cell, seeds alternating, into one resumable JSON file."""
+    from zenpref.bench import bpref_peer as peer
+    from zenpref.runtime.study import bpref_peer as cell
+    from zenpref.runtime.study import bpref_peer_page
+    from zenpref.runtime.study.sweep import code_version
+
+    budgets = [int(x) for x in labels.split(",")]
+    extra = tuple(zenpref_set)
+    python = peer.ensure_venv((venv or work / "venv").resolve(), typer.echo)
+    tree = (work / "bpref-src").resolve()
+    patches = peer.apply_patches(bpref.resolve(), tree)
+    impls = {
+        "bpref": [m for m in bpref_methods.split(",") if m],
+        "zenpref": [m for m in methods.split(",") if m],
+    }
+    impls = {impl: chosen for impl, chosen in impls.items() if chosen}
+    runs = peer.plan(impls, [int(s) for s in seeds.split(",")], budgets)
+
+    def bpref_side(run: peer.PeerRun, run_dir: Path) -> tuple[list[str], dict[str, str]]:
+        spec = cell.bpref_cell(cell.cell_config("pebble", run.labels or budgets[0]))
+        cmd = peer.bpref_command(python, tree, spec, run.method, run.seed, run.labels or budgets[0], run_dir)
+        return cmd, peer.bpref_environment(tree, spec)
+
+    peer.run_peer(
+        runs,
+        work.resolve() / "runs",
+        out,
+        cell.header(budgets, extra, patches, python, peer.checkout_commit(bpref.resolve())),
+        lambda run, run_dir: cell.zenpref_command(run, run_dir, extra),
+        code_version(),
+        bpref_side,
+        parallel,
+        typer.echo,
+        on_result=lambda _results: bpref_peer_page.write(out, out.with_suffix(".md")),
+    )
+
+
+@bench_app.command("reward-probe")
+def reward_probe(
+    reward_of: Path = typer.Argument(
+        ..., help="A run directory or export whose learned reward rates the episodes."
+    ),
+    policies: list[str] = typer.Option(
+        ["zero", "random"], "--policy", help="Run directories or exports, bpref:RUN_DIR, zero or random."
+    ),
+    episodes: int = typer.Option(2),
+    seed: int = typer.Option(0),
+    task: str = typer.Option(None, help="The task (needed for a B-Pref reward; default: the run's)."),
+) -> None:
+    """Episodes of several policies rated by a run's learned reward and by the task's true reward."""
+    from zenpref.runtime.artefacts.reward_probe import rate
+
+    typer.echo(json.dumps(rate(reward_of, policies, episodes, seed=seed, task=task), indent=1))
+
+
+@bench_app.command("entropy-moments")
+def entropy_moments(
+    task: str = typer.Option("dmc:cartpole-swingup"),
+    seed_steps: int = typer.Option(500),
+    unsup_steps: int = typer.Option(500),
+    batch: int = typer.Option(128, help="The SAC batch (the study's cell: 128)."),
+    seed: int = typer.Option(0),
+) -> None:
+    """The pre-training reward (kNN entropy / running std) with the correct running moments and
+    with B-Pref's typo'd ones, on a random policy's transitions: what the typo changes."""
+    from zenpref.bench.entropy_moments import replay_moments
+
+    rows = replay_moments(task, seed_steps, unsup_steps, batch, seed=seed)
+    typer.echo("update | mean kNN distance | std correct, reward | std B-Pref, reward | B-Pref / correct")
+    for row in rows:
+        if row.update in (1, 2, 10, 50, 100, 200, 300, 400) or row.update == len(rows):
+            typer.echo(
+                f"{row.update} | {row.raw:.3f} | {row.std_correct:.3f}, {row.reward_correct:.2f} "
+                f"| {row.std_bpref:.3f}, {row.reward_bpref:.2f} | {row.reward_bpref / row.reward_correct:.2f}"
+            )
+    mean = sum(r.reward_bpref / r.reward_correct for r in rows) / len(rows)
+    typer.echo(f"mean over the {len(rows)} updates of B-Pref's reward / the correct one: {mean:.2f}")
+
+
+@bench_app.command("cartpole-states")
+def cartpole_states(
+    runs: list[str] = typer.Argument(
+        ..., help="Run directories or exports, or bpref:RUN_DIR (cartpole tasks)."
+    ),
+) -> None:
+    """The learned reward of still cartpole states (upright at the centre, hanging at the centre and
+    at either rail end), one JSON line per run: does a run's reward prefer parking the cart?"""
+    from contextlib import ExitStack
+
+    from zenpref.runtime.artefacts import reward_probe
+
+    for run in runs:
+        with ExitStack() as stack:
+            states = reward_probe.cartpole_states(reward_probe.reward_of(run, stack))
+        typer.echo(json.dumps({"run": run} | states))

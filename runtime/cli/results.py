@@ -1,0 +1,153 @@
+"""CLI commands for experiment grids and their results: sweep, plot, report."""
+
+from __future__ import annotations
+
+import shlex
+import sys
+from pathlib import Path
+
+import typer
+
+from zenpref.common.config import METHODS
+from zenpref.common.presets import PRESETS
+from zenpref.runtime.cli.common import SET_HELP, fail
+
+
+def sweep(
+    preset: str = typer.Option(..., help=f"Preset: {', '.join(PRESETS)}."),
+    methods: str = typer.Option(",".join(METHODS), help="Comma-separated methods."),
+    seeds: int = typer.Option(5, min=1, max=10, help="The first N of B-Pref's ten seeds."),
+    parallel: int = typer.Option(1, min=1, help="Runs at a time."),
+    out: Path = typer.Option(None, help="Grid directory (default runs/grid-PRESET)."),
+    actors: int = typer.Option(1, min=1),
+    sets: list[str] = typer.Option([], "--set", help=SET_HELP),
+    device: str = typer.Option(None, help="cpu or cuda for every run's learner and reward service."),
+    serial: bool = typer.Option(False, "--serial", help="Each cell through the serial driver (one process)."),
+) -> None:
+    """Run a methods x seeds grid; each cell a full distributed run. Re-run to resume."""
+    from zenpref.runtime.study.sweep import sweep as run_sweep
+
+    if device is not None:
+        sets = [*sets, f"learner.device={device}", f"reward.device={device}"]
+
+    chosen = [m.strip() for m in methods.split(",") if m.strip()]
+    unknown = sorted(set(chosen) - set(METHODS))
+    if unknown or preset not in PRESETS:
+        fail(f"unknown method(s) {unknown} or preset {preset!r}")
+    directory = out or Path("runs") / f"grid-{preset}"
+    dirs = run_sweep(
+        preset, chosen, seeds, directory, parallel, list(sets), actors, say=typer.echo, serial=serial
+    )
+    typer.echo(f"grid done: {len(dirs)} runs in {directory}")
+    typer.echo(f"next: zenpref plot {directory}/*/ && zenpref report {directory}/*/")
+
+
+def _runs(run_dirs: list[Path]):  # noqa: ANN202
+    from zenpref.runtime.study.analysis import load_runs
+
+    runs = load_runs(run_dirs)
+    if not runs:
+        fail("no run directory with evaluations among those given")
+    if len({r.task for r in runs}) > 1:
+        fail("the runs are of different tasks; plot or report one task at a time")
+    return runs
+
+
+def plot(
+    run_dirs: list[Path] = typer.Argument(..., help="Run directories (e.g. runs/grid-smoke/*/)."),
+    out: Path = typer.Option(None, help="Where the figures go (default: the runs' parent)."),
+) -> None:
+    """The paper's figures: return (and success) vs env steps and vs labels, 95 % bands."""
+    from zenpref.runtime.study.plots import plot as draw
+
+    runs = _runs(run_dirs)
+    for path in draw(runs, out or run_dirs[0].resolve().parent / "figures"):
+        typer.echo(f"wrote {path} (and .svg)")
+
+
+def report(
+    run_dirs: list[Path] = typer.Argument(..., help="Run directories."),
+    out: Path = typer.Option(None, help="Write the Markdown here instead of printing it."),
+    fraction: float = typer.Option(0.9, help="Fraction of sac-gt's normalised return for 'labels to reach'."),
+) -> None:
+    """A Markdown results table and a check of the paper's ordering."""
+    from zenpref.runtime.study.report import report as write
+
+    command = "zenpref " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    text = write(_runs(run_dirs), command, fraction)
+    if out is None:
+        typer.echo(text)
+    else:
+        out.write_text(text)
+        typer.echo(f"wrote {out}")
+
+
+def register(app: typer.Typer) -> None:
+    for command in (sweep, plot, report):
+        app.command(command.__name__)(command)
+    app.add_typer(reproduce_app, name="reproduce")
+
+
+reproduce_app = typer.Typer(no_args_is_help=True, help="One command from nothing to a results page.")
+
+
+@reproduce_app.command("cpu")
+def reproduce_cpu(
+    seeds: int = typer.Option(5, min=1, max=10),
+    parallel: int = typer.Option(2, min=1),
+    full: bool = typer.Option(False, "--full", help="Also triplet, ad and surf at every budget."),
+    out: Path = typer.Option(Path("docs/results/cpu.md")),
+    grid: Path = typer.Option(Path("runs/cpu-study"), help="Where the runs go (resumable)."),
+    page_only: bool = typer.Option(False, "--page-only", help="Write the page of the runs finished so far."),
+    extended: bool = typer.Option(
+        False,
+        "--extended",
+        help="Instead: RIME vs PEBBLE with a mislabelling teacher, and RUNE and QPA at the middle budget "
+        "(40 runs, ~1.2 h) -> cpu-extended.md beside cpu.md; grid default runs/cpu-extended.",
+    ),
+) -> None:
+    """The CPU study: six methods x label budgets x seeds on cartpole-swingup -> cpu.md, cpu-study.json."""
+    from zenpref.runtime.study.reproduce import cpu, cpu_extended
+
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if extended:
+        out = out.with_name("cpu-extended.md") if out.name == "cpu.md" else out
+        grid = Path("runs/cpu-extended") if grid == Path("runs/cpu-study") else grid
+        written = cpu_extended(out, grid, seeds, parallel, say=typer.echo, run=not page_only)
+        typer.echo(f"wrote {written}")
+        return
+    typer.echo(f"wrote {cpu(out, grid, seeds, parallel, full, say=typer.echo, run=not page_only)}")
+
+
+@reproduce_app.command("gpu")
+def reproduce_gpu(
+    task: str = typer.Option("quadruped-walk", help="quadruped-walk (1000 labels) or sweep-into (10 000)."),
+    seeds: int = typer.Option(5, min=1, max=10),
+    parallel: int = typer.Option(4, min=1, help="Runs sharing the GPU at once."),
+    full: bool = typer.Option(False, "--full", help="Also triplet, ad and surf at every budget."),
+    out: Path = typer.Option(None, help="Default docs/results/gpu-TASK.md."),
+    grid: Path = typer.Option(Path("runs/gpu-study")),
+) -> None:
+    """The CPU study's grid at paper scale on a GPU: half, the paper's and twice its labels."""
+    from zenpref.runtime.study.reproduce import paper
+    from zenpref.runtime.study.study import GPU_STUDIES
+
+    if task not in GPU_STUDIES:
+        fail(f"--task must be one of {', '.join(GPU_STUDIES)}")
+    out = out or Path("docs/results") / f"gpu-{task}.md"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    typer.echo(f"wrote {paper(task, out, grid, seeds, parallel, full, say=typer.echo)}")
+
+
+@reproduce_app.command("gpu-10min")
+def reproduce_gpu_10min(
+    seeds: int = typer.Option(3, min=1, max=10),
+    parallel: int = typer.Option(6, min=1, help="Runs sharing the GPU at once."),
+    out: Path = typer.Option(Path("docs/results/gpu.md")),
+    grid: Path = typer.Option(Path("runs/grid-gpu")),
+) -> None:
+    """pebble and ours on quadruped-walk (paper sizes, 40k steps), sized for ten H100 minutes."""
+    from zenpref.runtime.study.reproduce import gpu_10min
+
+    out.parent.mkdir(parents=True, exist_ok=True)
+    typer.echo(f"wrote {gpu_10min(out, grid, seeds, parallel, say=typer.echo)}")

@@ -1,0 +1,246 @@
+"""`zenpref run`: every role of a run as its own process on one Zenoh bus, watched to the end.
+
+The launcher listens on a loopback endpoint (or `--listen`), spawns the topology's roles
+connected to it, records every metric into the run directory, prints progress, notices
+roles joining and leaving (liveliness), and stops the run once the learner is done and the
+final evaluation is in.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import multiprocessing as mp
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import zenoh
+
+from zenpref.common import wire
+from zenpref.common.bus import Bus, Every, Inbox
+from zenpref.common.config import ExperimentConfig
+from zenpref.common.security import Secure, check_actors
+from zenpref.common.zenoh_config import BusSettings, free_port
+from zenpref.oracle.web_settings import WebSettings
+from zenpref.runtime.run.recorder import Recorder
+from zenpref.runtime.run.result import RunResult
+from zenpref.runtime.run.roles import role_process_main
+from zenpref.runtime.run.run_state import prepare_run_dir, run_is_over, status_line, update_result
+from zenpref.runtime.run.topology import RoleSpec, topology
+from zenpref.runtime.run.wandb_sink import WandbSettings, open_sink
+
+log = logging.getLogger("zenpref.launcher")
+
+
+class Supervisor:
+    """Restarts role processes that die, with exponential back-off, up to a limit per role.
+
+    A restarted role resumes from its own checkpoint in the run directory; the others keep
+    going meanwhile (actors act on their last policy, the learner waits for data, the reward
+    service waits for the oracle). After `max_restarts` a role is given up on: the run goes on
+    without a dead actor, and stops if the learner, reward service or oracle is lost.
+    """
+
+    def __init__(
+        self,
+        spawn: Callable[[RoleSpec], mp.Process],
+        specs: list[RoleSpec],
+        result: RunResult,
+        max_restarts: int,
+        backoff_s: float,
+        say: Callable[[str], None],
+    ) -> None:
+        self.spawn, self.result, self.say = spawn, result, say
+        self.max_restarts, self.backoff_s = max_restarts, backoff_s
+        self.specs = {spec.instance: spec for spec in specs}
+        self.procs = {name: spawn(spec) for name, spec in self.specs.items()}
+        self._due: dict[str, float] = {}
+
+    def check(self) -> list[str]:
+        """Restart what died and is due; returns essential roles given up on (the run must end)."""
+        now = time.monotonic()
+        lost = []
+        for name, proc in self.procs.items():
+            if proc.exitcode is None or name in self.result.gave_up:
+                continue
+            if name not in self._due:
+                count = self.result.restarts.get(name, 0)
+                if count >= self.max_restarts:
+                    self.result.gave_up.append(name)
+                    self.say(f"{name} died (exit code {proc.exitcode}) {count + 1} times: giving up on it")
+                    log.error("giving up on %s after %d restarts (exit code %s)", name, count, proc.exitcode)
+                    if self.specs[name].role != "actor":
+                        lost.append(name)
+                    continue
+                delay = min(30.0, self.backoff_s * 2**count)
+                self._due[name] = now + delay
+                self.say(f"{name} died (exit code {proc.exitcode}); restarting it in {delay:.0f}s")
+            elif now >= self._due[name]:
+                del self._due[name]
+                self.result.restarts[name] = self.result.restarts.get(name, 0) + 1
+                log.warning("restarting %s (restart %d)", name, self.result.restarts[name])
+                self.procs[name] = self.spawn(self.specs[name])
+        return lost
+
+
+def launch(
+    cfg: ExperimentConfig,
+    run_dir: str | Path,
+    actors: int = 1,
+    listen: str | None = None,
+    progress: Callable[[str], None] | None = None,
+    timeout_s: float | None = None,
+    on_tick: Callable[[RunResult, dict[str, mp.Process]], None] | None = None,
+    resume: bool = False,
+    secure_dir: str | Path | None = None,
+    http: WebSettings | None = None,
+    status_lines: bool = True,
+    wandb_settings: WandbSettings | None = None,
+) -> RunResult:
+    """Run `cfg` in `run_dir` (new and empty; or, with `resume`, a killed run's directory,
+    whose roles go on from their checkpoints). `status_lines`: say where the run stands every
+    2 s (off when a progress bar shows it through `on_tick`). `wandb_settings`: also log every
+    metrics record to a wandb run."""
+    run_dir = Path(run_dir)
+    specs = topology(cfg, actors, http)
+    secure = None if secure_dir is None else Secure(str(secure_dir), "router")
+    if secure is not None:  # before anything is written, so that the same run directory can be retried
+        secure.check(router=True)
+        check_actors(secure.directory, [spec.instance for spec in specs if spec.role == "actor"])
+    prepare_run_dir(cfg, run_dir, resume)
+    say = progress or (lambda _m: None)
+    endpoint = listen or f"{'tls' if secure is not None else 'tcp'}/127.0.0.1:{free_port()}"
+    result = RunResult(run_dir, endpoint=endpoint, resumed=resume)
+    started = time.monotonic()
+    recorder = Recorder(run_dir, open_sink(wandb_settings, cfg, run_dir, resume, say), resume=resume)
+    # The launcher is a router, so that roles on other hosts reach every local role through it.
+    router = BusSettings(mode="router", listen=(endpoint,), secure=secure)
+    with Bus(router, cfg.name, "launcher", "launcher") as bus:
+        metrics = bus.inbox(bus.keys.metrics_all, wire.decode_metrics)
+        alive = bus.session.liveliness().declare_subscriber(
+            bus.keys.alive_all, zenoh.handlers.FifoChannel(1024), history=True
+        )
+        bus.ready()
+        settings = role_settings(endpoint, secure)
+        ctx = mp.get_context("spawn")  # Zenoh sessions do not survive fork()
+        supervisor = Supervisor(
+            lambda spec: _spawn(ctx, spec, cfg.to_json(), settings, run_dir),
+            specs,
+            result,
+            cfg.reliability.max_restarts,
+            cfg.reliability.restart_backoff_s,
+            say,
+        )
+        how = f"{'resumed' if resume else 'started'}: {len(supervisor.procs)} role processes on {endpoint}"
+        say(f"run {cfg.name} {how}; run directory {run_dir}")
+        try:
+            status = say if status_lines else None
+            watch(cfg, supervisor, result, recorder, metrics, alive, say, on_tick, timeout_s, status)
+        except KeyboardInterrupt:
+            say("interrupted: stopping the run")
+        bus.send_stop("run finished" if result.finished else "run aborted")
+        _join(supervisor.procs, result)
+        for rec in metrics.drain():
+            recorder.add(rec)
+        alive.undeclare()
+        result.rejected = bus.rejections.fields()
+    recorder.close()
+    update_result(result, recorder)
+    result.wall_s = time.monotonic() - started
+    return result
+
+
+def role_settings(endpoint: str, secure: Secure | None) -> BusSettings:
+    # Under the secure profile every role is a client of this router, so that all traffic
+    # passes the router's access control (peers would also link to each other directly).
+    return BusSettings(
+        mode="client" if secure is not None else "peer",
+        connect=(endpoint.replace("0.0.0.0", "127.0.0.1"),),
+        secure=secure,
+    )
+
+
+def watch(
+    cfg: ExperimentConfig,
+    supervisor: Supervisor,
+    result: RunResult,
+    recorder: Recorder,
+    metrics: Inbox,
+    alive: zenoh.Subscriber,
+    say: Callable[[str], None],
+    on_tick: Callable[[RunResult, dict[str, mp.Process]], None] | None,
+    timeout_s: float | None,
+    status: Callable[[str], None] | None,
+) -> None:
+    """Record metrics, follow who joins and leaves, restart roles, until the run is over."""
+    tick, started = Every(2.0), time.monotonic()
+    while True:
+        for rec in metrics.drain():
+            recorder.add(rec)
+        _liveliness(alive, result, say)
+        update_result(result, recorder)
+        if on_tick is not None:
+            on_tick(result, supervisor.procs)
+        if run_is_over(cfg, result, recorder, supervisor.procs):
+            result.finished = True
+            return
+        if lost := supervisor.check():
+            say(f"role(s) {', '.join(lost)} could not be kept up; see {result.run_dir / 'logs'}")
+            return
+        if timeout_s is not None and time.monotonic() - started > timeout_s:
+            say(f"timed out after {timeout_s:.0f}s")
+            return
+        if status is not None and tick():
+            status(status_line(cfg, result, recorder))
+        metrics.wait(0.2)
+
+
+def _spawn(
+    ctx: mp.context.BaseContext,
+    spec: RoleSpec,
+    config_json: str,
+    settings: BusSettings,
+    run_dir: Path,
+) -> mp.Process:
+    if settings.secure is not None:  # each role, and each actor, speaks as its own identity
+        settings = dataclasses.replace(settings, secure=Secure(settings.secure.directory, identity(spec)))
+    proc = ctx.Process(
+        target=role_process_main,
+        args=(spec, config_json, settings, str(run_dir)),
+        name=spec.instance,
+        daemon=False,
+    )
+    proc.start()
+    return proc
+
+
+def identity(spec: RoleSpec) -> str:
+    """Whose certificate a role instance uses: its role's, or for an actor its own (actor-i)."""
+    return spec.instance if spec.role == "actor" else spec.role
+
+
+def _liveliness(alive: zenoh.Subscriber, result: RunResult, say: Callable[[str], None]) -> None:
+    sample = alive.try_recv()
+    while sample is not None:
+        parsed = wire.parse_alive_key(str(sample.key_expr))
+        if parsed is not None and parsed[0] != "launcher":
+            name = parsed[1]
+            if sample.kind == zenoh.SampleKind.PUT:
+                result.joined.append(name)
+            else:
+                result.left.append(name)
+                say(f"{parsed[0]} {name} left the run")
+        sample = alive.try_recv()
+
+
+def _join(procs: dict[str, mp.Process], result: RunResult, grace_s: float = 20.0) -> None:
+    deadline = time.monotonic() + grace_s
+    for proc in procs.values():
+        proc.join(timeout=max(0.1, deadline - time.monotonic()))
+    for name, proc in procs.items():
+        if proc.is_alive():
+            log.warning("%s did not stop in time; terminating it", name)
+            proc.terminate()
+            proc.join(timeout=5)
+        result.exit_codes[name] = proc.exitcode

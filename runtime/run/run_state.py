@@ -1,0 +1,62 @@
+"""What a run's watcher decides from its records, the same for the launcher and serial mode:
+the run directory it starts in, where the run stands, and when it is over."""
+
+from __future__ import annotations
+
+from collections.abc import Collection
+from pathlib import Path
+
+from zenpref.common.config import ExperimentConfig
+from zenpref.runtime.run.recorder import Recorder
+from zenpref.runtime.run.result import RunResult
+
+
+def final_eval_step(cfg: ExperimentConfig) -> int | None:
+    every, total = cfg.schedule.eval_every, cfg.schedule.total_env_steps
+    return (total // every) * every if total >= every else None
+
+
+def prepare_run_dir(cfg: ExperimentConfig, run_dir: Path, resume: bool) -> None:
+    """A new run needs an empty directory; a resumed one its own config, unchanged."""
+    config_json = cfg.to_json()
+    if resume:
+        saved = run_dir / "config.json"
+        if not saved.exists():
+            raise FileNotFoundError(f"{run_dir} has no config.json: not a run directory to resume")
+        if ExperimentConfig.from_json(saved.read_text()).to_json() != config_json:
+            raise ValueError(f"the config differs from {saved}; resume with the run's own config")
+    elif run_dir.exists() and any(run_dir.iterdir()):
+        raise FileExistsError(f"run directory {run_dir} is not empty; choose a new one (or --resume it)")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "config.json").write_text(config_json)
+
+
+def run_is_over(cfg: ExperimentConfig, result: RunResult, recorder: Recorder, procs: Collection[str]) -> bool:
+    """The learner is done and the final evaluation is in (or no evaluator is left to run it)."""
+    final_step = final_eval_step(cfg)
+    evaluator_alive = "actor-0" in procs and "actor-0" not in result.gave_up
+    final_in = final_step is None or any(e["env_steps"] >= final_step for e in recorder.evals)
+    return bool(recorder.value("learner", "learner/done")) and (final_in or not evaluator_alive)
+
+
+def update_result(result: RunResult, recorder: Recorder) -> None:
+    """Where the run stands, from the newest records of its roles."""
+    result.env_steps = int(recorder.value("learner", "env_steps", 0))
+    result.updates = int(recorder.value("learner", "learner/updates", 0))
+    result.policy_version = int(recorder.value("learner", "policy_version", 0))
+    result.reward_version = int(recorder.value("reward", "reward_version", 0) or 0)
+    result.labels = int(recorder.value("reward", "labels", 0) or 0)
+    result.evals = sorted(recorder.evals, key=lambda r: r["env_steps"])
+
+
+def status_line(cfg: ExperimentConfig, result: RunResult, recorder: Recorder) -> str:
+    last_eval = f"{recorder.evals[-1]['eval/true_return']:.1f}" if recorder.evals else "-"
+    labels = (
+        f" | labels {result.labels}/{cfg.reward.max_feedback} | reward v{result.reward_version}"
+        if cfg.uses_reward_model
+        else ""
+    )
+    return (
+        f"env steps {result.env_steps:,}/{cfg.schedule.total_env_steps:,}{labels} "
+        f"| policy v{result.policy_version} | updates {result.updates:,} | eval return {last_eval}"
+    )

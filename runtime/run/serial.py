@@ -1,0 +1,156 @@
+"""Serial mode: the run's role shells in one process, ticked in turn over an in-memory bus.
+
+The same shells, drivers, cores and wire as a distributed run (`runtime/run/launcher.py`), on a
+transport that delivers each message at once (`common/memory_bus.py`) and a simulated clock
+that moves `ROUND_S` a round. So serial mode takes no protocol decision of its own: it only
+says in which order the roles take their turns, and stops the run when the launcher would
+(`run_state.run_is_over`). Its records are those of a distributed run, and it is a function
+of its seed: nothing in it reads the wall clock but the progress lines.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import torch
+
+from zenpref.common import wire
+from zenpref.common.config import ExperimentConfig
+from zenpref.common.memory_bus import Hub, MemoryBus
+from zenpref.common.shell import RoleShell
+from zenpref.runtime.run.recorder import Recorder
+from zenpref.runtime.run.result import RunResult
+from zenpref.runtime.run.run_state import prepare_run_dir, run_is_over, status_line, update_result
+from zenpref.runtime.run.topology import RoleSpec, topology
+from zenpref.runtime.run.wandb_sink import WandbSettings, open_sink
+
+ROUND_S = 0.01
+"""Simulated seconds a round of every role's turn stands for: about an env step and a SAC update
+at the smoke preset's sizes on one core, as a distributed run takes them on this machine. The
+protocol's times (policy pacing, heartbeats, the teacher's delay) count in these seconds."""
+STALL_S = 3600.0
+"""Simulated seconds without an env step, a label or an evaluation: the run is stuck."""
+TICK_EVERY = 100  # rounds between progress updates (`on_tick`)
+STATUS_EVERY_S = 2.0  # wall seconds between status lines, as the launcher prints them
+
+
+def open_role(cfg: ExperimentConfig, spec: RoleSpec, hub: Hub, run_dir: Path) -> RoleShell:
+    """One role instance of the topology as a shell on `hub` (its modules imported only here)."""
+    bus = MemoryBus(hub, cfg.name, spec.role, spec.instance)
+    if spec.role == "actor":
+        from zenpref.actors.service import open_actor
+
+        return open_actor(cfg, bus, spec.instance, spec.evaluator, run_dir)
+    if spec.role == "learner":
+        from zenpref.learner.service import open_learner
+
+        return open_learner(cfg, bus, run_dir)
+    if spec.role == "reward":
+        from zenpref.reward_service.service import open_reward
+
+        return open_reward(cfg, bus, run_dir)
+    if spec.role == "oracle":
+        from zenpref.oracle.service import open_oracle
+
+        oracle = open_oracle(cfg, bus, run_dir)
+        # A query reaches the oracle at once, as on Zenoh, where its process answers meanwhile.
+        hub.responders[bus.keys.oracle] = oracle.answer_waiting
+        return oracle
+    raise ValueError(f"unknown role {spec.role!r}")
+
+
+class SerialRun:
+    """The roles of one run, in the order a round ticks them: actors (they step), learner,
+    reward service, oracle."""
+
+    def __init__(self, cfg: ExperimentConfig, run_dir: Path, recorder: Recorder) -> None:
+        self.cfg, self.recorder = cfg, recorder
+        self.hub = Hub()
+        # What the launcher is on Zenoh: the one that records every role's metrics.
+        self.watcher = MemoryBus(self.hub, cfg.name, "launcher", "launcher")
+        self.metrics = self.watcher.inbox(self.watcher.keys.metrics_all, wire.decode_metrics)
+        self.result = RunResult(run_dir)
+        order = {"actor": 0, "learner": 1, "reward": 2, "oracle": 3}
+        self.specs = sorted(topology(cfg, actors=1), key=lambda spec: order[spec.role])
+        self.shells: dict[str, RoleShell] = {}
+        try:
+            # Actors first: an evaluator that records videos picks MuJoCo's GL backend before
+            # anything else makes an environment.
+            for spec in self.specs:
+                self.shells[spec.instance] = open_role(cfg, spec, self.hub, run_dir)
+        except BaseException:
+            self.close_roles()
+            raise
+
+    def run(self, say: Callable[[str], None], on_tick: Callable[[RunResult], None] | None) -> RunResult:
+        for shell in self.shells.values():
+            shell.begin()
+        live = dict(self.shells)
+        rounds, progress_at, last_status = 0, (-1, -1, -1), time.monotonic()
+        stalled_since = 0.0
+        while True:
+            for instance, shell in list(live.items()):
+                if shell.step():  # the role ended itself, as its process would exit
+                    shell.end()
+                    del live[instance]
+            self.hub.clock.advance(ROUND_S)
+            rounds += 1
+            for rec in self.metrics.drain():
+                self.recorder.add(rec)
+            update_result(self.result, self.recorder)
+            if run_is_over(self.cfg, self.result, self.recorder, live):
+                self.result.finished = True
+                break
+            progress = (self.result.env_steps, self.result.labels, len(self.result.evals))
+            if progress != progress_at:
+                progress_at, stalled_since = progress, self.hub.clock()
+            elif self.hub.clock() - stalled_since > STALL_S:
+                say(f"no progress in {STALL_S:.0f} simulated seconds: stopping the run")
+                break
+            if on_tick is not None and rounds % TICK_EVERY == 0:
+                on_tick(self.result)
+            if time.monotonic() - last_status >= STATUS_EVERY_S:
+                last_status = time.monotonic()
+                say(status_line(self.cfg, self.result, self.recorder))
+        self.hub.stop("run finished" if self.result.finished else "run aborted")
+        for shell in live.values():
+            shell.end()
+        for rec in self.metrics.drain():
+            self.recorder.add(rec)
+        update_result(self.result, self.recorder)
+        return self.result
+
+    def close_roles(self) -> None:
+        for shell in self.shells.values():
+            shell.close()
+
+
+def run_serial(
+    cfg: ExperimentConfig,
+    run_dir: str | Path,
+    progress: Callable[[str], None] | None = None,
+    on_tick: Callable[[RunResult], None] | None = None,
+    wandb_settings: WandbSettings | None = None,
+) -> RunResult:
+    """`wandb_settings`: also log every metrics record to a wandb run (`run --wandb`)."""
+    if cfg.oracle.backend != "scripted":
+        raise ValueError("--serial answers with the scripted teacher; a person labels in a distributed run")
+    run_dir = Path(run_dir)
+    prepare_run_dir(cfg, run_dir, resume=False)
+    torch.set_num_threads(cfg.threads or os.cpu_count() or 1)
+    started = time.monotonic()
+    say = progress or (lambda _msg: None)
+    recorder = Recorder(run_dir, open_sink(wandb_settings, cfg, run_dir, False, say))
+    try:
+        serial = SerialRun(cfg, run_dir, recorder)
+        try:
+            result = serial.run(say, on_tick)
+        finally:
+            serial.close_roles()
+    finally:
+        recorder.close()
+    result.wall_s = time.monotonic() - started
+    return result

@@ -1,0 +1,135 @@
+"""`zenpref reproduce cpu|gpu`: one command from nothing to a committed results page.
+
+cpu: the study of issue 13 -- six methods x three label budgets x five seeds on cartpole-swingup
+at smoke sizes, plus a Pendulum sanity row -> docs/results/cpu.md and cpu-study.json.
+gpu: the same study at paper scale on one GPU (quadruped-walk or sweep-into) -> gpu-TASK.md.
+gpu-10min: pebble and ours on quadruped-walk at paper network sizes, reduced steps, several
+seeds in parallel on one GPU, sized for ten minutes of an H100 -> docs/results/gpu.md.
+"""
+
+from __future__ import annotations
+
+import shlex
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import replace
+from pathlib import Path
+
+from zenpref.bench.common import machine
+from zenpref.common.presets import resolve
+from zenpref.runtime.study.analysis import load_runs
+from zenpref.runtime.study.plots import plot
+from zenpref.runtime.study.report import report
+from zenpref.runtime.study.sweep import sweep
+
+GPU_OVERRIDES = (
+    "schedule.total_env_steps=40000",
+    "schedule.unsup_steps=4000",
+    "schedule.eval_every=5000",
+    "schedule.eval_episodes=5",
+    "reward.num_interact=5000",
+    "reward.max_feedback=400",
+    "learner.publish_every=10",
+    "learner.device=cuda",
+    "reward.device=cuda",
+    "learner.precision=bf16",
+    "reward.precision=bf16",
+)
+
+
+def cpu(
+    out: Path,
+    grid_dir: Path,
+    seeds: int,
+    parallel: int,
+    full: bool,
+    say: Callable[[str], None] = print,
+    run: bool = True,
+) -> Path:
+    """The issue-13 study (runtime/study/study.py) on two CPU cores."""
+    from zenpref.runtime.study.study import CPU_STUDY
+
+    return run_and_write(replace(CPU_STUDY, seeds=seeds), out, grid_dir, parallel, full, say, run)
+
+
+def cpu_extended(
+    out: Path, grid_dir: Path, seeds: int, parallel: int, say: Callable[[str], None] = print, run: bool = True
+) -> Path:
+    """Issue 17's grid beside the study (runtime/study/study_extended.py) -> cpu-extended.md."""
+    from zenpref.runtime.study import study_extended_page
+    from zenpref.runtime.study.study_extended import EXTENDED, run_extended
+
+    study = replace(EXTENDED, seeds=seeds)
+    command = "zenpref " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+
+    def rewrite(_job) -> None:  # noqa: ANN001
+        try:
+            study_extended_page.write(study, grid_dir, command, out, parallel)
+        except Exception as exc:  # noqa: BLE001 -- a page that fails to render must not stop the grid
+            say(f"  could not rewrite {out}: {exc!r}")
+
+    if run:
+        run_extended(study, grid_dir, parallel, on_done=rewrite, say=say)
+    rewrite(None)
+    return out
+
+
+def paper(task: str, out: Path, grid_dir: Path, seeds: int, parallel: int, full: bool, say=print) -> Path:  # noqa: ANN001
+    """The same grid at paper scale on a GPU (quadruped-walk or sweep-into)."""
+    from zenpref.runtime.study.study import GPU_STUDIES
+
+    study = replace(GPU_STUDIES[task], seeds=seeds)
+    resolve(study.main.preset, "ours", list(study.main.overrides))  # fail early on a bad override
+    return run_and_write(study, out, grid_dir, parallel, full, say)
+
+
+def run_and_write(study, out: Path, grid_dir: Path, parallel: int, full: bool, say, run: bool = True) -> Path:  # noqa: ANN001
+    """Every cell resumable; the page and the JSON rewritten after each finished run, so a grid
+    cut short still leaves its answer so far."""
+    from zenpref.runtime.study import study_page
+    from zenpref.runtime.study.study import run_study
+
+    command = "zenpref " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    if not run:
+        command += "` from the runs of `zenpref reproduce cpu"
+
+    def rewrite(_job) -> None:  # noqa: ANN001
+        try:
+            study_page.write(study, grid_dir, full, command, out, parallel)
+        except Exception as exc:  # noqa: BLE001 -- a page that fails to render must not stop the grid
+            say(f"  could not rewrite {out}: {exc!r}")
+
+    if run:
+        run_study(study, grid_dir, parallel, full, on_done=rewrite, say=say)
+    rewrite(None)
+    return out
+
+
+def gpu_preset_overrides() -> list[str]:
+    return list(GPU_OVERRIDES)
+
+
+def gpu_10min(out: Path, grid_dir: Path, seeds: int, parallel: int, say=print) -> Path:  # noqa: ANN001
+    started = time.time()
+    command = "zenpref " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    resolve("quadruped-walk", "ours", list(GPU_OVERRIDES))  # fail early on a bad override
+    dirs = sweep(
+        "quadruped-walk", ["pebble", "ours"], seeds, grid_dir, parallel, list(GPU_OVERRIDES), say=say
+    )
+    runs = load_runs(dirs)
+    figures_dir = out.parent / (out.stem + "-figures")
+    figures = plot(runs, figures_dir)
+    m = machine()
+    lines = [
+        "# zenpref on one GPU: pebble and ours on quadruped-walk, paper sizes, reduced steps",
+        "",
+        f"Made by `{command}` in {(time.time() - started) / 60:.0f} min on {m['cuda']}, {m['cpus']} cores.",
+        "Overrides of the quadruped-walk preset: " + ", ".join(f"`{o}`" for o in GPU_OVERRIDES) + ".",
+        "",
+        *[f"![{p.stem}]({figures_dir.name}/{p.name})" for p in figures],
+        "",
+        report(runs, command).replace("# Results:", "## Results:", 1),
+    ]
+    out.write_text("\n".join(lines))
+    return out

@@ -1,0 +1,205 @@
+"""The CPU study of issue 13 as data: which task, which label budgets, which methods at which
+budget, and the Pendulum sanity row; and the runner that turns it into resumable cells.
+
+The task and budgets come from the pilot (docs/results/pilot.md), chosen on `sac-gt` and
+`pebble` alone: on cartpole-swingup at smoke sizes pebble stays far short of sac-gt at 20, 40
+and 80 labels, so the labels are the bottleneck there and a method that uses them better can
+show it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+from zenpref.common.config import METHODS
+from zenpref.runtime.study.sweep import BPREF_SEEDS, Cell, Job, done, run_jobs
+
+
+@dataclass(frozen=True)
+class StudyTask:
+    """One task of the study: the preset, the overrides every cell shares, and its budgets."""
+
+    name: str  # the directory the task's cells go under
+    preset: str
+    overrides: tuple[str, ...]
+    budgets: tuple[int, ...]
+    rounds: int  # every budget is spent in this many equal rounds (same steps, only their size changes)
+
+
+@dataclass(frozen=True)
+class Study:
+    main: StudyTask
+    sanity: StudyTask | None
+    core_methods: tuple[str, ...]  # run at every budget
+    middle_methods: tuple[str, ...]  # run at the middle budget only, unless --full
+    sanity_methods: tuple[str, ...]
+    seeds: int
+    why: str = ""  # the page's paragraph on why this task and these budgets
+    sizing: str = ""  # the page's paragraph on why the grid has the shape it has
+
+
+# PEBBLE as B-Pref's own train_PEBBLE.py runs it on this cell (docs/results/bpref-peer.md), for
+# every method: the reward model trains up to 200 epochs a round in batches of 128, stopping past
+# 97 % training accuracy; 100 updates follow the critic reset; evaluation every 5 000 steps; and
+# the pre-training reward is normalised by B-Pref's running moments, typo and all. The smoke
+# preset's 20 epochs of 64 and 20 updates were zenpref's own choice; the typo is a bug that
+# zenpref's default fixes, but with the correct moments zenpref's pebble ended far below
+# B-Pref's on this cell and with B-Pref's it does not (docs/reference.md, "What the differences
+# cost"), so the study's baseline takes B-Pref's. B-Pref acts with the newest policy, so a policy
+# goes out after every update (no time bound; serial mode's clock would otherwise hold it back
+# for 0.1 simulated seconds, up to a chunk's worth of updates).
+BPREF_PEBBLE = (
+    "reward.max_epochs=200",
+    "reward.batch_pairs=128",
+    "learner.reset_updates=100",
+    "schedule.eval_every=5000",
+    "reward.bpref_entropy_moments=true",
+    "learner.publish_every_s=0",
+)
+CARTPOLE = StudyTask(
+    name="cartpole-swingup",
+    preset="smoke",
+    overrides=("env.task=dmc:cartpole-swingup", "schedule.total_env_steps=40000", *BPREF_PEBBLE),
+    budgets=(20, 40, 80),
+    rounds=10,
+)
+# Pendulum (the smoke preset's own task) at 40 labels: every method is expected near sac-gt.
+PENDULUM = StudyTask(name="pendulum", preset="smoke", overrides=(), budgets=(40,), rounds=10)
+
+CPU_WHY = """\
+**Why this task.** On Pendulum (the smoke preset's own task) every method reaches SAC on the true
+reward with 40 labels, so nothing can be told apart there. The pilot (docs/results/pilot.md)
+looked for a task where the labels are the bottleneck, choosing on `sac-gt` and `pebble` alone:
+on `dmc:cartpole-swingup` at smoke sizes (SAC 64×2, reward ensemble 3 × (64×3), 25-step
+segments), 40 000 env steps, the 95 % bootstrap interval of sac-gt − pebble lies far above 0 at
+20, 40 and 80 labels. Each budget is spent in 10 equal rounds at steps 1 000 … 10 000, so only
+the round size changes between budgets. Since B-Pref's own PEBBLE was run on this cell
+(docs/results/bpref-peer.md), every method's reward model trains with B-Pref's per-round budget
+(up to 200 epochs of 128 pairs, stopping past 97 % training accuracy), the critic reset is
+followed by its 100 updates, evaluation is every 5 000 steps, and the pre-training reward is
+divided by B-Pref's running standard deviation, its typo included (docs/reference.md says why),
+as there. Every run goes
+through the serial driver (one process, the same role cores and drivers as the distributed
+run), two at a time on the two cores."""
+
+CPU_SIZING = """\
+Six methods × three budgets × five seeds is 80 runs (sac-gt once) at ~4 min, two at a time
+≈ 2.7 h, and with the Pendulum row over the 3 h the study may take; so, by the issue's rule, the
+triplet-only, AD-only and SURF runs are at the middle budget only and `--full` adds them at the
+others."""
+
+CPU_STUDY = Study(
+    main=CARTPOLE,
+    sanity=PENDULUM,
+    core_methods=("pebble", "ours"),
+    middle_methods=("triplet", "ad", "surf"),
+    sanity_methods=("sac-gt", "pebble", "ours"),
+    seeds=5,
+    why=CPU_WHY,
+    sizing=CPU_SIZING,
+)
+
+# The same grid at paper scale, for a GPU: B-Pref's networks and schedules, the paper's budget
+# in the middle. Quadruped spends its budget in 10 rounds (B-Pref: 100 a round, every 30 000
+# steps), sweep-into in 200 (50 a round, every 5 000 steps).
+GPU = ("learner.device=cuda", "reward.device=cuda", "learner.precision=bf16", "reward.precision=bf16")
+PAPER_WHY = """\
+**Paper scale.** B-Pref's networks and schedules (the preset, unchanged), one million env steps,
+the paper's label budget in the middle of the three and half and twice it either side, learner
+and reward service on the GPU in bf16."""
+PAPER_SIZING = """\
+A run is most of a day of one GPU shared by a few runs; `--full` adds the single-loss and SURF
+runs at every budget."""
+
+
+def paper_study(preset: str, budgets: tuple[int, ...], rounds: int) -> Study:
+    return Study(
+        main=StudyTask(preset, preset, GPU, budgets=budgets, rounds=rounds),
+        sanity=None,
+        core_methods=("pebble", "ours"),
+        middle_methods=("triplet", "ad", "surf"),
+        sanity_methods=(),
+        seeds=5,
+        why=PAPER_WHY,
+        sizing=PAPER_SIZING,
+    )
+
+
+GPU_STUDIES = {
+    "quadruped-walk": paper_study("quadruped-walk", (500, 1000, 2000), rounds=10),
+    "sweep-into": paper_study("sweep-into", (5000, 10_000, 20_000), rounds=200),
+}
+
+
+def middle(task: StudyTask) -> int:
+    return task.budgets[len(task.budgets) // 2]
+
+
+def budget_overrides(task: StudyTask, labels: int) -> tuple[str, ...]:
+    if labels % task.rounds:
+        raise ValueError(f"budget {labels} does not split into {task.rounds} equal rounds")
+    per_round = labels // task.rounds
+    return (*task.overrides, f"reward.max_feedback={labels}", f"reward.queries_per_round={per_round}")
+
+
+def cell_dir(grid: Path, task: StudyTask, labels: int) -> Path:
+    """sac-gt uses no labels; its cells live with the middle budget and serve every budget."""
+    return grid / task.name / f"labels-{labels}"
+
+
+def task_jobs(
+    grid: Path, task: StudyTask, methods_at: Callable[[int], tuple[str, ...]], seeds: int
+) -> list[Job]:
+    """Seed-major, so a grid cut short has every method at the first seeds."""
+    jobs = []
+    for seed in BPREF_SEEDS[:seeds]:
+        for labels in task.budgets:
+            for method in methods_at(labels):
+                cell = Cell(task.preset, method, seed)
+                directory = cell_dir(grid, task, labels) / cell.name
+                jobs.append(Job(cell, directory, budget_overrides(task, labels)))
+    return jobs
+
+
+def jobs(study: Study, grid: Path, full: bool) -> list[Job]:
+    """Main-task cells first (middle budget, then ours at the others, then the rest), the
+    sanity row last: the order in which a cut-short grid still answers the most."""
+    main = study.main
+
+    def main_methods(labels: int) -> tuple[str, ...]:
+        methods = study.core_methods
+        if labels == middle(main):
+            methods = ("sac-gt", *methods, *study.middle_methods)
+        elif full:
+            methods = (*methods, *study.middle_methods)
+        return methods
+
+    unknown = set(study.core_methods + study.middle_methods + study.sanity_methods) - set(METHODS)
+    if unknown:
+        raise ValueError(f"unknown methods {sorted(unknown)}")
+    ordered = task_jobs(grid, main, main_methods, study.seeds)
+    ordered.sort(key=lambda j: 0 if f"labels-{middle(main)}" in str(j.run_dir) else 1)
+    if study.sanity is None:
+        return ordered
+    return ordered + task_jobs(grid, study.sanity, lambda _: study.sanity_methods, study.seeds)
+
+
+def labels_of(job_dir: Path) -> int:
+    return int(job_dir.parent.name.removeprefix("labels-"))
+
+
+def run_study(
+    study: Study,
+    grid: Path,
+    parallel: int,
+    full: bool,
+    on_done: Callable[[Job], None],
+    say: Callable[[str], None] = print,
+    serial: bool = True,
+) -> list[Job]:
+    todo = jobs(study, grid, full)
+    say(f"study {grid}: {len(todo)} cells, {sum(done(j.run_dir) for j in todo)} done, {parallel} at a time")
+    run_jobs(todo, parallel, say=say, serial=serial, on_done=on_done)
+    return todo

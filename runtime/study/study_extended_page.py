@@ -1,0 +1,234 @@
+"""docs/results/cpu-extended.md and cpu-extended.json: the field's methods beside the CPU study
+(runtime/study/study_extended.py), rewritten after each finished run."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from zenpref.bench.common import machine  # noqa: E402
+from zenpref.common.metrics import read_metrics  # noqa: E402
+from zenpref.runtime.study.analysis import bootstrap_difference, load_run  # noqa: E402
+from zenpref.runtime.study.study import CARTPOLE  # noqa: E402
+from zenpref.runtime.study.study_extended import CLEAN, LABELS, MISTAKES, ExtendedStudy, jobs, teacher_of  # noqa: E402
+from zenpref.runtime.study.study_page import record, wall_s  # noqa: E402
+from zenpref.runtime.study.study_verdicts import judge  # noqa: E402
+from zenpref.runtime.study.sweep import code_version  # noqa: E402
+
+Records = dict[str, dict[str, list[dict]]]  # teacher name -> method -> one record per run
+
+
+def rime_counts(run_dir: Path) -> dict:
+    """RIME's last round: how many labels it trusted and how many it flipped."""
+    last: dict = {}
+    for rec in read_metrics(run_dir / "metrics.jsonl"):
+        if any(k.endswith("rime_flipped") for k in rec):
+            last = rec
+    return {k.split("/")[-1]: v for k, v in last.items() if k.endswith(("rime_trusted", "rime_flipped"))}
+
+
+def finished(study: ExtendedStudy, grid: Path) -> tuple[Records, list[str], float]:
+    """The finished runs by teacher and method, the commits they ran, and their run time."""
+    out: Records = {}
+    codes: list[str] = []
+    seconds = 0.0
+    for job in jobs(study, grid):
+        if not (job.run_dir / "result.json").exists() or (run := load_run(job.run_dir)) is None:
+            continue
+        rec = record(run, LABELS) | {"teacher": teacher_of(job.run_dir).name}
+        if run.method == "rime":
+            rec |= rime_counts(job.run_dir)
+        out.setdefault(rec["teacher"], {}).setdefault(run.method, []).append(rec)
+        seconds += wall_s(run) or 0.0
+        code = json.loads((job.run_dir / "result.json").read_text()).get("code")
+        if code and code not in codes:
+            codes.append(code)
+    return out, codes, seconds
+
+
+def study_rows(study_json: Path) -> dict[str, list[dict]]:
+    """pebble and ours at this grid's budget from the CPU study's own runs (its JSON)."""
+    if not study_json.exists():
+        return {}
+    rows: dict[str, list[dict]] = {}
+    for rec in json.loads(study_json.read_text()).get("runs", []):
+        if rec["labels"] == LABELS and rec["method"] in ("pebble", "ours"):
+            rows.setdefault(rec["method"], []).append(rec)
+    return rows
+
+
+def finals(recs: list[dict]) -> np.ndarray:
+    return np.array([r["final_return"] for r in recs], float)
+
+
+def summary(recs: list[dict]) -> str:
+    values = finals(recs)
+    spread = f" ± {values.std(ddof=1):.1f}" if len(values) > 1 else ""
+    return f"{values.mean():.1f}{spread} (n={len(values)})"
+
+
+def difference(better: list[dict], worse: list[dict]) -> tuple[str, str, str]:
+    """(difference with its 95 % CI, Welch p, verdict) of final returns, or dashes."""
+    if len(better) < 2 or len(worse) < 2:
+        return "—", "—", "too few seeds yet"
+    d = bootstrap_difference(finals(better), finals(worse))
+    return (
+        f"{d['difference']:+.1f} ({d['ci_low']:+.1f}, {d['ci_high']:+.1f})",
+        f"{d['welch_p']:.2f}",
+        judge(">", d["ci_low"], d["ci_high"]),
+    )
+
+
+def mean_of(recs: list[dict], key: str) -> str:
+    values = [r[key] for r in recs if r.get(key) is not None]
+    return f"{np.mean(values):.2f}" if values else "—"
+
+
+def noisy_table(found: Records, reference: dict[str, list[dict]]) -> list[str]:
+    lines = [
+        "| teacher | pebble final return | rime final return | rime − pebble (95 % CI) | Welch p | "
+        "rime > pebble | rime's last round: trusted / flipped labels |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for teacher in (CLEAN, *MISTAKES):
+        groups = found.get(teacher.name, {})
+        pebble = groups.get("pebble") or (reference.get("pebble", []) if teacher is CLEAN else [])
+        rime = groups.get("rime", [])
+        if not pebble and not rime:
+            continue
+        diff, p, verdict = difference(rime, pebble)
+        counts = [(r.get("rime_trusted"), r.get("rime_flipped")) for r in rime if "rime_trusted" in r]
+        kept = (
+            f"{np.mean([c[0] for c in counts]):.1f} / {np.mean([c[1] for c in counts]):.1f} of {LABELS}"
+            if counts
+            else "—"
+        )
+        cells = [summary(pebble) if pebble else "—", summary(rime) if rime else "—", diff, p, verdict, kept]
+        lines.append(f"| {teacher.label} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def clean_table(found: Records, reference: dict[str, list[dict]]) -> list[str]:
+    groups = found.get(CLEAN.name, {})
+    pebble = groups.get("pebble") or reference.get("pebble", [])
+    rows = [("pebble", pebble, "this grid" if groups.get("pebble") else "the study")]
+    rows += [("ours", reference.get("ours", []), "the study")]
+    rows += [(m, groups.get(m, []), "this grid") for m in ("rune", "qpa", "rime")]
+    lines = [
+        "| method | runs from | final return | − pebble (95 % CI) | Welch p | > pebble | "
+        "mean return over training | held-out accuracy | Spearman |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for method, recs, source in rows:
+        if not recs:
+            continue
+        diff, p, verdict = ("—", "—", "—") if method == "pebble" else difference(recs, pebble)
+        cells = [source, summary(recs), diff, p, verdict, mean_of(recs, "mean_return")]
+        cells += [mean_of(recs, "heldout_accuracy"), mean_of(recs, "spearman")]
+        lines.append(f"| {method} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def reproduced(found: Records, reference: dict[str, list[dict]]) -> list[str]:
+    """pebble run again at this grid's code against the study's pebble, seed by seed."""
+    again = {r["seed"]: r["final_return"] for r in found.get(CLEAN.name, {}).get("pebble", [])}
+    before = {r["seed"]: r["final_return"] for r in reference.get("pebble", [])}
+    both = sorted(set(again) & set(before))
+    if not both:
+        return []
+    same = sum(abs(again[s] - before[s]) < 1e-3 for s in both)
+    pairs = ", ".join(f"{before[s]:.1f} → {again[s]:.1f}" for s in both)
+    return [
+        f"pebble with the rational teacher, run again at this grid's code against the study's runs "
+        f"(seed by seed, final return): {pairs}; {same} of {len(both)} identical."
+    ]
+
+
+def figure(found: Records, reference: dict[str, list[dict]], path: Path) -> Path:
+    fig, ax = plt.subplots(figsize=(5.5, 3.6))
+    eps = {CLEAN.name: 0.0, **{t.name: float(t.name.split("-")[1]) for t in MISTAKES}}
+    for method, colour in (("pebble", "tab:blue"), ("rime", "tab:red")):
+        xs, ms, lo, hi = [], [], [], []
+        for name, x in eps.items():
+            recs = found.get(name, {}).get(method) or (
+                reference.get(method, []) if name == CLEAN.name else []
+            )
+            if not recs:
+                continue
+            values = finals(recs)
+            ax.scatter(np.full(len(values), x), values, color=colour, alpha=0.35, s=14)
+            xs.append(x)
+            ms.append(values.mean())
+            lo.append(values.mean() - values.std())
+            hi.append(values.mean() + values.std())
+        if xs:
+            ax.plot(xs, ms, marker="o", color=colour, label=method)
+            ax.fill_between(xs, lo, hi, color=colour, alpha=0.12)
+    ax.set_xlabel("teacher's mistake probability ε")
+    ax.set_ylabel("final return")
+    ax.set_title(f"{CARTPOLE.name}, {LABELS} labels")
+    ax.legend()
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def write(study: ExtendedStudy, grid: Path, command: str, out: Path, parallel: int) -> None:
+    found, codes, seconds = finished(study, grid)
+    reference = study_rows(out.with_name("cpu-study.json"))
+    records = [r for groups in found.values() for recs in groups.values() for r in recs]
+    data = {"task": CARTPOLE.overrides[0].split("=")[1], "labels": LABELS, "runs": records}
+    out.with_suffix(".json").write_text(json.dumps(data, indent=1) + "\n")
+    if not records:
+        return
+    planned = len(jobs(study, grid))
+    fig = figure(found, reference, out.parent / f"{out.stem}-figures" / "rime_vs_mistakes.png")
+    m = machine()
+    lines = [
+        f"# The field's methods beside the CPU study: RIME with a mislabelling teacher, RUNE and QPA "
+        f"(`{data['task']}`, {LABELS} labels)",
+        "",
+        f"Made by `{command}` on {m['cpu']}, {m['cpus']} cores, torch {m['torch']}; the runs' code at "
+        f"commit(s) {', '.join(f'`{c}`' for c in codes)}, this page rendered at `{code_version()}`. "
+        f"{len(records)} of {planned} planned runs finished ({seconds / 3600:.1f} h of run time, "
+        f"{parallel} at a time); this page and `{out.stem}.json` are rewritten after each one.",
+        "",
+        f"The CPU study's task and settings (cpu.md): smoke sizes, 40 000 env steps, {LABELS} labels in "
+        f"{CARTPOLE.rounds} equal rounds, B-Pref's first {study.seeds} seeds, each run through the serial "
+        "driver. Final return at the last evaluation; differences are of means over seeds with 95 % "
+        "bootstrap intervals (10 000 draws) and Welch's p; `>` **holds** when the interval lies above "
+        "0 and is **reversed** when it lies below.",
+        "",
+        "## RIME against PEBBLE when the teacher mislabels",
+        "",
+        "B-Pref's `mistake` teacher flips each label with probability ε (otherwise perfectly rational). "
+        "RIME (Cheng et al. 2024) filters labels whose KL to the model's prediction is above a "
+        "threshold that tightens over training, flips the most confident disagreements, and warm-starts "
+        "the reward model on the pre-training intrinsic reward; its paper's claim is robustness to "
+        "such mistakes.",
+        "",
+        *noisy_table(found, reference),
+        "",
+        f"![rime vs mistakes]({fig.parent.name}/{fig.name})",
+        "",
+        "## RUNE, QPA and RIME with the study's rational teacher",
+        "",
+        "Rows beside pebble (run again here when those cells have finished, else the study's own runs) "
+        "and the study's `ours`, same seeds and settings. RUNE (Liang et al. 2022) adds the ensemble's "
+        "disagreement as an exploration bonus; QPA (Hu et al. 2024) asks about the newest episodes only "
+        "and mixes them into each SAC batch.",
+        "",
+        *clean_table(found, reference),
+        "",
+        *reproduced(found, reference),
+        "",
+    ]
+    out.write_text("\n".join(lines))
