@@ -467,7 +467,15 @@ def _choice_problems(obj: Any, where: str = "") -> list[str]:
 
 def validate(cfg: ExperimentConfig) -> ExperimentConfig:
     """Cross-field checks that a dataclass alone cannot express."""
-    problems = _choice_problems(cfg)
+    problems = _choice_problems(cfg) + _role_problems(cfg) + _range_problems(cfg) + _reward_problems(cfg)
+    if problems:
+        raise ConfigError("invalid config: " + "; ".join(problems))
+    return cfg
+
+
+def _role_problems(cfg: ExperimentConfig) -> list[str]:
+    """Devices, the human oracle, the teacher's delay, policy pacing, the reward source."""
+    problems: list[str] = []
     for name, device in (("learner.device", cfg.learner.device), ("reward.device", cfg.reward.device)):
         kind, colon, index = device.partition(":")
         if kind not in DEVICES or (colon and not index.isdigit()):
@@ -493,6 +501,12 @@ def validate(cfg: ExperimentConfig) -> ExperimentConfig:
         )
     if cfg.learner.reward_source == "env" and cfg.method != "sac-gt":
         problems.append("learner.reward_source=env is the sac-gt baseline only")
+    return problems
+
+
+def _range_problems(cfg: ExperimentConfig) -> list[str]:
+    """Counts and sizes that must be positive, shares that must be fractions."""
+    problems: list[str] = []
     positive = {
         "schedule.total_env_steps": cfg.schedule.total_env_steps,
         "actor.envs": cfg.actor.envs,
@@ -522,6 +536,12 @@ def validate(cfg: ExperimentConfig) -> ExperimentConfig:
         problems.append("reward.ad_labelled_share must be in [0, 1]")
     if not 0.0 <= cfg.learner.hybrid_share <= 1.0 or cfg.learner.hybrid_episodes < 1:
         problems.append("learner.hybrid_share must be in [0, 1] and learner.hybrid_episodes >= 1")
+    return problems
+
+
+def _reward_problems(cfg: ExperimentConfig) -> list[str]:
+    """The reward model's crops, RIME's threshold and QPA's step budget."""
+    problems: list[str] = []
     crop = (cfg.reward.crop_shorter_min, cfg.reward.crop_shorter_max)
     if cfg.reward.crop_copies and not 0 <= crop[0] <= crop[1] < cfg.reward.segment:
         problems.append("reward.crop_shorter_min <= crop_shorter_max must lie in [0, segment)")
@@ -543,6 +563,4 @@ def validate(cfg: ExperimentConfig) -> ExperimentConfig:
             f"reward.steps_per_label (QPA's step budget) has no epochs, which {', '.join(counted_in_epochs)} "
             "count: set reward.steps_per_label=0"
         )
-    if problems:
-        raise ConfigError("invalid config: " + "; ".join(problems))
-    return cfg
+    return problems

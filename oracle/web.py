@@ -126,94 +126,101 @@ def check_labeller(name: object) -> str:
     return name
 
 
-def _handler(server: LabellingServer, page: bytes) -> type[BaseHTTPRequestHandler]:
-    token = server.settings.token
+class LabellingHandler(BaseHTTPRequestHandler):
+    """The page's requests; `labelling` and `page` are set on the subclass `_handler` makes."""
 
-    class Handler(BaseHTTPRequestHandler):
-        server_version = "zenpref"
+    labelling: LabellingServer
+    page: bytes
+    server_version = "zenpref"
 
-        def log_message(self, format: str, *args: object) -> None:  # noqa: A002 - the base's name
-            log.debug("%s " + format, self.address_string(), *args)
+    @property
+    def _token(self) -> str | None:
+        return self.labelling.settings.token
 
-        # --- plumbing ---
-        def _send(self, status: int, body: bytes, kind: str, extra: dict[str, str] | None = None) -> None:
-            self.send_response(status)
-            self.send_header("Content-Type", kind)
-            self.send_header("Content-Length", str(len(body)))
-            self.send_header("Cache-Control", "no-store")
-            self.send_header("X-Content-Type-Options", "nosniff")
-            for key, value in (extra or {}).items():
-                self.send_header(key, value)
-            self.end_headers()
-            self.wfile.write(body)
+    def log_message(self, format: str, *args: object) -> None:  # noqa: A002 - the base's name
+        log.debug("%s " + format, self.address_string(), *args)
 
-        def _json(self, status: int, data: dict) -> None:
-            self._send(status, json.dumps(data).encode(), "application/json")
+    # --- plumbing ---
+    def _send(self, status: int, body: bytes, kind: str, extra: dict[str, str] | None = None) -> None:
+        self.send_response(status)
+        self.send_header("Content-Type", kind)
+        self.send_header("Content-Length", str(len(body)))
+        self.send_header("Cache-Control", "no-store")
+        self.send_header("X-Content-Type-Options", "nosniff")
+        for key, value in (extra or {}).items():
+            self.send_header(key, value)
+        self.end_headers()
+        self.wfile.write(body)
 
-        def _error(self, status: int, message: str) -> None:
-            server.rejected += 1
-            self._json(status, {"error": message})
+    def _json(self, status: int, data: dict) -> None:
+        self._send(status, json.dumps(data).encode(), "application/json")
 
-        def _authorised(self, query: dict[str, list[str]]) -> bool:
-            if token is None:
-                host = urlparse(f"//{self.headers.get('Host', '')}").hostname or ""
-                return host in LOOPBACK_NAMES
-            given = query.get("token", [None])[0]
-            header = self.headers.get("Authorization", "")
-            if given is None and header.startswith("Bearer "):
-                given = header[len("Bearer ") :]
-            if given is None:
-                cookie = SimpleCookie(self.headers.get("Cookie", ""))
-                given = cookie["zenpref_token"].value if "zenpref_token" in cookie else None
-            return given is not None and hmac.compare_digest(given.encode(), token.encode())
+    def _error(self, status: int, message: str) -> None:
+        self.labelling.rejected += 1
+        self._json(status, {"error": message})
 
-        # --- routes ---
-        def do_GET(self) -> None:  # noqa: N802 - http.server's name
-            url = urlparse(self.path)
-            query = parse_qs(url.query)
-            if not self._authorised(query):
-                return self._error(HTTPStatus.UNAUTHORIZED, "a token is needed (open the link with ?token=), "
-                                   "or, without one, a loopback host name")  # fmt: skip
-            try:
-                if url.path in ("/", "/index.html"):
-                    extra = {"Content-Security-Policy": PAGE_POLICY}
-                    if token is not None and "token" in query:
-                        extra["Set-Cookie"] = f"zenpref_token={token}; HttpOnly; SameSite=Strict; Path=/"
-                    return self._send(HTTPStatus.OK, page, "text/html; charset=utf-8", extra)
-                if url.path == "/api/next":
-                    who = check_labeller(query.get("who", [None])[0])
-                    return self._json(HTTPStatus.OK, server.next_query(who))
-                if url.path == "/api/clip":
-                    jpeg = server.clip(query.get("id", [""])[0], query.get("side", [""])[0])
-                    return self._send(HTTPStatus.OK, jpeg, "image/jpeg")
-                if url.path == "/api/progress":
-                    return self._json(HTTPStatus.OK, server.progress())
-            except QueueError as err:
-                return self._error(HTTPStatus.BAD_REQUEST, str(err))
-            except KeyError:
-                return self._error(HTTPStatus.NOT_FOUND, "no such query waiting for a label")
-            except (RenderError, FutureTimeout) as err:
-                return self._error(HTTPStatus.SERVICE_UNAVAILABLE, f"clip not rendered: {err}")
+    def _authorised(self, query: dict[str, list[str]]) -> bool:
+        if self._token is None:
+            host = urlparse(f"//{self.headers.get('Host', '')}").hostname or ""
+            return host in LOOPBACK_NAMES
+        given = query.get("token", [None])[0]
+        header = self.headers.get("Authorization", "")
+        if given is None and header.startswith("Bearer "):
+            given = header[len("Bearer ") :]
+        if given is None:
+            cookie = SimpleCookie(self.headers.get("Cookie", ""))
+            given = cookie["zenpref_token"].value if "zenpref_token" in cookie else None
+        return given is not None and hmac.compare_digest(given.encode(), self._token.encode())
+
+    # --- routes ---
+    def do_GET(self) -> None:  # noqa: N802 - http.server's name
+        url = urlparse(self.path)
+        query = parse_qs(url.query)
+        if not self._authorised(query):
+            return self._error(HTTPStatus.UNAUTHORIZED, "a token is needed (open the link with ?token=), "
+                               "or, without one, a loopback host name")  # fmt: skip
+        try:
+            if url.path in ("/", "/index.html"):
+                extra = {"Content-Security-Policy": PAGE_POLICY}
+                if self._token is not None and "token" in query:
+                    extra["Set-Cookie"] = f"zenpref_token={self._token}; HttpOnly; SameSite=Strict; Path=/"
+                return self._send(HTTPStatus.OK, self.page, "text/html; charset=utf-8", extra)
+            if url.path == "/api/next":
+                who = check_labeller(query.get("who", [None])[0])
+                return self._json(HTTPStatus.OK, self.labelling.next_query(who))
+            if url.path == "/api/clip":
+                jpeg = self.labelling.clip(query.get("id", [""])[0], query.get("side", [""])[0])
+                return self._send(HTTPStatus.OK, jpeg, "image/jpeg")
+            if url.path == "/api/progress":
+                return self._json(HTTPStatus.OK, self.labelling.progress())
+        except QueueError as err:
+            return self._error(HTTPStatus.BAD_REQUEST, str(err))
+        except KeyError:
+            return self._error(HTTPStatus.NOT_FOUND, "no such query waiting for a label")
+        except (RenderError, FutureTimeout) as err:
+            return self._error(HTTPStatus.SERVICE_UNAVAILABLE, f"clip not rendered: {err}")
+        return self._error(HTTPStatus.NOT_FOUND, f"no page {url.path}")
+
+    def do_POST(self) -> None:  # noqa: N802 - http.server's name
+        url = urlparse(self.path)
+        if not self._authorised(parse_qs(url.query)):
+            return self._error(HTTPStatus.UNAUTHORIZED, "a token is needed")
+        if url.path != "/api/label":
             return self._error(HTTPStatus.NOT_FOUND, f"no page {url.path}")
+        kind = self.headers.get("Content-Type", "")
+        if self.headers.get("X-Zenpref") != "1" or not kind.startswith("application/json"):
+            return self._error(HTTPStatus.FORBIDDEN, "votes come from the page (JSON, X-Zenpref)")
+        length = int(self.headers.get("Content-Length") or 0)
+        if not 0 < length <= MAX_BODY:
+            return self._error(HTTPStatus.BAD_REQUEST, "a vote is a small JSON object")
+        try:
+            body = json.loads(self.rfile.read(length))
+            if not isinstance(body, dict):
+                raise QueueError("a vote is a JSON object")
+            return self._json(HTTPStatus.OK, self.labelling.vote(body))
+        except (QueueError, json.JSONDecodeError, UnicodeDecodeError) as err:
+            return self._error(HTTPStatus.CONFLICT if isinstance(err, QueueError) else 400, str(err))
 
-        def do_POST(self) -> None:  # noqa: N802 - http.server's name
-            url = urlparse(self.path)
-            if not self._authorised(parse_qs(url.query)):
-                return self._error(HTTPStatus.UNAUTHORIZED, "a token is needed")
-            if url.path != "/api/label":
-                return self._error(HTTPStatus.NOT_FOUND, f"no page {url.path}")
-            kind = self.headers.get("Content-Type", "")
-            if self.headers.get("X-Zenpref") != "1" or not kind.startswith("application/json"):
-                return self._error(HTTPStatus.FORBIDDEN, "votes come from the page (JSON, X-Zenpref)")
-            length = int(self.headers.get("Content-Length") or 0)
-            if not 0 < length <= MAX_BODY:
-                return self._error(HTTPStatus.BAD_REQUEST, "a vote is a small JSON object")
-            try:
-                body = json.loads(self.rfile.read(length))
-                if not isinstance(body, dict):
-                    raise QueueError("a vote is a JSON object")
-                return self._json(HTTPStatus.OK, server.vote(body))
-            except (QueueError, json.JSONDecodeError, UnicodeDecodeError) as err:
-                return self._error(HTTPStatus.CONFLICT if isinstance(err, QueueError) else 400, str(err))
 
-    return Handler
+def _handler(server: LabellingServer, page: bytes) -> type[BaseHTTPRequestHandler]:
+    return type("Handler", (LabellingHandler,), {"labelling": server, "page": page})

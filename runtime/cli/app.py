@@ -5,7 +5,9 @@ from __future__ import annotations
 import contextlib
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import typer
 
@@ -26,6 +28,10 @@ from zenpref.runtime.cli.common import (
     web_settings,
 )
 
+if TYPE_CHECKING:
+    from zenpref.runtime.run.result import RunResult
+    from zenpref.runtime.run.wandb_sink import WandbSettings
+
 app = typer.Typer(
     add_completion=False,
     no_args_is_help=True,
@@ -35,6 +41,28 @@ app = typer.Typer(
 DEFAULT_PRESET = "pendulum"
 PRESET_HELP = f"Preset: {', '.join(PRESETS)}."
 METHOD_HELP = f"Method: {', '.join(METHODS)}."
+# `zenpref run`'s longer options, named here so that its signature reads as a list.
+SerialOpt = typer.Option(False, help="Every role in this process, in turn, over an in-memory bus (no Zenoh).")
+ListenOpt = typer.Option(
+    None, help="Endpoint to listen on, e.g. tcp/0.0.0.0:7447, so that remote actors can join."
+)
+ResumeOpt = typer.Option(
+    None, "--resume", help="Continue the killed run in RUN_DIR from its checkpoints and config.json."
+)
+SecureOpt = typer.Option(
+    None, "--secure", help="Secure profile from `zenpref certs DIR`: TLS, passwords, access control."
+)
+OracleOpt = typer.Option(
+    None, "--oracle", help="Who labels: scripted (the teacher preset) or human (a web page at --http)."
+)
+WandbOpt = typer.Option(
+    False, "--wandb", help="Also log every metrics record to Weights & Biases (files in RUN_DIR/wandb)."
+)
+WandbModeOpt = typer.Option(
+    None,
+    help="online, or offline (no network; `wandb sync` later); implies --wandb. Default: WANDB_MODE, "
+    "else online.",
+)
 
 
 def build_config(
@@ -63,64 +91,26 @@ def run(
     sets: list[str] = typer.Option([], "--set", help=SET_HELP),
     run_dir: Path = typer.Option(None, help="Run directory (default: runs/NAME-sSEED-TIME)."),
     name: str = typer.Option(None, help="Run name, the Zenoh key space (default: PRESET-METHOD)."),
-    serial: bool = typer.Option(
-        False, help="Every role in this process, in turn, over an in-memory bus (no Zenoh)."
-    ),
+    serial: bool = SerialOpt,
     actors: int = typer.Option(1, min=1, help="Actor processes."),
-    listen: str = typer.Option(
-        None, help="Endpoint to listen on, e.g. tcp/0.0.0.0:7447, so that remote actors can join."
-    ),
+    listen: str = ListenOpt,
     timeout: float = typer.Option(None, help="Give up after this many seconds."),
     device: str = typer.Option(None, help="cpu or cuda for the learner and the reward service."),
     precision: str = typer.Option(None, help="fp32 or bf16 for learner, reward service and actors."),
-    resume: Path = typer.Option(
-        None, "--resume", help="Continue the killed run in RUN_DIR from its checkpoints and config.json."
-    ),
-    secure: Path = typer.Option(
-        None, "--secure", help="Secure profile from `zenpref certs DIR`: TLS, passwords, access control."
-    ),
-    oracle: str = typer.Option(
-        None, "--oracle", help="Who labels: scripted (the teacher preset) or human (a web page at --http)."
-    ),
+    resume: Path = ResumeOpt,
+    secure: Path = SecureOpt,
+    oracle: str = OracleOpt,
     http: str = HttpOpt,
     http_token: str = HttpTokenOpt,
     http_public: bool = HttpPublicOpt,
-    wandb: bool = typer.Option(
-        False, "--wandb", help="Also log every metrics record to Weights & Biases (files in RUN_DIR/wandb)."
-    ),
+    wandb: bool = WandbOpt,
     wandb_project: str = typer.Option("zenpref", help="The wandb project (with --wandb)."),
-    wandb_mode: str = typer.Option(
-        None,
-        help="online, or offline (no network; `wandb sync` later); implies --wandb. Default: WANDB_MODE, "
-        "else online.",
-    ),
+    wandb_mode: str = WandbModeOpt,
 ) -> None:
     """Run an experiment: one process per role on this machine, over loopback Zenoh."""
     web = web_settings(http, http_token, http_public)
-    from zenpref.runtime.run.wandb_sink import WandbError, WandbSettings
-
-    if wandb_mode not in (None, "online", "offline", "disabled"):
-        fail(f"--wandb-mode is online, offline or disabled, not {wandb_mode}")
-    logged = WandbSettings(wandb_project, wandb_mode) if wandb or wandb_mode else None
-    if oracle is not None:
-        sets = [*sets, f"oracle.backend={oracle}"]
-    if secure is not None:
-        from zenpref.common.security import Secure, SecurityError, actor_names, check_actors
-
-        try:  # every local actor speaks as its own identity: refuse before anything starts
-            Secure(str(secure), "router").check(router=True)
-            check_actors(secure, actor_names(actors))
-        except SecurityError as err:
-            fail(str(err))
-        if listen is not None and not listen.startswith("tls/"):
-            fail(f"--secure needs a tls/ endpoint to listen on, got {listen}")
-    if device is not None:
-        sets = [*sets, f"learner.device={device}", f"reward.device={device}"]
-    if precision is not None:
-        sets = [
-            *sets,
-            *(f"{role}.precision={precision}" for role in ("learner", "reward", "actor")),
-        ]
+    logged = wandb_settings(wandb, wandb_project, wandb_mode)
+    sets = [*sets, *device_overrides(oracle, device, precision)]
     if resume is not None:
         if serial:
             fail(
@@ -133,45 +123,76 @@ def run(
         directory = run_dir or default_run_dir(cfg)
     how = "serial, one process" if serial else f"{actors} actor(s), one process per role"
     how += f", resuming {directory}" if resume is not None else ""
-    steps_text = f"{cfg.schedule.total_env_steps:,} env steps"
-    typer.echo(f"zenpref: {cfg.method} on {cfg.env.task}, {steps_text}, {how}")
+    typer.echo(f"zenpref: {cfg.method} on {cfg.env.task}, {cfg.schedule.total_env_steps:,} env steps, {how}")
     if cfg.oracle.backend == "human" and cfg.uses_reward_model and not serial:
         typer.echo(f"labelling page: http://{web.host}:{web.port}/ (the run goes on while people label)")
+    if serial:
+        result = _with_progress(cfg, lambda say, tick, _bar: _serial(cfg, directory, say, tick, logged))
+    else:
+        launch_args = {"actors": actors, "listen": listen, "timeout_s": timeout, "resume": resume is not None,
+                       "secure_dir": secure, "http": web, "wandb_settings": logged}  # fmt: skip
+        result = _with_progress(
+            cfg, lambda say, tick, bar: _distributed(cfg, directory, say, tick, bar, launch_args)
+        )
+    report_run(cfg, Path(directory), result)
+
+
+def wandb_settings(wandb: bool, project: str, mode: str | None) -> WandbSettings | None:
+    from zenpref.runtime.run.wandb_sink import WandbSettings
+
+    if mode not in (None, "online", "offline", "disabled"):
+        fail(f"--wandb-mode is online, offline or disabled, not {mode}")
+    return WandbSettings(project, mode) if wandb or mode else None
+
+
+def device_overrides(oracle: str | None, device: str | None, precision: str | None) -> list[str]:
+    """What --oracle, --device and --precision set, as --set overrides."""
+    sets = [f"oracle.backend={oracle}"] if oracle is not None else []
+    if device is not None:
+        sets += [f"learner.device={device}", f"reward.device={device}"]
+    if precision is not None:
+        sets += [f"{role}.precision={precision}" for role in ("learner", "reward", "actor")]
+    return sets
+
+
+def _with_progress(cfg: ExperimentConfig, go: Callable[..., RunResult]) -> RunResult:
+    """`go(say, on_tick, bar)` under a progress bar where someone watches; its errors said plainly."""
     from zenpref.runtime.run.progress import RunProgress, wanted
+    from zenpref.runtime.run.wandb_sink import WandbError
 
     bar = RunProgress(cfg) if wanted() else None
-    say = bar.say if bar is not None else typer.echo
     try:
         with bar or contextlib.nullcontext():
-            if serial:
-                from zenpref.runtime.run.serial import run_serial
-
-                on_tick = bar.update if bar else None
-                result = run_serial(cfg, directory, progress=say, on_tick=on_tick, wandb_settings=logged)
-            else:
-                from zenpref.runtime.run.launcher import launch
-
-                result = launch(
-                    cfg,
-                    directory,
-                    actors=actors,
-                    listen=listen,
-                    progress=say,
-                    timeout_s=timeout,
-                    on_tick=bar.update if bar else None,
-                    resume=resume is not None,
-                    secure_dir=secure,
-                    http=web,
-                    status_lines=bar is None,
-                    wandb_settings=logged,
-                )
+            result = go(bar.say if bar is not None else typer.echo, bar.update if bar else None, bar)
         if result.restarts:
             typer.echo(f"restarted roles: {result.restarts}")
+        return result
     except (FileExistsError, FileNotFoundError, ValueError, WandbError) as err:
         fail(str(err))
+        raise  # unreachable: fail() exits
+
+
+def _serial(
+    cfg: ExperimentConfig, directory: Path, say: Callable, on_tick: Callable | None, logged: object
+) -> RunResult:
+    from zenpref.runtime.run.serial import run_serial
+
+    return run_serial(cfg, directory, progress=say, on_tick=on_tick, wandb_settings=logged)
+
+
+def _distributed(
+    cfg: ExperimentConfig, directory: Path, say: Callable, on_tick: Callable | None, bar: object, args: dict
+) -> RunResult:
+    from zenpref.runtime.run.launcher import launch
+
+    return launch(cfg, directory, progress=say, on_tick=on_tick, status_lines=bar is None, **args)
+
+
+def report_run(cfg: ExperimentConfig, directory: Path, result: RunResult) -> None:
+    """The run's outcome, its directory and its learning curve; exit 1 if it did not finish."""
     from zenpref.runtime.study.curves import plot_learning_curve
 
-    figure = plot_learning_curve(Path(directory), f"{cfg.method} on {cfg.env.task}")
+    figure = plot_learning_curve(directory, f"{cfg.method} on {cfg.env.task}")
     outcome = "done" if result.finished else "stopped"
     typer.echo(
         f"{outcome} in {result.wall_s:.0f}s: {result.env_steps:,} env steps, {result.updates:,} "
@@ -181,7 +202,7 @@ def run(
     if figure is not None:
         typer.echo(f"learning curve: {figure}")
     if not result.finished:
-        typer.echo(f"the run did not finish; the role logs are in {Path(directory) / 'logs'}", err=True)
+        typer.echo(f"the run did not finish; the role logs are in {directory / 'logs'}", err=True)
         raise typer.Exit(1)
 
 

@@ -20,7 +20,7 @@ import zenoh
 from zenpref.common import wire
 from zenpref.common.bus import Bus, Every, Inbox
 from zenpref.common.config import ExperimentConfig
-from zenpref.common.security import Secure, check_actors
+from zenpref.common.security import Secure, SecurityError, check_actors
 from zenpref.common.zenoh_config import BusSettings, free_port
 from zenpref.oracle.web_settings import WebSettings
 from zenpref.runtime.run.recorder import Recorder
@@ -104,10 +104,8 @@ def launch(
     metrics record to a wandb run."""
     run_dir = Path(run_dir)
     specs = topology(cfg, actors, http)
-    secure = None if secure_dir is None else Secure(str(secure_dir), "router")
-    if secure is not None:  # before anything is written, so that the same run directory can be retried
-        secure.check(router=True)
-        check_actors(secure.directory, [spec.instance for spec in specs if spec.role == "actor"])
+    # Before anything is written, so that the same run directory can be retried.
+    secure = checked_profile(secure_dir, specs, listen)
     prepare_run_dir(cfg, run_dir, resume)
     say = progress or (lambda _m: None)
     endpoint = listen or f"{'tls' if secure is not None else 'tcp'}/127.0.0.1:{free_port()}"
@@ -123,15 +121,7 @@ def launch(
         )
         bus.ready()
         settings = role_settings(endpoint, secure)
-        ctx = mp.get_context("spawn")  # Zenoh sessions do not survive fork()
-        supervisor = Supervisor(
-            lambda spec: _spawn(ctx, spec, cfg.to_json(), settings, run_dir),
-            specs,
-            result,
-            cfg.reliability.max_restarts,
-            cfg.reliability.restart_backoff_s,
-            say,
-        )
+        supervisor = _supervisor(cfg, specs, settings, run_dir, result, say)
         how = f"{'resumed' if resume else 'started'}: {len(supervisor.procs)} role processes on {endpoint}"
         say(f"run {cfg.name} {how}; run directory {run_dir}")
         try:
@@ -149,6 +139,40 @@ def launch(
     update_result(result, recorder)
     result.wall_s = time.monotonic() - started
     return result
+
+
+def checked_profile(
+    secure_dir: str | Path | None, specs: list[RoleSpec], listen: str | None
+) -> Secure | None:
+    """The secure profile, checked (SecurityError, a ValueError, says what is wrong): the router's
+    identity, each local actor's own, and a TLS endpoint to listen on."""
+    if secure_dir is None:
+        return None
+    secure = Secure(str(secure_dir), "router")
+    secure.check(router=True)
+    check_actors(secure.directory, [spec.instance for spec in specs if spec.role == "actor"])
+    if listen is not None and not listen.startswith("tls/"):
+        raise SecurityError(f"--secure needs a tls/ endpoint to listen on, got {listen}")
+    return secure
+
+
+def _supervisor(
+    cfg: ExperimentConfig,
+    specs: list[RoleSpec],
+    settings: BusSettings,
+    run_dir: Path,
+    result: RunResult,
+    say: Callable[[str], None],
+) -> Supervisor:
+    ctx = mp.get_context("spawn")  # Zenoh sessions do not survive fork()
+    return Supervisor(
+        lambda spec: _spawn(ctx, spec, cfg.to_json(), settings, run_dir),
+        specs,
+        result,
+        cfg.reliability.max_restarts,
+        cfg.reliability.restart_backoff_s,
+        say,
+    )
 
 
 def role_settings(endpoint: str, secure: Secure | None) -> BusSettings:
