@@ -69,4 +69,6 @@ def test_off_a_terminal_the_run_prints_plain_lines_and_no_bar(tmp_path):
     )
     assert proc.returncode == 0, proc.stderr
     assert "\x1b[" not in proc.stdout and "ETA" not in proc.stdout
-    assert "step 1000: feedback round 1, labels 20" in proc.stdout
+    # The launcher's status lines, every 2 s, and the summary.
+    assert "env steps" in proc.stdout and "/1,200 | labels" in proc.stdout
+    assert "done in" in proc.stdout and "20 labels" in proc.stdout

@@ -23,6 +23,7 @@ from zenpref.common.state import (
     to_saved,
 )
 from zenpref.learner.service import open_learner
+from zenpref.reward_service.label_store import LabelStore
 from zenpref.runtime.artefacts.export import export_run
 from zenpref.runtime.run.launcher import launch
 
@@ -64,7 +65,8 @@ def test_a_resumed_learner_goes_on_from_the_old_checkpoint(old_run):
 def test_the_old_run_resumes_as_a_whole_and_exports(old_run, tmp_path):
     result = launch(fixture_config(), old_run, resume=True, timeout_s=120)
     assert result.finished and result.resumed
-    assert result.env_steps == 1500 and result.labels == 12
+    assert result.env_steps == 1500
+    assert LabelStore(old_run / "labels.sqlite").count() == (12, 0)  # every label acknowledged, kept
     assert all(code == 0 for code in result.exit_codes.values()), result.exit_codes
     exported = export_run(old_run, tmp_path / "export")
     assert exported.policy_version > 0 and exported.reward_version == 1

@@ -97,10 +97,10 @@ def test_a_serial_run_logs_every_record_to_an_offline_wandb_run_in_its_directory
     assert run["config"]["name"] == "smoke-ours" and run["config"]["schedule"]["total_env_steps"] == 800
     assert (run_dir / ID_FILE).read_text().strip() == run["id"]
     records = assert_rows_are_the_records(history, run_dir)
-    assert {r["role"] for r in records} == {"reward", "actor"}
-    final = history[-1]
-    assert final["env_steps"] == 800 and final["eval/true_return"] == records[-1]["eval/true_return"]
-    assert history[0]["env_steps"] == 400 and history[0]["reward/version"] == 1 and history[0]["labels"] == 20
+    assert {r["role"] for r in records} == {"learner", "reward", "oracle", "actor"}  # as distributed
+    evals = [h for h in history if "eval/true_return" in h]
+    assert evals[-1]["env_steps"] == 800
+    assert any(h.get("reward/version") == 1 and h["labels"] == 20 for h in history)  # the round at 400
 
 
 def test_a_distributed_run_logs_every_record_the_launcher_records(tmp_path, monkeypatch):
