@@ -27,7 +27,7 @@ def record(role: str, env_steps: int, labels: int, fields: dict[str, Any]) -> di
 
 
 def eval_fields(result: EvalResult, reward_version: int) -> dict[str, Any]:
-    """The fields of an evaluation record, the same from the serial driver and an actor."""
+    """The fields of an evaluation record, the same in serial and distributed runs."""
     return {
         "eval/true_return": result.true_return,
         "eval/success_rate": result.success_rate,

@@ -1,6 +1,6 @@
 """The reward service's core: bank, schedule, query selection, durable labels, training.
 
-Transport-free: the serial driver and the Zenoh service shell drive the same object.
+Transport-free: the service shell drives it, on Zenoh or the in-memory bus.
 A round is `make_queries` -> (the oracle answers) -> `record` each answer -> `finish_round`.
 A slow teacher (a person) may accept queries without answering them yet: `defer` moves those
 out of the round, which then closes on time; their answers are `record`ed whenever they come,

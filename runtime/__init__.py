@@ -1,1 +1,2 @@
-"""Wiring: the CLI, the serial driver, the topology and the launcher of the roles."""
+"""Wiring the roles together: the CLI (cli/), running an experiment (run/: topology, launcher,
+serial mode), studies (study/) and what runs leave for others (artefacts/)."""

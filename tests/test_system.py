@@ -44,7 +44,7 @@ def test_distributed_run_learns_with_every_role_and_actor_taking_part(tmp_path):
     store = LabelStore(tmp_path / "run" / "labels.sqlite")
     assert store.count() == (cfg.reward.max_feedback, 0)
     store.close()
-    # Comparable learning: the same bar as the serial driver's learning test.
+    # Comparable learning: the same bar as serial mode's learning test.
     baseline = random_policy_return(cfg.env.task, episodes=20, seed=99)
     assert result.evals[-1]["eval/true_return"] > baseline + 500
 

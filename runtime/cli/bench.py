@@ -248,7 +248,7 @@ def e2e(
     sets: list[str] = typer.Option([], "--set", help="Config overrides, SECTION.FIELD=VALUE."),
     json_out: bool = typer.Option(False, "--json"),
 ) -> None:
-    """Wall time and final return of the same budget, serial driver vs distributed run."""
+    """Wall time and final return of the same budget, serial mode vs distributed run."""
     from zenpref.bench.e2e import measure
     from zenpref.runtime.run.launcher import launch
     from zenpref.runtime.run.serial import run_serial

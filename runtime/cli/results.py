@@ -22,7 +22,7 @@ def sweep(
     actors: int = typer.Option(1, min=1),
     sets: list[str] = typer.Option([], "--set", help=SET_HELP),
     device: str = typer.Option(None, help="cpu or cuda for every run's learner and reward service."),
-    serial: bool = typer.Option(False, "--serial", help="Each cell through the serial driver (one process)."),
+    serial: bool = typer.Option(False, "--serial", help="Each cell in serial mode (one process)."),
 ) -> None:
     """Run a methods x seeds grid; each cell a full distributed run. Re-run to resume."""
     from zenpref.runtime.study.sweep import sweep as run_sweep

@@ -80,9 +80,9 @@ the round size changes between budgets. Since B-Pref's own PEBBLE was run on thi
 (up to 200 epochs of 128 pairs, stopping past 97 % training accuracy), the critic reset is
 followed by its 100 updates, evaluation is every 5 000 steps, and the pre-training reward is
 divided by B-Pref's running standard deviation, its typo included (docs/reference.md says why),
-as there. Every run goes
-through the serial driver (one process, the same role cores and drivers as the distributed
-run), two at a time on the two cores."""
+as there, and a policy goes out after every update, as B-Pref acts with the newest. Every run
+goes through serial mode (one process: the distributed run's role shells over an in-memory bus),
+two at a time on the two cores."""
 
 CPU_SIZING = """\
 Six methods × three budgets × five seeds is 80 runs (sac-gt once) at ~4 min, two at a time

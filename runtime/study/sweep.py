@@ -1,5 +1,5 @@
 """`zenpref sweep`: an experiment grid (methods x seeds), each cell a full distributed run with
-its own run directory and Zenoh key space (or, with `serial`, the serial driver), K at a time,
+its own run directory and Zenoh key space (or, with `serial`, serial mode), K at a time,
 resumable.
 
 A cell is done when its directory holds `result.json` (written after the run finished); on a
