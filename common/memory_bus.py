@@ -37,6 +37,17 @@ def key_matches(pattern: str, key: str) -> bool:
     return match(pattern.split("/"), key.split("/"))
 
 
+class Arrived(Arrivals):
+    """Arrivals that never block: in one thread nothing can arrive while a role waits, so a wait
+    answers at once whether something came since `seen` (a blocking one idled 50 ms a turn)."""
+
+    def mark(self) -> None:
+        self.count += 1  # one thread: no lock, no one to notify
+
+    def wait(self, seen: int, timeout: float) -> bool:
+        return self.count != seen
+
+
 class SimClock:
     """Seconds since the run began, moved on only by `advance`."""
 
@@ -56,6 +67,9 @@ class Hub:
     def __init__(self) -> None:
         self.clock = SimClock()
         self._subscribers: list[tuple[str, Callable[[str, bytes], None]]] = []
+        # Who a key reaches, matched once per key (a run puts on a dozen keys tens of thousands
+        # of times); forgotten whenever a subscription is added.
+        self._routes: dict[str, list[Callable[[str, bytes], None]]] = {}
         self._served: dict[str, bytes] = {}
         self._queryables: dict[str, list[MemoryQueryable]] = {}
         self.responders: dict[str, Callable[[], None]] = {}  # key -> who takes its queries now
@@ -65,11 +79,14 @@ class Hub:
 
     def subscribe(self, key: str, deliver: Callable[[str, bytes], None]) -> None:
         self._subscribers.append((key, deliver))
+        self._routes.clear()
 
     def put(self, key: str, payload: bytes) -> None:
-        for pattern, deliver in list(self._subscribers):
-            if key_matches(pattern, key):
-                deliver(key, payload)
+        route = self._routes.get(key)
+        if route is None:
+            route = self._routes[key] = [d for pattern, d in self._subscribers if key_matches(pattern, key)]
+        for deliver in route:
+            deliver(key, payload)
 
     def serve(self, key: str, payload: bytes) -> None:
         self._served[key] = payload
@@ -227,7 +244,7 @@ class MemoryBus:
         self.hub, self.keys = hub, wire.Keys(run)
         self.role, self.instance = role, instance
         self.rejections = Rejections()
-        self.arrivals = Arrivals()
+        self.arrivals = Arrived()
         self._latest: list[MemoryLatest] = []
         self._incarnation = hub.next_incarnation()
 

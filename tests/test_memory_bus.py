@@ -74,6 +74,8 @@ def test_the_clock_stop_and_liveliness_are_the_hubs():
     hub.clock.advance(0.5)
     assert learner.now() == 0.5 and learner.alive_roles() == {"actor"}
     actor.sleep(10.0)  # never blocks, never moves the clock
+    seen = actor.arrivals.count
+    assert actor.arrivals.wait(seen, timeout=10.0) is False  # nothing came: at once, not in 10 s
     assert learner.now() == 0.5
     learner.send_stop("done")
     assert actor.stop_requested and actor.stop_reason == "done"
