@@ -11,13 +11,9 @@ import fnmatch
 import pytest
 
 from zenpref.common.metrics import read_metrics
-from zenpref.common.presets import resolve
-from zenpref.runtime.run.launcher import launch
-from zenpref.runtime.run.serial import run_serial
 
 pytestmark = pytest.mark.slow
 
-SETS = ["schedule.total_env_steps=1500", "schedule.eval_every=750", "reward.max_feedback=12"]
 TRANSPORT_ONLY = (
     "wire/*", "proc/*", "instance", "*/seq_gaps", "actor/chunks_sent", "learner/steps_from/*",
     "learner/actors", "*_per_s", "*/policy_age_s", "actor/waiting_s", "*/checkpoint_s",
@@ -33,16 +29,16 @@ def keys_by_role(run_dir) -> dict[str, set[str]]:
     return keys
 
 
-def test_serial_and_distributed_runs_write_the_same_records_per_role(tmp_path):
-    cfg = resolve("smoke", "ours", SETS, name="parity-test")
-    distributed = launch(cfg, tmp_path / "distributed", timeout_s=300)
-    serial = run_serial(cfg, tmp_path / "serial")
+def test_serial_and_distributed_runs_write_the_same_records_per_role(smoke_serial_run, smoke_distributed_run):
+    """The smoke preset's `ours` both ways (the runs the two learning tests read)."""
+    serial, distributed = smoke_serial_run.result, smoke_distributed_run.result
     assert distributed.finished and serial.finished
-    want, got = keys_by_role(tmp_path / "distributed"), keys_by_role(tmp_path / "serial")
+    want, got = keys_by_role(smoke_distributed_run.run_dir), keys_by_role(smoke_serial_run.run_dir)
     assert set(want) == {"actor", "learner", "reward", "oracle"} == set(got)
     for role, keys in want.items():
         assert keys <= got[role], f"{role}: the serial run lacks {sorted(keys - got[role])}"
     # And the same run: every label, every evaluation.
-    assert serial.labels == distributed.labels == 12
+    assert serial.labels == distributed.labels == smoke_serial_run.cfg.reward.max_feedback
     marks = [[e["env_steps"] for e in run.evals] for run in (serial, distributed)]
-    assert marks == [[750, 1500], [750, 1500]]
+    every, total = smoke_serial_run.cfg.schedule.eval_every, smoke_serial_run.cfg.schedule.total_env_steps
+    assert marks[0] == marks[1] == list(range(every, total + 1, every))

@@ -47,7 +47,7 @@ def test_refuses_to_write_into_a_used_run_directory(tmp_path):
 
 
 @pytest.mark.slow
-def test_smoke_preset_learns_from_scripted_preferences(tmp_path):
+def test_smoke_preset_learns_from_scripted_preferences(smoke_serial_run):
     """`ours` with the oracle teacher on Pendulum ends well above a random policy.
 
     Pendulum returns lie in about [-1600, 0]; a uniform random policy scores about -1200.
@@ -55,16 +55,16 @@ def test_smoke_preset_learns_from_scripted_preferences(tmp_path):
     random, is far outside seed-to-seed noise of a random policy (+-100 over 5 episodes) and
     well inside what the run reaches (about -160 in 12k steps, measured on this preset).
     """
-    cfg = resolve("smoke", "ours")
-    result = run_serial(cfg, tmp_path / "run")
+    run = smoke_serial_run
+    cfg, result, run_dir = run.cfg, run.result, run.run_dir
     baseline = random_policy_return(cfg.env.task, episodes=20, seed=99)
     final = result.final_return
     assert result.labels == cfg.reward.max_feedback
     assert result.reward_version == cfg.reward.max_feedback // cfg.reward.queries_per_round
     assert final > baseline + 500, (final, baseline)
-    config = json.loads((tmp_path / "run" / "config.json").read_text())
+    config = json.loads((run_dir / "config.json").read_text())
     assert config["method"] == "ours" and config["preset"] == "smoke"
-    records = read_metrics(tmp_path / "run" / "metrics.jsonl")
+    records = read_metrics(run_dir / "metrics.jsonl")
     reward_records = [r for r in records if r["role"] == "reward" and "reward/accuracy" in r]  # trained
     assert {"reward/ce_loss", "reward/triplet_loss", "reward/ad_loss", "reward/accuracy"} <= set(
         reward_records[-1]

@@ -18,13 +18,13 @@ pytestmark = pytest.mark.slow
 ZENPREF = str(Path(sys.executable).parent / "zenpref")
 
 
-def test_distributed_run_learns_with_every_role_and_actor_taking_part(tmp_path):
-    cfg = resolve("smoke", "ours", name="system-test")
-    result = launch(cfg, tmp_path / "run", actors=2, timeout_s=400)
+def test_distributed_run_learns_with_every_role_and_actor_taking_part(smoke_distributed_run):
+    run = smoke_distributed_run
+    cfg, result, run_dir = run.cfg, run.result, run.run_dir
     assert result.finished, result.exit_codes
     assert all(code == 0 for code in result.exit_codes.values()), result.exit_codes
 
-    records = read_metrics(tmp_path / "run" / "metrics.jsonl")
+    records = read_metrics(run_dir / "metrics.jsonl")
     roles = {r["role"] for r in records}
     assert {"learner", "reward", "oracle", "actor"} <= roles
     reward = [r for r in records if r["role"] == "reward" and r.get("reward/accuracy") is not None]
@@ -41,7 +41,7 @@ def test_distributed_run_learns_with_every_role_and_actor_taking_part(tmp_path):
     every = cfg.schedule.eval_every
     assert evals == list(range(every, cfg.schedule.total_env_steps + 1, every))
 
-    store = LabelStore(tmp_path / "run" / "labels.sqlite")
+    store = LabelStore(run_dir / "labels.sqlite")
     assert store.count() == (cfg.reward.max_feedback, 0)
     store.close()
     # Comparable learning: the same bar as serial mode's learning test.
