@@ -17,7 +17,14 @@ from typing import Any, Generic, TypeVar
 import zenoh
 
 from zenpref.common import wire
-from zenpref.common.transport import Arrivals, Every, Rejections, metrics_record
+from zenpref.common.transport import (
+    Arrivals,
+    Every,
+    Rejections,
+    decoded_item,
+    decoded_value,
+    metrics_record,
+)
 from zenpref.common.zenoh_config import BusSettings, open_session
 
 __all__ = ["Arrivals", "Bus", "Every", "Inbox", "Latest", "LatestServer", "Rejections"]
@@ -64,15 +71,9 @@ class Inbox(Generic[T]):
             except zenoh.ZError:
                 return  # the subscriber was undeclared
             self.received += 1
-            try:
-                item = self._decode(sample.payload.to_bytes())
-                if self._check is not None:
-                    self._check(item, str(sample.key_expr))
-            except wire.WireError as err:
-                self._rejections.add(err.reason, f"{sample.key_expr}: {err}")
-                continue
-            except Exception as err:  # a decoder bug must not kill the pump either
-                self._rejections.add("decode", f"{sample.key_expr}: {type(err).__name__}: {err}")
+            key = str(sample.key_expr)
+            item = decoded_item(sample.payload.to_bytes(), key, self._decode, self._rejections, self._check)
+            if item is None:
                 continue
             with self._cond:
                 while len(self._items) >= self.capacity:
@@ -148,11 +149,7 @@ class Latest(Generic[T]):
         return self._fetched
 
     def _accept(self, payload: bytes, key: str) -> T | None:
-        try:
-            return self._decode(payload)
-        except wire.WireError as err:
-            self._rejections.add(err.reason, f"{key}: {err}")
-        return None
+        return decoded_value(payload, key, self._decode, self._rejections)
 
     def poll(self) -> T | None:
         """The newest value since the last poll, or None."""

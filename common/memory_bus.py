@@ -19,7 +19,7 @@ from collections.abc import Callable
 from typing import Any, Generic, TypeVar
 
 from zenpref.common import wire
-from zenpref.common.transport import Arrivals, Rejections, metrics_record
+from zenpref.common.transport import Arrivals, Rejections, decoded_item, decoded_value, metrics_record
 
 T = TypeVar("T")
 
@@ -135,15 +135,7 @@ class MemoryInbox(Generic[T]):
 
     def deliver(self, key: str, payload: bytes) -> None:
         self.received += 1
-        try:
-            item = self._decode(payload)
-            if self._check is not None:
-                self._check(item, key)
-        except wire.WireError as err:
-            self._rejections.add(err.reason, f"{key}: {err}")
-            return
-        except Exception as err:  # a decoder bug rejects the message, as on Zenoh
-            self._rejections.add("decode", f"{key}: {type(err).__name__}: {err}")
+        if (item := decoded_item(payload, key, self._decode, self._rejections, self._check)) is None:
             return
         self._items.append(item)
         self._arrivals.mark()
@@ -175,11 +167,7 @@ class MemoryLatest(Generic[T]):
         self._slot = (key, payload)
 
     def _accept(self, key: str, payload: bytes) -> T | None:
-        try:
-            return self._decode(payload)
-        except wire.WireError as err:
-            self._rejections.add(err.reason, f"{key}: {err}")
-        return None
+        return decoded_value(payload, key, self._decode, self._rejections)
 
     def fetch(self, timeout: float = 1.0) -> T | None:
         for key, payload in self.hub.served(self.key):

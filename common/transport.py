@@ -157,6 +157,37 @@ class Transport(Protocol):
     def publish_metrics(self, env_steps: int, labels: int, fields: dict[str, Any]) -> dict[str, Any]: ...
 
 
+def decoded_item(
+    payload: bytes,
+    key: str,
+    decode: Callable[[bytes], T],
+    rejections: Rejections,
+    check: Callable[[T, str], None] | None = None,
+) -> T | None:
+    """A reliable subscription's payload decoded and checked against its key, or None: rejected
+    and counted by reason. A decoder's bug rejects the message too, so it never stops an inbox."""
+    try:
+        item = decode(payload)
+        if check is not None:
+            check(item, key)
+    except wire.WireError as err:
+        rejections.add(err.reason, f"{key}: {err}")
+        return None
+    except Exception as err:
+        rejections.add("decode", f"{key}: {type(err).__name__}: {err}")
+        return None
+    return item
+
+
+def decoded_value(payload: bytes, key: str, decode: Callable[[bytes], T], rejections: Rejections) -> T | None:
+    """A latest value's payload decoded, or None: malformed, rejected and counted by reason."""
+    try:
+        return decode(payload)
+    except wire.WireError as err:
+        rejections.add(err.reason, f"{key}: {err}")
+    return None
+
+
 def metrics_record(
     role: str,
     instance: str,
