@@ -92,16 +92,17 @@ class SerialRun:
         rounds, progress_at, last_status = 0, (-1, -1, -1), time.monotonic()
         stalled_since = 0.0
         while True:
+            before = len(live)
             for instance, shell in list(live.items()):
                 if shell.step():  # the role ended itself, as its process would exit
                     shell.end()
                     del live[instance]
             self.hub.clock.advance(ROUND_S)
             rounds += 1
-            for rec in self.metrics.drain():
-                self.recorder.add(rec)
-            update_result(self.result, self.recorder)
-            if run_is_over(self.cfg, self.result, self.recorder, live):
+            # Whether the run is over changes only with a record or a role gone: most rounds
+            # bring neither.
+            changed = self.record() or len(live) != before
+            if changed and run_is_over(self.cfg, self.result, self.recorder, live):
                 self.result.finished = True
                 break
             progress = (self.result.env_steps, self.result.labels, len(self.result.evals))
@@ -118,10 +119,18 @@ class SerialRun:
         self.hub.stop("run finished" if self.result.finished else "run aborted")
         for shell in live.values():
             shell.end()
-        for rec in self.metrics.drain():
-            self.recorder.add(rec)
-        update_result(self.result, self.recorder)
+        self.record()
         return self.result
+
+    def record(self) -> bool:
+        """The roles' new metrics records into the run directory, as the launcher files them;
+        True if any came (and the result was brought up to date)."""
+        records = self.metrics.drain()
+        for rec in records:
+            self.recorder.add(rec)
+        if records:
+            update_result(self.result, self.recorder)
+        return bool(records)
 
     def close_roles(self) -> None:
         for shell in self.shells.values():
