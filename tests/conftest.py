@@ -1,5 +1,12 @@
 """Whole runs that several tests read, made once a session: the tests that check different
-things of the same kind of run share it instead of each starting its own."""
+things of the same kind of run share it instead of each starting its own.
+
+The suite runs in two xdist workers (`-n 2 --dist loadgroup`, pyproject.toml). The tests that
+start role processes (marker `processes`) and those that read the shared runs go to one worker,
+one after another, so that two multi-process runs never contend for the two cores and each
+shared run is made once; the other worker takes the unit tests meanwhile, on the core such a run
+leaves idle.
+"""
 
 from dataclasses import dataclass
 from pathlib import Path
@@ -9,6 +16,15 @@ import pytest
 from zenpref.common.config import ExperimentConfig
 from zenpref.common.presets import resolve
 from zenpref.runtime.run.result import RunResult
+
+PROCESSES_GROUP = "processes"
+SHARED_RUNS = {"smoke_serial_run", "smoke_distributed_run"}
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    for item in items:
+        if item.get_closest_marker("processes") or SHARED_RUNS & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.xdist_group(PROCESSES_GROUP))
 
 
 @dataclass(frozen=True)

@@ -63,6 +63,7 @@ def test_every_malformed_message_is_refused_by_every_decoder_of_its_topic():
 
 
 @pytest.mark.slow
+@pytest.mark.processes
 def test_a_live_run_rejects_and_counts_every_malformed_message_and_stays_up(tmp_path):
     cfg = resolve("smoke", "ours", ["schedule.total_env_steps=5000"], name="fuzz")
     keys = wire.Keys(cfg.name)

@@ -10,7 +10,7 @@ import pytest
 from tests.live_run import LiveRun, http_json, progress, trained_record, wait_for
 from zenpref.common.zenoh_config import free_port
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.processes]
 QUERIES = 6
 # What each of the two people answers to the n-th query they are shown (left = first segment).
 CHOICES = {

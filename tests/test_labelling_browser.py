@@ -19,7 +19,7 @@ from tests.live_run import ZENPREF, progress, trained_record, wait_for
 from zenpref.common.metrics import read_metrics
 from zenpref.common.zenoh_config import free_port
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.processes]
 CHROMIUM, CHROMEDRIVER = "/usr/bin/chromium", "/usr/bin/chromedriver"
 WHO = "browser-test"
 # Keys pressed for the five queries, and the labels they must store (left clip = first segment).

@@ -12,7 +12,7 @@ import pytest
 
 from zenpref.common.metrics import read_metrics
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.processes]
 
 TRANSPORT_ONLY = (
     "wire/*", "proc/*", "instance", "*/seq_gaps", "actor/chunks_sent", "learner/steps_from/*",

@@ -2,7 +2,8 @@
 
 Two namespaces joined by a veth pair stand for two hosts. The run listens on its veth
 address; an actor started in the other namespace joins it by name (fetching the config from
-the learner) and its trajectories are used. Skipped only where `ip netns` is refused.
+the learner) and its trajectories are used; then its link is cut for 20 s and brought back.
+One run serves both tests. Skipped only where `ip netns` is refused.
 """
 
 import json
@@ -12,13 +13,14 @@ import subprocess
 import sys
 import time
 import uuid
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
 
 from zenpref.common.metrics import read_metrics
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.processes]
 ZENPREF = str(Path(sys.executable).parent / "zenpref")
 
 
@@ -26,7 +28,7 @@ def sh(*args, check=True):
     return subprocess.run(args, capture_output=True, text=True, check=check, timeout=30)
 
 
-@pytest.fixture
+@pytest.fixture(scope="module")
 def two_hosts():
     if os.geteuid() != 0 or shutil.which("ip") is None:
         pytest.skip("needs root and iproute2 for network namespaces")
@@ -61,34 +63,27 @@ def zenpref_on(host: str, *args: str) -> subprocess.Popen:
     )
 
 
-def test_a_remote_actor_joins_a_running_experiment_by_name(two_hosts, tmp_path):
-    ns_a, ns_b, address = two_hosts
-    endpoint = f"tcp/{address}:7447"
-    run_dir = tmp_path / "run"
-    run_cmd = ["run", "--preset", "smoke", "--method", "pebble", "--steps", "10000"]
-    run_cmd += ["--name", "netns-test", "--listen", endpoint, "--run-dir", str(run_dir)]
-    run = zenpref_on(ns_a, *run_cmd, "--timeout", "300")
-    remote = None
-    try:
-        time.sleep(3)
-        actor_cmd = ["actor", "--connect", endpoint, "--run", "netns-test", "--id", "remote-1"]
-        remote = zenpref_on(ns_b, *actor_cmd)
-        out, _ = run.communicate(timeout=360)
-        assert run.returncode == 0, out
-        remote_out, _ = remote.communicate(timeout=60)  # the run's stop reaches it too
-        assert remote.returncode == 0, remote_out
-    finally:
-        for proc in (run, remote):
-            if proc is not None and proc.poll() is None:
-                proc.kill()
-    records = read_metrics(run_dir / "metrics.jsonl")
-    learner = [r for r in records if r["role"] == "learner"]
-    assert learner[-1].get("learner/steps_from/remote-1", 0) > 0, json.dumps(learner[-1])
-    actors = {r.get("instance") for r in records if r["role"] == "actor"}
-    assert "remote-1" in actors
+@dataclass(frozen=True)
+class RemoteRun:
+    """What one run in host A with a remote actor in host B showed, for the tests to check."""
+
+    run_dir: Path
+    run_code: int
+    run_out: str
+    remote_code: int | None  # None: still running 60 s after the run ended
+    remote_out: str
+    local_before: int  # the local actor's steps when the remote link was cut
+    local_during: int  # ... and 20 s into the cut
+    before: int | None  # the remote actor's steps the learner had 15 s into the cut
+    during: int  # ... at its end
+    after: int  # ... once the link was back up
+    remote_stop_s: float
 
 
-def test_an_actor_whose_link_is_cut_for_20s_reconnects_and_resumes_publishing(two_hosts, tmp_path):
+@pytest.fixture(scope="module")
+def remote_run(two_hosts, tmp_path_factory) -> RemoteRun:
+    """One run both tests read: the remote actor joins it by name, then its link is cut for
+    20 s and brought back. pebble, so the remote's trajectories feed a learned reward too."""
     ns_a, ns_b, address = two_hosts
     veth_b = next(
         line.split(":")[1].strip().split("@")[0]
@@ -96,9 +91,9 @@ def test_an_actor_whose_link_is_cut_for_20s_reconnects_and_resumes_publishing(tw
         if "vb" in line
     )
     endpoint = f"tcp/{address}:7447"
-    run_dir = tmp_path / "run"
-    run_cmd = ["run", "--preset", "smoke", "--method", "sac-gt", "--steps", "12000"]
-    run_cmd += ["--name", "partition-test", "--listen", endpoint, "--run-dir", str(run_dir)]
+    run_dir = tmp_path_factory.mktemp("netns") / "run"
+    run_cmd = ["run", "--preset", "smoke", "--method", "pebble", "--steps", "12000"]
+    run_cmd += ["--name", "netns-test", "--listen", endpoint, "--run-dir", str(run_dir)]
     run = zenpref_on(ns_a, *run_cmd, "--timeout", "400")
     remote = None
 
@@ -115,7 +110,7 @@ def test_an_actor_whose_link_is_cut_for_20s_reconnects_and_resumes_publishing(tw
 
     try:
         time.sleep(3)
-        actor_cmd = ["actor", "--connect", endpoint, "--run", "partition-test", "--id", "remote-1"]
+        actor_cmd = ["actor", "--connect", endpoint, "--run", "netns-test", "--id", "remote-1"]
         remote = zenpref_on(ns_b, *actor_cmd)
         deadline = time.monotonic() + 120
         while remote_steps() < 500 and time.monotonic() < deadline:
@@ -138,16 +133,15 @@ def test_an_actor_whose_link_is_cut_for_20s_reconnects_and_resumes_publishing(tw
         while remote_steps() < during + 500 and time.monotonic() < deadline and run.poll() is None:
             time.sleep(1)
         after = remote_steps()
-        out, _ = run.communicate(timeout=400)
+        run_out, _ = run.communicate(timeout=400)
         ended = time.monotonic()
-        assert run.returncode == 0, out
         try:
             # The stop reaches a reconnected actor too (issue 12: it once did not, for good).
             remote_out, _ = remote.communicate(timeout=60)
+            remote_code = remote.returncode
         except subprocess.TimeoutExpired:
             remote.kill()
-            tail = remote.communicate(timeout=10)[0][-3000:]
-            pytest.fail(f"the remote actor was still running 60 s after the run ended: {tail}")
+            remote_out, remote_code = remote.communicate(timeout=10)[0], None
         remote_stop_s = time.monotonic() - ended
     finally:
         for proc in (run, remote):
@@ -158,9 +152,30 @@ def test_an_actor_whose_link_is_cut_for_20s_reconnects_and_resumes_publishing(tw
         f"local actor steps {local_before} -> {local_during} while cut; "
         f"remote exited {remote_stop_s:.1f}s after the run"
     )
+    return RemoteRun(
+        run_dir, run.returncode, run_out, remote_code, remote_out, local_before, local_during,
+        before, during, after, remote_stop_s,
+    )  # fmt: skip
+
+
+def test_a_remote_actor_joins_a_running_experiment_by_name(remote_run):
+    assert remote_run.run_code == 0, remote_run.run_out
+    assert remote_run.remote_code == 0, remote_run.remote_out[-3000:]  # the run's stop reached it
+    records = read_metrics(remote_run.run_dir / "metrics.jsonl")
+    learner = [r for r in records if r["role"] == "learner"]
+    assert learner[-1].get("learner/steps_from/remote-1", 0) > 0, json.dumps(learner[-1])
+    actors = {r.get("instance") for r in records if r["role"] == "actor"}
+    assert "remote-1" in actors
+
+
+def test_an_actor_whose_link_is_cut_for_20s_reconnects_and_resumes_publishing(remote_run):
+    r = remote_run
+    assert r.run_code == 0, r.run_out
+    still_running = f"the remote actor was still running 60 s after the run ended: {r.remote_out[-3000:]}"
+    assert r.remote_code is not None, still_running
     # A cut link to one host must not hold up the rest of the run (issue 12: the learner once
     # stalled for the 60 s a BLOCK put waited on the dead link, and the local actor for good).
-    assert before is not None, "the learner published nothing from 15 s into the cut on: held up"
-    assert local_during >= local_before + 500, (local_before, local_during)
-    assert during == before, "steps arrived through a link that was down"
-    assert after >= during + 500, (before, during, after, remote_out[-2000:])
+    assert r.before is not None, "the learner published nothing from 15 s into the cut on: held up"
+    assert r.local_during >= r.local_before + 500, (r.local_before, r.local_during)
+    assert r.during == r.before, "steps arrived through a link that was down"
+    assert r.after >= r.during + 500, (r.before, r.during, r.after, r.remote_out[-2000:])

@@ -62,6 +62,7 @@ def test_a_resumed_learner_goes_on_from_the_old_checkpoint(old_run):
     assert shell.driver.core.env_steps == 1500 and shell.driver.core.updates == 1000
 
 
+@pytest.mark.processes
 def test_the_old_run_resumes_as_a_whole_and_exports(old_run, tmp_path):
     result = launch(fixture_config(), old_run, resume=True, timeout_s=120)
     assert result.finished and result.resumed

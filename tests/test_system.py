@@ -14,7 +14,7 @@ from zenpref.common.presets import resolve
 from zenpref.reward_service.label_store import LabelStore
 from zenpref.runtime.run.launcher import launch
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.processes]
 ZENPREF = str(Path(sys.executable).parent / "zenpref")
 
 

@@ -103,6 +103,7 @@ def test_a_serial_run_logs_every_record_to_an_offline_wandb_run_in_its_directory
     assert any(h.get("reward/version") == 1 and h["labels"] == 20 for h in history)  # the round at 400
 
 
+@pytest.mark.processes
 def test_a_distributed_run_logs_every_record_the_launcher_records(tmp_path, monkeypatch):
     for name, value in wandb_env(tmp_path).items():
         monkeypatch.setenv(name, value)  # offline from WANDB_MODE: WandbSettings.mode is None
