@@ -9,6 +9,7 @@ One run serves both tests. Skipped only where `ip netns` is refused.
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -53,14 +54,23 @@ def two_hosts():
 
 
 def zenpref_on(host: str, *args: str) -> subprocess.Popen:
-    """`zenpref ARGS` on one of the two hosts (inside its namespace), output captured."""
+    """`zenpref ARGS` on one of the two hosts (inside its namespace), output captured; in a
+    session of its own, so that `kill_all` takes its role processes with it."""
     return subprocess.Popen(
         ["ip", "netns", "exec", host, ZENPREF, *args],
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,
         env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        start_new_session=True,
     )
+
+
+def kill_all(proc: subprocess.Popen | None) -> None:
+    """A process still running, and every process it started (a run's roles would outlive it)."""
+    if proc is not None and proc.poll() is None:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
 
 
 @dataclass(frozen=True)
@@ -109,7 +119,11 @@ def remote_run(two_hosts, tmp_path_factory) -> RemoteRun:
         return steps_from("remote-1")
 
     try:
-        time.sleep(3)
+        # The remote actor asks the learner for the run's config and gives up after 30 s: start
+        # it once the learner is up (on a loaded machine the run's start-up alone can take that).
+        deadline = time.monotonic() + 120
+        while not learner_records() and time.monotonic() < deadline and run.poll() is None:
+            time.sleep(0.5)
         actor_cmd = ["actor", "--connect", endpoint, "--run", "netns-test", "--id", "remote-1"]
         remote = zenpref_on(ns_b, *actor_cmd)
         deadline = time.monotonic() + 120
@@ -145,8 +159,7 @@ def remote_run(two_hosts, tmp_path_factory) -> RemoteRun:
         remote_stop_s = time.monotonic() - ended
     finally:
         for proc in (run, remote):
-            if proc is not None and proc.poll() is None:
-                proc.kill()
+            kill_all(proc)
     print(
         f"\nFIGURES partition: remote steps before={before} during={during} after={after}; "
         f"local actor steps {local_before} -> {local_during} while cut; "
