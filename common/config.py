@@ -30,7 +30,9 @@ QueryScheme = Literal[
     "kcenter_entropy",
 ]
 OracleBackend = Literal["scripted", "human"]
-Precision = Literal["fp32", "bf16"]
+Precision = Literal["auto", "fp32", "bf16"]
+# What a core computes in: "auto" is resolved where a role builds its core (common/precision.py).
+CorePrecision = Literal["fp32", "bf16"]
 MetaWorldMode = Literal["bpref", "mt1"]
 RewardSource = Literal["model", "env"]
 
@@ -39,6 +41,7 @@ AD_VARIANTS: tuple[AdVariant, ...] = typing.get_args(AdVariant)
 QUERY_SCHEMES: tuple[QueryScheme, ...] = typing.get_args(QueryScheme)
 ORACLE_BACKENDS: tuple[OracleBackend, ...] = typing.get_args(OracleBackend)
 PRECISIONS: tuple[Precision, ...] = typing.get_args(Precision)
+CORE_PRECISIONS: tuple[CorePrecision, ...] = typing.get_args(CorePrecision)
 METAWORLD_MODES: tuple[MetaWorldMode, ...] = typing.get_args(MetaWorldMode)
 REWARD_SOURCES: tuple[RewardSource, ...] = typing.get_args(RewardSource)
 # Not a Literal: torch also takes an index (cuda:1), which a fixed set of strings cannot list.

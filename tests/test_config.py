@@ -107,7 +107,7 @@ def test_from_json_refuses_what_a_fresh_config_would_refuse():
         ExperimentConfig.from_json("[1, 2]")
     with pytest.raises(ConfigError, match=r"unknown key\(s\) segmnt in reward; known: .*segment"):
         ExperimentConfig.from_json(json.dumps(good | {"reward": good["reward"] | {"segmnt": 5}}))
-    with pytest.raises(ConfigError, match="actor.precision must be one of fp32, bf16, got 'fp16'"):
+    with pytest.raises(ConfigError, match="actor.precision must be one of auto, fp32, bf16, got 'fp16'"):
         ExperimentConfig.from_json(json.dumps(good | {"actor": good["actor"] | {"precision": "fp16"}}))
     # validate() runs too: a value of the right type that no run may use.
     with pytest.raises(ConfigError, match="reward.segment must be positive"):
@@ -118,9 +118,9 @@ def test_from_json_refuses_what_a_fresh_config_would_refuse():
     "override, message",
     [
         ("method=bogus", "method must be one of sac-gt, pebble, triplet, ad, ours, surf, rune, qpa, rime"),
-        ("learner.precision=fp16", "learner.precision must be one of fp32, bf16"),
-        ("reward.precision=fp16", "reward.precision must be one of fp32, bf16"),
-        ("actor.precision=fp16", "actor.precision must be one of fp32, bf16"),
+        ("learner.precision=fp16", "learner.precision must be one of auto, fp32, bf16"),
+        ("reward.precision=fp16", "reward.precision must be one of auto, fp32, bf16"),
+        ("actor.precision=fp16", "actor.precision must be one of auto, fp32, bf16"),
         ("oracle.backend=robot", "oracle.backend must be one of scripted, human"),
         ("reward.ad_variant=wide", "reward.ad_variant must be one of capped, paper"),
         ("reward.query_scheme=random", "reward.query_scheme must be one of uniform, disagreement"),
@@ -137,7 +137,7 @@ def test_every_choice_is_checked_against_its_one_definition(override, message):
 
 def test_choices_are_checked_on_configs_built_in_code():
     cfg = resolve("smoke", "ours", ["learner.device=cuda:1", "reward.device=cuda"])
-    with pytest.raises(ConfigError, match="learner.precision must be one of fp32, bf16"):
+    with pytest.raises(ConfigError, match="learner.precision must be one of auto, fp32, bf16"):
         validate(dataclasses.replace(cfg, learner=dataclasses.replace(cfg.learner, precision="fp16")))
 
 

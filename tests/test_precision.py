@@ -1,0 +1,165 @@
+"""`precision=auto` (common/precision.py): the choice by device, CPU flags and size, the probe's
+cache, and what the roles build and report. The CPU's flags, its name and the probe are faked:
+nothing here depends on this machine's hardware or speed, and nothing asserts a timing."""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+
+import pytest
+import torch
+
+from zenpref.common import precision
+from zenpref.common.precision import NetShape, ProbeCache, Timing, resolve_precision
+
+AMX = frozenset({"avx512f", "avx512_bf16", "amx_bf16", "amx_tile"})
+AVX512_BF16 = frozenset({"avx512f", "avx512_bf16"})
+NO_BF16 = frozenset({"avx2", "avx512f"})
+
+SMOKE_SAC = NetShape(64, 2, 128, train=True)  # where bf16 was measured slower with AMX
+QUADRUPED_SAC = NetShape(1024, 2, 1024, train=True)  # where it was measured faster
+PENDULUM_SAC = NetShape(256, 2, 256, train=True)  # between the two: not measured
+
+
+class FakeProbe:
+    """A probe that returns a set timing and counts its calls."""
+
+    def __init__(self, fp32_s: float = 2e-3, bf16_s: float = 1e-3) -> None:
+        self.timing, self.calls = Timing(fp32_s, bf16_s), 0
+
+    def __call__(self, shape: NetShape, in_dim: int) -> Timing:
+        self.calls += 1
+        return self.timing
+
+
+def never(*_args: object) -> int:
+    raise AssertionError("asked for, though the answer needs no probe")
+
+
+def choose(flags: frozenset[str], shape: NetShape, tmp_path: Path, probe: FakeProbe | None = None,
+           device: str = "cpu", requested: str = "auto", in_dim=lambda: 5) -> tuple[str, str]:  # fmt: skip
+    return resolve_precision(
+        requested,
+        device,
+        shape,
+        in_dim,
+        flags=lambda: flags,
+        cpu_model=lambda: "Fake CPU",
+        probe=probe or never,
+        cache=ProbeCache(tmp_path / "probe.json"),
+        cuda_bf16=never,
+    )
+
+
+def test_a_cpu_without_native_bf16_computes_in_fp32_at_every_size(tmp_path):
+    for shape in (SMOKE_SAC, PENDULUM_SAC, QUADRUPED_SAC, NetShape(1024, 2, 64, train=False)):
+        choice, reason = choose(NO_BF16, shape, tmp_path, in_dim=never)
+        assert choice == "fp32" and reason == "no AMX-BF16/AVX512-BF16 on this CPU"
+
+
+def test_amx_chooses_by_size_from_the_measured_sizes_and_probes_between_them(tmp_path):
+    assert choose(AMX, SMOKE_SAC, tmp_path, in_dim=never)[0] == "fp32"
+    assert choose(AMX, NetShape(32, 3, 64, train=True), tmp_path, in_dim=never)[0] == "fp32"  # smaller
+    choice, reason = choose(AMX, QUADRUPED_SAC, tmp_path, in_dim=never)
+    assert choice == "bf16" and "AMX-BF16" in reason and "measured faster" in reason
+    assert choose(AMX, NetShape(256, 3, 12_800, train=True), tmp_path, in_dim=never)[0] == "bf16"
+    # Actors infer: their own measurements, one env (fp32) and 64 (bf16) at 1024x2.
+    assert choose(AMX, NetShape(1024, 2, 1, train=False), tmp_path, in_dim=never)[0] == "fp32"
+    assert choose(AMX, NetShape(1024, 2, 64, train=False), tmp_path, in_dim=never)[0] == "bf16"
+    # Between the measured sizes the probe decides, whichever way it comes out.
+    faster_bf16, faster_fp32 = FakeProbe(2e-3, 1e-3), FakeProbe(1e-3, 2e-3)
+    choice, reason = choose(AMX, PENDULUM_SAC, tmp_path / "a", faster_bf16)
+    assert (choice, faster_bf16.calls) == ("bf16", 1) and reason.startswith("probed now")
+    assert choose(AMX, PENDULUM_SAC, tmp_path / "b", faster_fp32)[0] == "fp32"
+    assert choose(AMX, NetShape(1024, 2, 16, train=False), tmp_path / "c", faster_fp32)[0] == "fp32"
+
+
+def test_avx512_bf16_without_amx_keeps_the_fp32_side_and_probes_the_rest(tmp_path):
+    """Without AMX bf16 gains less than with it: where it lost with AMX it loses here; where it
+    won with AMX nothing was measured, so a probe decides."""
+    assert choose(AVX512_BF16, SMOKE_SAC, tmp_path, in_dim=never)[0] == "fp32"
+    probe = FakeProbe(1e-3, 2e-3)
+    assert choose(AVX512_BF16, QUADRUPED_SAC, tmp_path, probe)[0] == "fp32" and probe.calls == 1
+
+
+def test_cuda_is_bf16_where_the_gpu_has_it(tmp_path):
+    for device in ("cuda", "cuda:1"):
+        choice, reason = resolve_precision(
+            "auto", device, SMOKE_SAC, never, flags=never, cuda_bf16=lambda _dev: True
+        )
+        assert (choice, reason) == ("bf16", "a CUDA device")
+    old_gpu = resolve_precision("auto", "cuda", QUADRUPED_SAC, never, flags=never, cuda_bf16=lambda _d: False)
+    assert old_gpu[0] == "fp32"
+
+
+def test_an_explicit_precision_is_kept_whatever_the_hardware(tmp_path):
+    for requested in ("fp32", "bf16"):
+        for flags in (NO_BF16, AVX512_BF16, AMX):
+            for shape in (SMOKE_SAC, PENDULUM_SAC, QUADRUPED_SAC):
+                assert choose(flags, shape, tmp_path, requested=requested, in_dim=never)[0] == requested
+        assert choose(NO_BF16, SMOKE_SAC, tmp_path, device="cuda", requested=requested)[0] == requested
+
+
+def test_a_value_that_is_no_precision_is_refused():
+    with pytest.raises(ValueError, match="'fp16' is not one of auto, fp32, bf16"):
+        resolve_precision("fp16", "cpu", SMOKE_SAC, never, flags=never)
+    with pytest.raises(ValueError, match="resolve 'auto' where the core is built"):
+        precision.require_resolved("auto")
+
+
+def test_a_second_role_on_the_same_cpu_takes_the_cached_answer(tmp_path):
+    probe = FakeProbe(2e-3, 1e-3)
+    first = choose(AMX, PENDULUM_SAC, tmp_path, probe)
+    again, reason = choose(AMX, PENDULUM_SAC, tmp_path, probe)  # a fresh cache object: a restarted role
+    assert first[0] == again == "bf16" and probe.calls == 1 and "probed before" in reason
+    stored = json.loads((tmp_path / "probe.json").read_text())["probes"]
+    (key,) = stored
+    assert key.startswith("Fake CPU|train|in5|w256|d2|b256|") and stored[key]["faster"] == "bf16"
+    # Another shape, or another CPU, is another question.
+    assert choose(AMX, NetShape(256, 3, 256, train=True), tmp_path, probe)[0] == "bf16" and probe.calls == 2
+    other_cpu = resolve_precision("auto", "cpu", PENDULUM_SAC, lambda: 5, flags=lambda: AMX,
+                                  cpu_model=lambda: "Other CPU", probe=probe,
+                                  cache=ProbeCache(tmp_path / "probe.json"))  # fmt: skip
+    assert other_cpu[0] == "bf16" and probe.calls == 3
+
+
+def test_an_unreadable_cache_is_probed_again_and_rewritten(tmp_path):
+    (tmp_path / "probe.json").write_text("{not json")
+    probe = FakeProbe(1e-3, 2e-3)
+    assert choose(AMX, PENDULUM_SAC, tmp_path, probe)[0] == "fp32" and probe.calls == 1
+    assert json.loads((tmp_path / "probe.json").read_text())["format"] == precision.CACHE_FORMAT
+
+
+def test_an_unwritable_cache_still_answers_within_the_process(tmp_path, caplog):
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    cache, probe = ProbeCache(blocker / "sub" / "probe.json"), FakeProbe()
+    ask = lambda: resolve_precision("auto", "cpu", PENDULUM_SAC, lambda: 5, flags=lambda: AMX,  # noqa: E731
+                                    cpu_model=lambda: "Fake CPU", probe=probe, cache=cache)  # fmt: skip
+    with caplog.at_level(logging.WARNING, logger="zenpref.precision"):
+        assert ask()[0] == ask()[0] == "bf16"
+    assert probe.calls == 1 and "cannot" in caplog.text
+
+
+def test_the_flags_are_read_from_cpuinfo(tmp_path, monkeypatch):
+    info = tmp_path / "cpuinfo"
+    info.write_text(
+        "processor\t: 0\nmodel name\t: Fake Xeon\nflags\t\t: fpu avx512f amx_bf16 avx512_bf16\n\n"
+        "processor\t: 1\nmodel name\t: Fake Xeon\nflags\t\t: fpu avx512f amx_bf16 avx512_bf16\n"
+    )
+    monkeypatch.setattr(precision, "CPUINFO", info)
+    assert precision.read_cpu_flags() == {"fpu", "avx512f", "amx_bf16", "avx512_bf16"}
+    assert precision.read_cpu_model() == "Fake Xeon"
+    monkeypatch.setattr(precision, "CPUINFO", tmp_path / "absent")
+    assert precision.read_cpu_flags() == frozenset()
+
+
+@pytest.mark.parametrize("train", [True, False])
+def test_the_real_probe_times_both_precisions_and_leaves_the_seeded_state_alone(train):
+    torch.manual_seed(7)
+    state = torch.get_rng_state()
+    timing = precision.probe_speed(NetShape(8, 2, 4, train=train), in_dim=3, budget_s=0.01)
+    assert timing.fp32_s > 0 and timing.bf16_s > 0 and timing.faster in ("fp32", "bf16")
+    assert torch.equal(torch.get_rng_state(), state)
