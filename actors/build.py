@@ -1,14 +1,17 @@
-"""An actor's core from the run's config: its seed, sizes and evaluation environment."""
+"""An actor's core from the run's config: its seed, sizes, precision and evaluation environment."""
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import numpy as np
 
 from zenpref.actors import video
 from zenpref.actors.core import ActorCore
-from zenpref.common.config import ExperimentConfig
+from zenpref.common.config import CorePrecision, ExperimentConfig
+from zenpref.common.envs import probe_spec
+from zenpref.common.precision import NetShape, resolve_for_role
 from zenpref.common.seeds import actor_seed
 
 
@@ -16,6 +19,18 @@ def eval_env_seed(cfg: ExperimentConfig, actor_id: str = "actor-0") -> int:
     """The seed of an actor's evaluation environment, drawn as ActorCore draws it (after its
     `envs` training environments), so that `zenpref play` replays the run's evaluation episodes."""
     return int(np.random.SeedSequence(actor_seed(cfg.seed, actor_id)).generate_state(cfg.actor.envs + 2)[-2])
+
+
+def actor_precision(cfg: ExperimentConfig) -> CorePrecision:
+    """actor.precision resolved: "auto" by the CPU (actors act on it) and the policy's size at one
+    batched call for all `envs` environments, the call most of an actor's inference is."""
+    sac = cfg.learner.sac
+    shape = NetShape(sac.hidden, sac.depth, cfg.actor.envs, train=False)
+
+    def obs_dim() -> int:  # the policy's input width, asked for only by a probe: a throwaway env
+        return probe_spec(cfg.env.task, cfg.env.metaworld_mode).obs_dim
+
+    return resolve_for_role("actor", cfg.actor.precision, "cpu", shape, obs_dim)
 
 
 def actor_core(
@@ -27,7 +42,7 @@ def actor_core(
     return ActorCore(
         actor_id,
         cfg.env,
-        cfg.actor,
+        dataclasses.replace(cfg.actor, precision=actor_precision(cfg)),
         cfg.learner.sac,
         actor_seed(cfg.seed, actor_id),
         incarnation=time.time_ns() if incarnation is None else incarnation,

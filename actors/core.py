@@ -17,6 +17,7 @@ import torch
 from zenpref.common.config import ActorConfig, EnvConfig, SACConfig
 from zenpref.common.envs import Env, make_env
 from zenpref.common.policy import SquashedGaussianActor
+from zenpref.common.precision import require_resolved
 from zenpref.common.types import EvalResult, Experience, TrajectoryChunk
 from zenpref.common.weights import load_arrays
 
@@ -85,7 +86,7 @@ class ActorCore:
             (policy_cfg.log_std_min, policy_cfg.log_std_max),
         )
         self.policy.requires_grad_(False)
-        self.dtype = torch.bfloat16 if cfg.precision == "bf16" else torch.float32
+        self.dtype = torch.bfloat16 if require_resolved(cfg.precision) == "bf16" else torch.float32
         self.policy.to(self.dtype)
         self.policy_version = 0
         self.record_physics = record_physics

@@ -10,6 +10,7 @@ import time
 import numpy as np
 import torch
 
+from zenpref.actors.build import actor_precision
 from zenpref.actors.core import ActorCore
 from zenpref.bench.common import machine
 from zenpref.common import wire
@@ -77,6 +78,8 @@ def compare(cfg: ExperimentConfig, envs: int, steps: int, repeats: int) -> dict:
     from zenpref.common.zenoh_config import zenoh_config
 
     cfg = dataclasses.replace(cfg, actor=dataclasses.replace(cfg.actor, envs=envs))
+    # "auto" chosen as an actor of this size would choose it (`zenpref bench actor` passes fp32 or bf16).
+    cfg = dataclasses.replace(cfg, actor=dataclasses.replace(cfg.actor, precision=actor_precision(cfg)))
     core = ActorCore("bench", cfg.env, cfg.actor, cfg.learner.sac, seed=0)
     sac = cfg.learner.sac
     core.set_policy(

@@ -40,7 +40,8 @@ def measure(
     threads: int = 2,
 ) -> list[dict]:
     torch.set_num_threads(threads)
-    cfg = resolve(preset, "ours").reward
+    # fp32 as its documented figures were measured: it compares losses, not precisions.
+    cfg = dataclasses.replace(resolve(preset, "ours").reward, precision="fp32")
     bank, truth = collect(resolve(preset, "ours").env.task, episodes, seed)
     rng = np.random.default_rng(seed)
     sa0, sa1, y = labelled_pairs(bank, truth, labels, cfg.segment, rng)

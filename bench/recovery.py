@@ -92,7 +92,10 @@ def variant_config(base: RewardConfig, variant: str, ad_reading: str = "capped")
     weights = {"pebble": (0.0, 0.0), "triplet": (base.triplet_weight, 0.0), "ad": (0.0, base.ad_weight)}
     weights |= {"ours": (base.triplet_weight, base.ad_weight), "surf": (0.0, 0.0)}
     triplet, ad = weights[variant]
-    cfg = dataclasses.replace(base, triplet_weight=triplet, ad_weight=ad, surf=variant == "surf")
+    # fp32 as its documented figures were measured: it compares losses, not precisions.
+    cfg = dataclasses.replace(
+        base, triplet_weight=triplet, ad_weight=ad, surf=variant == "surf", precision="fp32"
+    )
     return dataclasses.replace(cfg, **AD_READINGS[ad_reading])
 
 

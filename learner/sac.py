@@ -9,9 +9,10 @@ import math
 import torch
 from torch import nn
 
-from zenpref.common.config import PRECISIONS, Precision, SACConfig
+from zenpref.common.config import CORE_PRECISIONS, CorePrecision, SACConfig
 from zenpref.common.nets import EnsembleMLP, orthogonal_init
 from zenpref.common.policy import SquashedGaussianActor
+from zenpref.common.precision import require_resolved
 from zenpref.learner.replay import TransitionBatch
 
 
@@ -27,13 +28,13 @@ def adam(params: list[torch.Tensor] | object, lr: float) -> torch.optim.Adam:
     return torch.optim.Adam(params, lr=lr, fused=True)
 
 
-def precision_context(precision: Precision, device: torch.device) -> contextlib.AbstractContextManager:
+def precision_context(precision: CorePrecision, device: torch.device) -> contextlib.AbstractContextManager:
     """Mixed precision for the network passes: bf16 matmuls (AMX on CPU), fp32 weights and
     optimiser state, fp32 losses. fp32 changes nothing."""
     if precision == "bf16":
         return torch.autocast(device.type, dtype=torch.bfloat16)
     if precision != "fp32":  # benches build agents without a validated config
-        raise ValueError(f"precision {precision!r} not in {PRECISIONS}")
+        raise ValueError(f"precision {precision!r} not in {CORE_PRECISIONS}")
     return contextlib.nullcontext()
 
 
@@ -46,9 +47,9 @@ class SACAgent:
         act_dim: int,
         cfg: SACConfig,
         device: torch.device,
-        precision: Precision = "fp32",
+        precision: CorePrecision = "fp32",
     ) -> None:
-        self.cfg, self.device, self.precision = cfg, device, precision
+        self.cfg, self.device, self.precision = cfg, device, require_resolved(precision)
         self.obs_dim, self.act_dim = obs_dim, act_dim
         self.actor = SquashedGaussianActor(
             obs_dim, act_dim, cfg.hidden, cfg.depth, (cfg.log_std_min, cfg.log_std_max)

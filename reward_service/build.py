@@ -1,20 +1,39 @@
-"""The reward service's core from the run's config: its seed, label store and starting model."""
+"""The reward service's core from the run's config: its seed, precision, label store and
+starting model."""
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 from zenpref.common import initial
-from zenpref.common.config import ExperimentConfig
+from zenpref.common.config import CorePrecision, ExperimentConfig, RewardConfig
 from zenpref.common.envs import EnvSpec
+from zenpref.common.precision import NetShape, resolve_for_role
 from zenpref.common.seeds import REWARD_SEED
 from zenpref.reward_service.core import RewardCore
 from zenpref.reward_service.label_store import LabelStore
 
 
+def step_rows(cfg: RewardConfig) -> int:
+    """Rows of one training step's ensemble pass, per member (reward_service/training.py): both
+    segments of each pair, a triplet anchor per pair, the two states of each action-distance pair."""
+    segments = 3 if cfg.triplet_weight > 0 else 2
+    return cfg.batch_pairs * cfg.segment * segments + (2 * cfg.ad_batch if cfg.ad_weight > 0 else 0)
+
+
+def reward_precision(cfg: RewardConfig, in_dim: int) -> CorePrecision:
+    """reward.precision resolved: "auto" by the device and a training step's size (`in_dim`: the
+    ensemble's input, obs and action side by side)."""
+    shape = NetShape(cfg.hidden, cfg.depth, step_rows(cfg), train=True)
+    return resolve_for_role("reward", cfg.precision, cfg.device, shape, lambda: in_dim)
+
+
 def reward_core(cfg: ExperimentConfig, spec: EnvSpec, run_dir: str | Path) -> RewardCore:
     store = LabelStore(Path(run_dir) / "labels.sqlite")
-    core = RewardCore(spec, cfg.reward, cfg.schedule, store, seed=cfg.seed + REWARD_SEED)
+    precision = reward_precision(cfg.reward, spec.obs_dim + spec.act_dim)
+    reward_cfg = dataclasses.replace(cfg.reward, precision=precision)
+    core = RewardCore(spec, reward_cfg, cfg.schedule, store, seed=cfg.seed + REWARD_SEED)
     if cfg.reward.init:
         initial.reward_into(core.model, cfg.reward.init, spec)
     return core

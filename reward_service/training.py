@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 from zenpref.common.config import RewardConfig
+from zenpref.common.precision import require_resolved
 from zenpref.common.reward_model import RewardEnsemble
 from zenpref.reward_service import qpa, rime
 from zenpref.reward_service.bank import TrajectoryBank
@@ -79,6 +80,7 @@ def labelled_state_pairs(
 class RewardTrainer:
     def __init__(self, model: RewardEnsemble, cfg: RewardConfig, rng: np.random.Generator) -> None:
         self.model, self.cfg, self.rng = model, cfg, rng
+        require_resolved(cfg.precision)  # before any step trains in it
         self.device = next(model.parameters()).device
         self.opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, fused=True)
         self.members = model.members

@@ -10,6 +10,7 @@ holds the episodes, which a resumed run (`zenpref run --resume`) starts from.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import shutil
 import sqlite3
@@ -308,7 +309,10 @@ def _write_reward_checkpoint(run_dir: Path, cfg: ExperimentConfig, data: Prefere
     from zenpref.reward_service.core import RewardCore
 
     store = LabelStore(run_dir / "labels.sqlite")
-    core = RewardCore(file_spec(data), cfg.reward, cfg.schedule, store, seed=cfg.seed + REWARD_SEED)
+    # Nothing trains here, so no precision is chosen (nor a probe run): the checkpoint holds none,
+    # and the resumed reward service resolves reward.precision itself.
+    untrained = dataclasses.replace(cfg.reward, precision="fp32")
+    core = RewardCore(file_spec(data), untrained, cfg.schedule, store, seed=cfg.seed + REWARD_SEED)
     try:
         if data.episodes is not None:
             for episode_id, sa in episode_arrays(data.episodes):

@@ -22,6 +22,7 @@ from zenpref.common.recovery import preference_agreement
 from zenpref.common.reward_model import RewardEnsemble
 from zenpref.common.types import SegmentRef
 from zenpref.reward_service.bank import Episode, TrajectoryBank
+from zenpref.reward_service.build import reward_precision
 from zenpref.reward_service.pairs import PairSet
 from zenpref.reward_service.training import RewardTrainer
 from zenpref.runtime.artefacts.label_file import PreferenceData, episode_arrays
@@ -136,8 +137,12 @@ def fit(data: PreferenceData, method: str | None = None, heldout: float = 0.2, s
     if not len(fitted):
         raise FitError("the file holds no labelled training pair to fit on")
     bank = _bank(data, cfg)
+    obs_dim, act_dim = int(data.attrs["obs_dim"]), int(data.attrs["act_dim"])
+    # The run's reward.precision ("auto" in a recent run's config), resolved here as a reward
+    # service would resolve it on this machine.
+    cfg = dataclasses.replace(cfg, precision=reward_precision(cfg, obs_dim + act_dim))
     torch.manual_seed(seed)
-    model = RewardEnsemble.from_config(int(data.attrs["obs_dim"]), int(data.attrs["act_dim"]), cfg)
+    model = RewardEnsemble.from_config(obs_dim, act_dim, cfg)
     result = FitResult(method, len(fitted), len(split), np.nan, 0, np.nan, np.nan, 0, 0, 0, len(bank), 0.0)
     _train_rounds(result, RewardTrainer(model, cfg, np.random.default_rng([seed, 1])), data, fitted, bank)
     result.split_accuracy = _agreement(model, data, split, cfg)
