@@ -85,8 +85,9 @@ class ActorConfig:
     """Transitions per published trajectory chunk (an episode end also closes a chunk)."""
     max_policy_lag: int = 0
     """Wait for newer weights when this many policy versions behind the learner (0: never)."""
-    precision: Precision = "fp32"
-    """Policy inference in fp32, or bf16 (AMX on CPU: about half the time for 16 envs)."""
+    precision: Precision = "auto"
+    """Policy inference in fp32 or bf16 (bf16 weights); auto: chosen by the CPU and the policy's
+    size at start-up, logged and reported as actor/precision_bf16 (docs/performance.md)."""
 
 
 @dataclass(frozen=True)
@@ -150,8 +151,10 @@ class LearnerConfig:
     """Pre-training reward (x - mean) / (3 std) clipped to [-1, 1] (RIME) instead of x / std."""
     device: str = "cpu"
     """cpu or cuda (cuda:N: one GPU of several)."""
-    precision: Precision = "fp32"
-    """fp32, or bf16: mixed precision (bf16 matmuls, fp32 weights, optimiser state and losses)."""
+    precision: Precision = "auto"
+    """fp32, or bf16: mixed precision (bf16 matmuls, fp32 weights, optimiser state and losses);
+    auto: bf16 on CUDA, else chosen by the CPU and the networks' size at start-up, logged and
+    reported as learner/precision_bf16 (docs/performance.md)."""
     init: str = ""
     """An exported model directory (`zenpref export`): the SAC actor starts from its policy (the
     critic is fresh); "" = freshly initialised. Read where the learner runs."""
@@ -265,8 +268,9 @@ class RewardConfig:
     warm_start_knn_k: int = 5
     device: str = "cpu"
     """cpu or cuda (cuda:N: one GPU of several)."""
-    precision: Precision = "fp32"
-    """fp32, or bf16: mixed precision for the ensemble's passes (fp32 weights and losses)."""
+    precision: Precision = "auto"
+    """fp32, or bf16: mixed precision for the ensemble's passes (fp32 weights and losses); auto:
+    as learner.precision, reported as reward/precision_bf16."""
     init: str = ""
     """An exported model directory (`zenpref export`): the ensemble starts from its reward model
     and trains on from there; "" = freshly initialised. Read where the reward service runs."""

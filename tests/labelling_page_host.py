@@ -42,8 +42,8 @@ def main() -> None:
     count = int(sys.argv[3]) if len(sys.argv) > 3 else 4
     env = EnvConfig(task=TASK)
     cfg = OracleConfig(backend="human", clip_width=160, clip_height=120, clip_stride=2)
-    actor = ActorCore("a", env, ActorConfig(chunk_steps=100), SACConfig(hidden=16, depth=1), seed=0,
-                      record_physics=True)  # fmt: skip
+    actor_cfg = ActorConfig(chunk_steps=100, precision="fp32")
+    actor = ActorCore("a", env, actor_cfg, SACConfig(hidden=16, depth=1), seed=0, record_physics=True)
     journal = VoteJournal(run_dir / "votes.sqlite")
     backend = HumanBackend(cfg, actor.spec.max_episode_steps, seed=0, journal=journal)
     episodes: list[str] = []

@@ -13,7 +13,7 @@ def actor(envs=2, chunk_steps=64):
     return ActorCore(
         "act",
         EnvConfig(task="gym:Pendulum-v1"),
-        ActorConfig(envs=envs, chunk_steps=chunk_steps),
+        ActorConfig(envs=envs, chunk_steps=chunk_steps, precision="fp32"),
         SAC,
         seed=0,
     )

@@ -145,3 +145,15 @@ def test_a_negative_teacher_delay_is_refused():
     with pytest.raises(ConfigError, match="answer_delay_s must be >= 0"):
         resolve("smoke", "ours", ["oracle.answer_delay_s=-1"])
     assert resolve("smoke", "ours", ["oracle.answer_delay_s=2"]).oracle.answer_delay_s == 2.0
+
+
+def test_precision_is_auto_unless_set_and_an_explicit_one_is_kept():
+    """"auto" is resolved where each role builds its core (common/precision.py), so the config
+    keeps what was asked for; every preset leaves it to the hardware."""
+    for preset in PRESETS:
+        cfg = resolve(preset, "ours")
+        assert (cfg.learner.precision, cfg.reward.precision, cfg.actor.precision) == ("auto",) * 3, preset
+    sets = ["learner.precision=bf16", "reward.precision=fp32", "actor.precision=auto"]
+    cfg = resolve("smoke", "ours", sets)
+    assert (cfg.learner.precision, cfg.reward.precision, cfg.actor.precision) == ("bf16", "fp32", "auto")
+    assert ExperimentConfig.from_json(cfg.to_json()) == cfg

@@ -13,6 +13,7 @@ SPEC = EnvSpec("t", 3, 2, 60, False)
 CFG = RewardConfig(
     members=2, hidden=16, depth=2, segment=10, queries_per_round=8, max_feedback=16, heldout_pairs=12,
     max_epochs=2, batch_pairs=8, ad_batch=8, ad_max_gap=5, ad_gap_scale=5.0,
+    precision="fp32",
 )  # fmt: skip
 SCHEDULE = ScheduleConfig(seed_steps=0, unsup_steps=60, total_env_steps=100_000)
 

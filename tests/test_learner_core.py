@@ -21,6 +21,7 @@ def learner(source="model", **kw):
         replay_capacity=500,
         reset_updates=5,
         reward_source=source,
+        precision="fp32",
         **kw,
     )
     return LearnerCore(SPEC, cfg, SCHEDULE, REWARD, seed=0)

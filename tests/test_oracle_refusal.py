@@ -21,6 +21,7 @@ SPEC = EnvSpec("t", 3, 2, 60, False)
 CFG = RewardConfig(
     members=2, hidden=16, depth=2, segment=10, queries_per_round=4, max_feedback=8, heldout_pairs=0,
     max_epochs=1, batch_pairs=8, ad_batch=8, ad_max_gap=5, ad_gap_scale=5.0,
+    precision="fp32",
 )  # fmt: skip
 
 

@@ -43,7 +43,8 @@ def test_the_query_window_is_the_newest_episodes_of_the_bank():
 def test_every_round_of_a_qpa_reward_service_asks_about_the_newest_episodes(tmp_path):
     spec = EnvSpec("t", 3, 2, 20, False)
     cfg = RewardConfig(members=1, hidden=8, depth=2, segment=5, queries_per_round=30, max_feedback=60,
-                       heldout_pairs=0, query_scheme="uniform", query_recent_episodes=3)  # fmt: skip
+                       heldout_pairs=0, query_scheme="uniform", query_recent_episodes=3,
+                       precision="fp32")  # fmt: skip
     schedule = ScheduleConfig(seed_steps=0, unsup_steps=100, total_env_steps=10_000)
     core = RewardCore(spec, cfg, schedule, LabelStore(tmp_path / "labels.sqlite"), seed=0)
     for e in range(8):
@@ -80,7 +81,7 @@ def test_the_hybrid_batch_is_half_uniform_half_the_newest_rows_across_the_wrap()
 def test_the_learner_mixes_only_on_the_learned_reward_and_until_the_budget_is_spent(monkeypatch):
     spec = EnvSpec("test", 3, 2, 7, False)
     cfg = LearnerConfig(sac=SACConfig(hidden=16, depth=2, batch_size=8), replay_capacity=200,
-                        reset_updates=3, hybrid_share=0.5, hybrid_episodes=2)  # fmt: skip
+                        reset_updates=3, hybrid_share=0.5, hybrid_episodes=2, precision="fp32")  # fmt: skip
     reward = RewardConfig(members=1, hidden=8, depth=2)
     schedule = ScheduleConfig(total_env_steps=1000, seed_steps=5, unsup_steps=5)
     core = LearnerCore(spec, cfg, schedule, reward, seed=0)
@@ -117,14 +118,14 @@ def test_crops_keep_one_length_per_copy_in_qpa_range_at_independent_starts():
 def test_the_cropped_ce_term_on_hand_computed_rewards():
     # Segments of 4 steps cropped to 2: a segment of ones sums to 2 wherever the crop falls.
     cfg = RewardConfig(members=1, hidden=8, depth=2, segment=4, crop_copies=3, crop_shorter_min=2,
-                       crop_shorter_max=2)  # fmt: skip
+                       crop_shorter_max=2, precision="fp32")  # fmt: skip
     trainer = RewardTrainer(RewardEnsemble.from_config(3, 2, cfg), cfg, np.random.default_rng(0))
     r0, r1 = torch.ones(1, 5, 4), torch.zeros(1, 5, 4)
     # Label 1 (second preferred) against sums 2 vs 0: -log sigmoid(0 - 2) = log(1 + e^2).
     assert float(trainer._preference(r0, r1, torch.ones(1, 5))) == pytest.approx(math.log1p(math.e**2))
     # The uncropped term sums all four steps: log(1 + e^4).
     plain = RewardTrainer(RewardEnsemble.from_config(3, 2, RewardConfig(members=1, hidden=8, depth=2)),
-                          RewardConfig(), np.random.default_rng(0))  # fmt: skip
+                          RewardConfig(precision="fp32"), np.random.default_rng(0))  # fmt: skip
     assert float(plain._preference(r0, r1, torch.ones(1, 5))) == pytest.approx(math.log1p(math.e**4))
 
 
@@ -160,7 +161,7 @@ def test_the_stop_is_on_the_cumulative_accuracy_not_the_last_batchs():
 
 def qpa_trainer(**fields) -> RewardTrainer:
     cfg = RewardConfig(members=1, hidden=8, depth=2, segment=4, triplet_weight=0.0, ad_weight=0.0,
-                       **fields)  # fmt: skip
+                       **fields, precision="fp32")  # fmt: skip
     return RewardTrainer(RewardEnsemble.from_config(3, 2, cfg), cfg, np.random.default_rng(0))
 
 

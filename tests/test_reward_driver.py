@@ -22,6 +22,7 @@ SPEC = EnvSpec("t", 3, 2, 60, False)
 CFG = RewardConfig(
     members=2, hidden=16, depth=2, segment=10, queries_per_round=4, max_feedback=8, heldout_pairs=0,
     max_epochs=1, batch_pairs=8, ad_batch=8, partial_train_labels=2, partial_train_s=30.0,
+    precision="fp32",
 )  # fmt: skip
 SCHEDULE = ScheduleConfig(seed_steps=0, unsup_steps=60, total_env_steps=10_000)
 

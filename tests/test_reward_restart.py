@@ -16,6 +16,7 @@ SPEC = EnvSpec("t", 3, 2, 60, False)
 CFG = RewardConfig(
     members=2, hidden=16, depth=2, segment=10, queries_per_round=6, max_feedback=15, heldout_pairs=0,
     max_epochs=2, batch_pairs=8, ad_batch=8, ad_max_gap=5, ad_gap_scale=5.0, num_interact=100,
+    precision="fp32",
 )  # fmt: skip
 SCHEDULE = ScheduleConfig(seed_steps=0, unsup_steps=60, total_env_steps=10_000)
 

@@ -52,6 +52,7 @@ CFG = RewardConfig(
     ad_recent_episodes=5,
     ad_batch=64,
     lr=1e-3,
+    precision="fp32",
 )
 
 
@@ -146,7 +147,7 @@ def test_the_paper_action_distance_targets_are_gaps_over_the_trajectory_length()
     rng = np.random.default_rng(0)
     bank, pairs = bank_and_pairs(40, rng)
     cfg = RewardConfig(members=2, hidden=8, depth=2, segment=H, ad_batch=400, ad_variant="paper",
-                       ad_labelled_share=0.25, ad_recent_episodes=3)  # fmt: skip
+                       ad_labelled_share=0.25, ad_recent_episodes=3, precision="fp32")  # fmt: skip
     trainer = RewardTrainer(RewardEnsemble.from_config(OBS, ACT, cfg), cfg, rng)
     sa_i, sa_j, target = trainer._action_distance_pairs(pairs, bank)
     assert sa_i.shape == (400, OBS + ACT) and target.shape == (400,)
@@ -165,7 +166,7 @@ def test_the_capped_action_distance_keeps_todays_targets():
     rng = np.random.default_rng(0)
     bank, pairs = bank_and_pairs(10, rng)
     cfg = RewardConfig(members=2, hidden=8, depth=2, segment=H, ad_batch=500, ad_variant="capped",
-                       ad_labelled_share=0.0, ad_max_gap=7, ad_gap_scale=7.0)  # fmt: skip
+                       ad_labelled_share=0.0, ad_max_gap=7, ad_gap_scale=7.0, precision="fp32")  # fmt: skip
     trainer = RewardTrainer(RewardEnsemble.from_config(OBS, ACT, cfg), cfg, rng)
     _, _, target = trainer._action_distance_pairs(pairs, bank)
     assert target.min() >= 1 / 7 - 1e-6 and target.max() == pytest.approx(1.0)

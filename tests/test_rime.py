@@ -83,7 +83,7 @@ def test_flips_turn_labels_over_and_keep_equal_ones():
 
 
 def test_an_epoch_trains_on_the_trusted_and_flipped_labels_without_changing_the_stored_ones(monkeypatch):
-    cfg = RewardConfig(members=2, hidden=8, depth=2, segment=4, rime=True)
+    cfg = RewardConfig(members=2, hidden=8, depth=2, segment=4, rime=True, precision="fp32")
     trainer = training.RewardTrainer(RewardEnsemble.from_config(3, 2, cfg), cfg, np.random.default_rng(0))
     pairs = PairSet(4, 5)
     label = np.array([1.0, 0.0, 1.0, 0.0, 1.0], np.float32)
@@ -106,7 +106,7 @@ def test_the_learning_rate_warms_up_linearly_from_zero_over_rimes_epochs():
     assert rime.warmup_epochs(5.0, 1000, 100) == 50  # DMC: int(1/3 * 1000/100 * 15 + 0.5)
     assert rime.warmup_epochs(5 / 3, 10_000, 50) == 333  # sweep-into: int(1/3 * 10000/50 * 5 + 0.5)
     cfg = RewardConfig(members=1, hidden=8, depth=2, segment=4, lr=1e-3, lr_warmup_per_round=5.0,
-                       max_feedback=200, queries_per_round=20)  # fmt: skip
+                       max_feedback=200, queries_per_round=20, precision="fp32")  # fmt: skip
     trainer = training.RewardTrainer(RewardEnsemble.from_config(3, 2, cfg), cfg, np.random.default_rng(0))
     assert trainer.warmup == 50
     trainer.epochs_trained = 10
@@ -130,7 +130,7 @@ def test_the_warm_start_fits_the_members_to_the_state_entropy_and_the_first_roun
     spec = EnvSpec("t", 3, 2, 20, False)
     cfg = RewardConfig(members=2, hidden=16, depth=2, segment=5, queries_per_round=4, max_feedback=8,
                        heldout_pairs=0, warm_start_updates_per_step=5, warm_start_batch=32,
-                       warm_start_knn_k=3, lr=3e-3)  # fmt: skip
+                       warm_start_knn_k=3, lr=3e-3, precision="fp32")  # fmt: skip
     schedule = ScheduleConfig(seed_steps=20, unsup_steps=40, total_env_steps=10_000)
     core = RewardCore(spec, cfg, schedule, LabelStore(tmp_path / "labels.sqlite"), seed=0)
     for e in range(3):
@@ -148,7 +148,8 @@ def test_the_warm_start_fits_the_members_to_the_state_entropy_and_the_first_roun
 
 def test_the_bank_too_small_for_the_knn_defers_the_warm_start(tmp_path):
     spec = EnvSpec("t", 3, 2, 20, False)
-    cfg = RewardConfig(members=1, hidden=8, depth=2, segment=5, warm_start_updates_per_step=5)
+    cfg = RewardConfig(members=1, hidden=8, depth=2, segment=5, warm_start_updates_per_step=5,
+                       precision="fp32")  # fmt: skip
     schedule = ScheduleConfig(seed_steps=0, unsup_steps=40)
     core = RewardCore(spec, cfg, schedule, LabelStore(tmp_path / "labels.sqlite"), seed=0)
     assert core.warm_up(40, limit=50) == 0 and core.warm_start_owed(40) == 195
@@ -161,7 +162,7 @@ def test_the_pre_training_reward_is_centred_and_clipped_and_the_critic_is_kept()
     schedule = ScheduleConfig(total_env_steps=1000, seed_steps=5, unsup_steps=5)
     for reset in (True, False):
         cfg = LearnerConfig(sac=SACConfig(hidden=16, depth=2, batch_size=8), replay_capacity=100,
-                            reset_updates=0, critic_reset=reset)  # fmt: skip
+                            reset_updates=0, critic_reset=reset, precision="fp32")  # fmt: skip
         core = LearnerCore(spec, cfg, schedule, reward, seed=0)
         core.observe(experience(length=20))
         before = [p.clone() for p in core.agent.critic.parameters()]
@@ -255,10 +256,11 @@ def test_the_reference_moments_are_an_option_of_both_roles_off_by_default(tmp_pa
     assert not resolve("quadruped-walk", "rime").reward.bpref_entropy_moments
     spec = EnvSpec("t", 3, 2, 20, False)
     schedule = ScheduleConfig(seed_steps=20, unsup_steps=40, total_env_steps=10_000)
-    learner = LearnerConfig(sac=SACConfig(hidden=16, depth=2, batch_size=8), replay_capacity=100)
+    learner = LearnerConfig(sac=SACConfig(hidden=16, depth=2, batch_size=8), replay_capacity=100,
+                            precision="fp32")  # fmt: skip
     for reference in (False, True):
         cfg = RewardConfig(members=1, hidden=8, depth=2, segment=5, warm_start_updates_per_step=5,
-                           bpref_entropy_moments=reference)  # fmt: skip
+                           bpref_entropy_moments=reference, precision="fp32")  # fmt: skip
         kind = ReferenceRunningMeanStd if reference else RunningMeanStd
         core = RewardCore(spec, cfg, schedule, LabelStore(tmp_path / f"{reference}.sqlite"), seed=0)
         assert type(core.warm_start.stats) is kind

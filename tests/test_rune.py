@@ -38,7 +38,7 @@ def test_the_bonus_is_the_population_std_across_members():
 
 def learner(beta0: float) -> learner_core.LearnerCore:
     sac = SACConfig(hidden=16, depth=2, batch_size=8)
-    cfg = LearnerConfig(sac=sac, replay_capacity=200, reset_updates=0, rune_beta0=beta0)
+    cfg = LearnerConfig(sac=sac, replay_capacity=200, reset_updates=0, rune_beta0=beta0, precision="fp32")
     return learner_core.LearnerCore(SPEC, cfg, SCHEDULE, REWARD, seed=0)
 
 

@@ -53,7 +53,7 @@ def test_reward_service_refuses_experience_with_an_env_reward(tmp_path):
     spec = EnvSpec("t", 3, 2, 100, False)
     core = RewardCore(
         spec,
-        RewardConfig(members=2, hidden=8, depth=1),
+        RewardConfig(members=2, hidden=8, depth=1, precision="fp32"),
         ScheduleConfig(),
         LabelStore(tmp_path / "l.sqlite"),
         seed=0,

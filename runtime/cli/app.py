@@ -96,7 +96,9 @@ def run(
     listen: str = ListenOpt,
     timeout: float = typer.Option(None, help="Give up after this many seconds."),
     device: str = typer.Option(None, help="cpu or cuda for the learner and the reward service."),
-    precision: str = typer.Option(None, help="fp32 or bf16 for learner, reward service and actors."),
+    precision: str = typer.Option(
+        None, help="auto (the default: by hardware and size, logged), fp32 or bf16 for every role."
+    ),
     resume: Path = ResumeOpt,
     secure: Path = SecureOpt,
     oracle: str = OracleOpt,
