@@ -29,6 +29,7 @@ from zenpref.common import wire
 from zenpref.common.checkpoint import Checkpointer
 from zenpref.common.config import ExperimentConfig
 from zenpref.common.metrics import eval_fields
+from zenpref.common.precision import precision_fields
 from zenpref.common.shell import RoleShell
 from zenpref.common.state import ActorState, load_state
 from zenpref.common.transport import Transport
@@ -125,7 +126,9 @@ class ActorShell(RoleShell):
         if self.driver.flow is None:
             return None  # nothing to report before the learner's first flow: no step taken yet
         report = self.driver.heartbeat(self.bus.now(), self._counters(), self.core.policy_version)
-        return report.env_steps, report.labels, report.fields
+        # What "auto" became: the config says only what was asked for.
+        fields = report.fields | precision_fields("actor", self.core.cfg.precision)
+        return report.env_steps, report.labels, fields
 
     def _take_policy(self) -> None:
         weights = self.policy.poll()

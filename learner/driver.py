@@ -19,6 +19,7 @@ from typing import Any
 
 from zenpref.common import wire
 from zenpref.common.config import ExperimentConfig
+from zenpref.common.precision import precision_fields
 from zenpref.common.report import Report
 from zenpref.common.state import LearnerState
 from zenpref.common.types import Experience
@@ -226,6 +227,8 @@ class LearnerDriver:
             "reward_version": core.reward_version,
         }
         fields |= {f"learner/steps_from/{a}": n for a, n in self.per_actor.items()}
+        # What "auto" became: the config says only what was asked for.
+        fields |= precision_fields("learner", core.cfg.precision)
         return Report(core.env_steps, self.labels, fields)
 
     # -- checkpoints ---------------------------------------------------------------------

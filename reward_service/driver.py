@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 
 from zenpref.common import wire
 from zenpref.common.config import RewardConfig
+from zenpref.common.precision import precision_fields
 from zenpref.common.types import Query
 from zenpref.common.weights import all_finite
 from zenpref.reward_service.core import RewardCore
@@ -141,7 +142,7 @@ class RewardDriver:
             "reward/nonfinite_models": self.nonfinite_models,
             "reward/version": core.version,
             "reward_version": core.version,
-        } | self._warm_start_fields()
+        } | precision_fields("reward", core.cfg.precision) | self._warm_start_fields()
 
     def _warm_start_fields(self) -> dict:
         warm = self.core.warm_start

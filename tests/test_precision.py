@@ -12,6 +12,7 @@ import pytest
 import torch
 
 from zenpref.common import precision
+from zenpref.common.metrics import read_metrics
 from zenpref.common.precision import NetShape, ProbeCache, Timing, resolve_precision
 
 AMX = frozenset({"avx512f", "avx512_bf16", "amx_bf16", "amx_tile"})
@@ -163,3 +164,37 @@ def test_the_real_probe_times_both_precisions_and_leaves_the_seeded_state_alone(
     timing = precision.probe_speed(NetShape(8, 2, 4, train=train), in_dim=3, budget_s=0.01)
     assert timing.fp32_s > 0 and timing.bf16_s > 0 and timing.faster in ("fp32", "bf16")
     assert torch.equal(torch.get_rng_state(), state)
+
+
+@pytest.fixture
+def fake_amx(monkeypatch, tmp_path):
+    """Every role of this process on an AMX CPU whose probe finds bf16 faster."""
+    probe = FakeProbe(2e-3, 1e-3)
+    monkeypatch.setattr(precision, "read_cpu_flags", lambda: AMX)
+    monkeypatch.setattr(precision, "read_cpu_model", lambda: "Fake AMX CPU")
+    monkeypatch.setattr(precision, "probe_speed", probe)
+    monkeypatch.setattr(precision, "_default_cache", ProbeCache(tmp_path / "cache" / "probe.json"))
+    return probe
+
+
+def test_the_builders_resolve_auto_log_it_and_the_roles_report_it(fake_amx, tmp_path, caplog):
+    """A short serial run on the smoke preset: its learner (64x2, batch 128) and actor (one
+    environment) are fp32 by the measured sizes, its reward service (64x3 on 4928 rows a step)
+    between them, so probed (bf16 here). Each role says so once in the log and in its heartbeats."""
+    from zenpref.common.presets import resolve
+    from zenpref.runtime.run.serial import run_serial
+
+    cfg = resolve("smoke", "ours", ["schedule.total_env_steps=1100", "schedule.eval_every=1100"])
+    assert (cfg.learner.precision, cfg.reward.precision, cfg.actor.precision) == ("auto", "auto", "auto")
+    with caplog.at_level(logging.INFO, logger="zenpref.precision"):
+        run_serial(cfg, tmp_path / "run")
+    said = [r.getMessage() for r in caplog.records if r.name == "zenpref.precision"]
+    assert [m.split(":")[0] for m in said] == ["actor", "learner", "reward"]
+    assert "reward: precision auto -> bf16: probed now" in said[2] and fake_amx.calls == 1
+    want = {"actor": 0, "learner": 0, "reward": 1}
+    seen: dict[str, set[int]] = {}
+    for rec in read_metrics(tmp_path / "run" / "metrics.jsonl"):
+        # Heartbeats carry it; an evaluation's or a round's record carries what it is about.
+        if (key := f"{rec['role']}/precision_bf16") in rec:
+            seen.setdefault(rec["role"], set()).add(rec[key])
+    assert seen == {role: {value} for role, value in want.items()}
