@@ -30,7 +30,9 @@ QueryScheme = Literal[
     "kcenter_entropy",
 ]
 OracleBackend = Literal["scripted", "human"]
-Precision = Literal["fp32", "bf16"]
+Precision = Literal["auto", "fp32", "bf16"]
+# What a core computes in: "auto" is resolved where a role builds its core (common/precision.py).
+CorePrecision = Literal["fp32", "bf16"]
 MetaWorldMode = Literal["bpref", "mt1"]
 RewardSource = Literal["model", "env"]
 
@@ -39,6 +41,7 @@ AD_VARIANTS: tuple[AdVariant, ...] = typing.get_args(AdVariant)
 QUERY_SCHEMES: tuple[QueryScheme, ...] = typing.get_args(QueryScheme)
 ORACLE_BACKENDS: tuple[OracleBackend, ...] = typing.get_args(OracleBackend)
 PRECISIONS: tuple[Precision, ...] = typing.get_args(Precision)
+CORE_PRECISIONS: tuple[CorePrecision, ...] = typing.get_args(CorePrecision)
 METAWORLD_MODES: tuple[MetaWorldMode, ...] = typing.get_args(MetaWorldMode)
 REWARD_SOURCES: tuple[RewardSource, ...] = typing.get_args(RewardSource)
 # Not a Literal: torch also takes an index (cuda:1), which a fixed set of strings cannot list.
@@ -82,8 +85,9 @@ class ActorConfig:
     """Transitions per published trajectory chunk (an episode end also closes a chunk)."""
     max_policy_lag: int = 0
     """Wait for newer weights when this many policy versions behind the learner (0: never)."""
-    precision: Precision = "fp32"
-    """Policy inference in fp32, or bf16 (AMX on CPU: about half the time for 16 envs)."""
+    precision: Precision = "auto"
+    """Policy inference in fp32 or bf16 (bf16 weights); auto: chosen by the CPU and the policy's
+    size at start-up, logged and reported as actor/precision_bf16 (docs/performance.md)."""
 
 
 @dataclass(frozen=True)
@@ -147,8 +151,10 @@ class LearnerConfig:
     """Pre-training reward (x - mean) / (3 std) clipped to [-1, 1] (RIME) instead of x / std."""
     device: str = "cpu"
     """cpu or cuda (cuda:N: one GPU of several)."""
-    precision: Precision = "fp32"
-    """fp32, or bf16: mixed precision (bf16 matmuls, fp32 weights, optimiser state and losses)."""
+    precision: Precision = "auto"
+    """fp32, or bf16: mixed precision (bf16 matmuls, fp32 weights, optimiser state and losses);
+    auto: bf16 on CUDA, else chosen by the CPU and the networks' size at start-up, logged and
+    reported as learner/precision_bf16 (docs/performance.md)."""
     init: str = ""
     """An exported model directory (`zenpref export`): the SAC actor starts from its policy (the
     critic is fresh); "" = freshly initialised. Read where the learner runs."""
@@ -262,8 +268,9 @@ class RewardConfig:
     warm_start_knn_k: int = 5
     device: str = "cpu"
     """cpu or cuda (cuda:N: one GPU of several)."""
-    precision: Precision = "fp32"
-    """fp32, or bf16: mixed precision for the ensemble's passes (fp32 weights and losses)."""
+    precision: Precision = "auto"
+    """fp32, or bf16: mixed precision for the ensemble's passes (fp32 weights and losses); auto:
+    as learner.precision, reported as reward/precision_bf16."""
     init: str = ""
     """An exported model directory (`zenpref export`): the ensemble starts from its reward model
     and trains on from there; "" = freshly initialised. Read where the reward service runs."""
