@@ -3,12 +3,12 @@
 It acts uniformly at random until it holds a policy (the learner publishes its first one
 once the seed steps are done), cuts each environment's stream into chunks of
 `chunk_steps` transitions (an episode end closes a chunk early), and evaluates the
-deterministic policy on a separate environment.
+deterministic policy on separate environments, one an evaluation episode, stepped together.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -32,6 +32,68 @@ class _Stream:
     start: int = 0
     obs: np.ndarray | None = None
     rows: dict[str, list] = field(default_factory=lambda: {k: [] for k in _FIELDS})
+
+
+@dataclass(frozen=True)
+class Episode:
+    """One evaluation episode's outcome: its true return, best success and length."""
+
+    ret: float
+    success: float
+    steps: int
+
+
+def eval_seeds(eval_seed: int, episodes: int) -> list[int]:
+    """The seeds of an evaluation's environments, one an episode. Episode 0's is `eval_seed`
+    itself, the environment evaluations ran on when they played their episodes one after
+    another, so its episodes (and videos) are those of before; episode k's is drawn from it with
+    spawn key k, so it does not depend on how many episodes there are."""
+    return [
+        eval_seed if k == 0 else int(np.random.SeedSequence(eval_seed, spawn_key=(k,)).generate_state(1)[0])
+        for k in range(episodes)
+    ]
+
+
+def lockstep_episodes(
+    envs: Sequence[Env], act: Callable[[np.ndarray], np.ndarray], record: Callable[[int], None] | None = None
+) -> list[Episode]:
+    """One episode on each of `envs`, all stepped together: each step is one call of `act`
+    (observations `[n, obs_dim]` -> actions `[n, act_dim]`) on the episodes still running, in
+    the order of `envs`, so the episodes cost as many policy calls as the longest of them.
+    Episodes may end at different steps (a termination, a success, a shorter time limit).
+
+    `record(i)` is called after `envs[i]`'s reset and after each of its steps (a video's frames,
+    read from that environment's state); it must not touch the episode.
+    """
+    obs = []
+    for i, env in enumerate(envs):
+        obs.append(env.reset())
+        if record is not None:
+            record(i)
+    totals, successes, steps = [0.0] * len(envs), [0.0] * len(envs), [0] * len(envs)
+    running = list(range(len(envs)))
+    while running:
+        actions = act(np.stack([obs[i] for i in running]))
+        still = []
+        for i, action in zip(running, actions, strict=True):
+            result = envs[i].step(action)
+            totals[i] += result.reward
+            successes[i] = max(successes[i], result.success)
+            steps[i] += 1
+            obs[i] = result.obs
+            if record is not None:
+                record(i)
+            if not (result.terminated or result.truncated):
+                still.append(i)
+        running = still
+    return [Episode(*outcome) for outcome in zip(totals, successes, steps, strict=True)]
+
+
+def _first_only(record: Callable[[], None] | None) -> Callable[[int], None] | None:
+    """`lockstep_episodes`' `record` that films episode 0 only (an evaluation's video)."""
+    if record is None:
+        return None
+    return lambda index: record() if index == 0 else None
 
 
 _FIELDS = (
@@ -61,20 +123,23 @@ class ActorCore:
     ) -> None:
         """`make_eval_env(seed)`: the evaluation environment, when it must be another kind than
         the training ones' (one that renders, for evaluation videos); its seed is drawn as ever."""
-        self.actor_id, self.cfg = actor_id, cfg
+        self.actor_id, self.cfg, self.env_cfg = actor_id, cfg, env_cfg
         self.incarnation = incarnation
         seeds = np.random.SeedSequence(seed).generate_state(cfg.envs + 2)
         self.streams = [
             _Stream(make_env(env_cfg.task, int(s), env_cfg.metaworld_mode), index)
             for index, s in enumerate(seeds[: cfg.envs])
         ]
-        eval_seed = int(seeds[cfg.envs])
+        eval_seed = self.eval_seed = int(seeds[cfg.envs])
         self.eval_env = (
             make_eval_env(eval_seed)
             if make_eval_env is not None
             else make_env(env_cfg.task, eval_seed, env_cfg.metaworld_mode)
         )
         self.spec = self.eval_env.spec
+        # Evaluation episodes 1.. on plain environments (eval_env plays episode 0): made at the
+        # first evaluation, which is when their number is known, and kept for the next ones.
+        self._eval_extra: list[Env] = []
         self.rng = np.random.default_rng(int(seeds[cfg.envs + 1]))
         torch.manual_seed(int(seeds[cfg.envs + 1]))
         self.policy = SquashedGaussianActor(
@@ -108,10 +173,16 @@ class ActorCore:
         self.policy_version = version
         return True
 
+    def _act(self, obs: np.ndarray, deterministic: bool) -> np.ndarray:
+        """The policy on a batch of observations `[n, obs_dim]` -> actions `[n, act_dim]`. Every
+        call of the network (training steps, evaluations) comes through here, so that a policy
+        held elsewhere (one stacked across seeds) can take its place in one spot."""
+        return self.policy.act(torch.from_numpy(obs).to(self.dtype), deterministic=deterministic).numpy()
+
     def _actions(self, obs: np.ndarray) -> np.ndarray:
         if self.policy_version == 0:
             return self.rng.uniform(-1.0, 1.0, size=(obs.shape[0], self.spec.act_dim)).astype(np.float32)
-        return self.policy.act(torch.from_numpy(obs).to(self.dtype), deterministic=False).numpy()
+        return self._act(obs, deterministic=False)
 
     def step(self) -> list[TrajectoryChunk]:
         """Step every environment once; return the chunks that filled up or ended an episode."""
@@ -170,41 +241,33 @@ class ActorCore:
         stream.rows = {k: [] for k in _FIELDS}
         return chunk
 
+    def eval_envs(self, episodes: int) -> list[Env]:
+        """The environments of an evaluation of `episodes` episodes, one an episode: `eval_env`
+        (with its seed as ever, and the renderer of videos), then plain ones seeded by
+        `eval_seeds`. Made once and kept: each evaluation continues each one's stream."""
+        seeds = eval_seeds(self.eval_seed, episodes)
+        for seed in seeds[len(self._eval_extra) + 1 :]:
+            self._eval_extra.append(make_env(self.env_cfg.task, seed, self.env_cfg.metaworld_mode))
+        return [self.eval_env, *self._eval_extra][:episodes]
+
     def evaluate(self, episodes: int, env_steps: int, record: Callable[[], None] | None = None) -> EvalResult:
-        """Deterministic-policy episodes on the evaluation environment (true return, success).
+        """Deterministic-policy episodes (true return, success), all stepped together on
+        `eval_envs(episodes)`: one batched policy call a step for the episodes still running.
 
         `record()` is called after the first episode's reset and after each of its steps (a
         video's frames, taken from `eval_env`'s state); it must not touch the episode.
         """
-        returns, successes = [], []
-        for index in range(episodes):
-            obs, total, success = self.eval_env.reset(), 0.0, 0.0
-            watch = record if index == 0 else None
-            if watch is not None:
-                watch()
-            while True:
-                obs_t = torch.from_numpy(obs[None]).to(self.dtype)
-                action = self.policy.act(obs_t, deterministic=True).numpy()[0]
-                result = self.eval_env.step(action)
-                total += result.reward
-                success = max(success, result.success)
-                obs = result.obs
-                if watch is not None:
-                    watch()
-                if result.terminated or result.truncated:
-                    break
-            returns.append(total)
-            successes.append(success)
+        envs = self.eval_envs(episodes)
+        played = lockstep_episodes(envs, lambda obs: self._act(obs, deterministic=True), _first_only(record))
         return EvalResult(
             env_steps=env_steps,
             policy_version=self.policy_version,
             episodes=episodes,
-            true_return=float(np.mean(returns)),
-            success_rate=float(np.mean(successes)),
-            returns=tuple(float(r) for r in returns),
+            true_return=float(np.mean([e.ret for e in played])),
+            success_rate=float(np.mean([e.success for e in played])),
+            returns=tuple(float(e.ret) for e in played),
         )
 
     def close(self) -> None:
-        for stream in self.streams:
-            stream.env.close()
-        self.eval_env.close()
+        for env in [*(s.env for s in self.streams), self.eval_env, *self._eval_extra]:
+            env.close()
