@@ -7,15 +7,22 @@ import time
 import numpy as np
 
 from zenpref.actors import video
-from zenpref.actors.core import ActorCore
+from zenpref.actors.core import ActorCore, eval_seeds
 from zenpref.common.config import ExperimentConfig
 from zenpref.common.seeds import actor_seed
 
 
 def eval_env_seed(cfg: ExperimentConfig, actor_id: str = "actor-0") -> int:
-    """The seed of an actor's evaluation environment, drawn as ActorCore draws it (after its
-    `envs` training environments), so that `zenpref play` replays the run's evaluation episodes."""
+    """The seed of an actor's evaluation environment (`eval_env`, its evaluations' episode 0),
+    drawn as ActorCore draws it (after its `envs` training environments), so that `zenpref play`
+    replays the run's evaluation episodes; `eval_env_seeds` gives every episode's."""
     return int(np.random.SeedSequence(actor_seed(cfg.seed, actor_id)).generate_state(cfg.actor.envs + 2)[-2])
+
+
+def eval_env_seeds(cfg: ExperimentConfig, seed: int | None = None) -> list[int]:
+    """The seeds of actor-0's evaluation environments, one an episode (`schedule.eval_episodes`,
+    at least one), as ActorCore seeds them from its evaluation seed (`seed`: another one)."""
+    return eval_seeds(eval_env_seed(cfg) if seed is None else seed, max(cfg.schedule.eval_episodes, 1))
 
 
 def actor_core(

@@ -121,8 +121,9 @@ class ActorCore:
         incarnation: int = 0,
         make_eval_env: Callable[[int], Env] | None = None,
     ) -> None:
-        """`make_eval_env(seed)`: the evaluation environment, when it must be another kind than
-        the training ones' (one that renders, for evaluation videos); its seed is drawn as ever."""
+        """`make_eval_env(seed)`: the evaluation environment (`eval_env`, episode 0's), when it
+        must be another kind than the training ones' (one that renders, for evaluation videos);
+        its seed is drawn as ever. The other episodes' environments are always plain ones."""
         self.actor_id, self.cfg, self.env_cfg = actor_id, cfg, env_cfg
         self.incarnation = incarnation
         seeds = np.random.SeedSequence(seed).generate_state(cfg.envs + 2)

@@ -14,7 +14,7 @@ import logging
 import math
 import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -88,10 +88,22 @@ def frame_source(
 ) -> tuple[Callable[[], np.ndarray], Callable[[], None]]:
     """A function giving the RGB frame `[H, W, 3]` of the environment's current state, and one
     that frees what it holds."""
-    if isinstance(env, RenderedGymEnv):
-        return env.frame, lambda: None
-    if not hasattr(env, "render_state") or env.physics_state() is None:
-        raise VideoError(f"{cfg.env.task} has neither MuJoCo physics nor a Gym renderer to record")
+    (frame,), release = frame_sources([env], cfg, width, height)
+    return frame, release
+
+
+def frame_sources(
+    envs: Sequence[Env], cfg: ExperimentConfig, width: int, height: int
+) -> tuple[list[Callable[[], np.ndarray]], Callable[[], None]]:
+    """`frame_source` for each of `envs` (episodes played together, `zenpref play`), and one
+    function that frees what they hold: a MuJoCo task's renderer is one for all of them."""
+    for env in envs:
+        if not isinstance(env, RenderedGymEnv) and (
+            not hasattr(env, "render_state") or env.physics_state() is None
+        ):
+            raise VideoError(f"{cfg.env.task} has neither MuJoCo physics nor a Gym renderer to record")
+    if all(isinstance(env, RenderedGymEnv) for env in envs):
+        return [env.frame for env in envs], lambda: None
     # Frames come from a second instance of the task, as the labelling page's clips do: rendering
     # from a state resets the rendering instance's simulator (dm_control's reset_context clears
     # the solver's warm start), which would change the episode being played.
@@ -99,16 +111,22 @@ def frame_source(
     renderer.reset()
     camera = cfg.oracle.clip_camera  # the labelling page's camera: the same view as its clips
 
-    def frame() -> np.ndarray:
-        try:
-            return renderer.render_state(env.physics_state(), width, height, camera)
-        except Exception as err:  # noqa: BLE001 - no GL at all: say what to install
-            raise VideoError(
-                f"offscreen rendering failed: {err} (install Debian's libegl1 and libgl1-mesa-dri, "
-                "or libosmesa6 and set MUJOCO_GL=osmesa)"
-            ) from err
+    def source(env: Env) -> Callable[[], np.ndarray]:
+        if isinstance(env, RenderedGymEnv):
+            return env.frame
 
-    return frame, renderer.close
+        def frame() -> np.ndarray:
+            try:
+                return renderer.render_state(env.physics_state(), width, height, camera)
+            except Exception as err:  # noqa: BLE001 - no GL at all: say what to install
+                raise VideoError(
+                    f"offscreen rendering failed: {err} (install Debian's libegl1 and libgl1-mesa-dri, "
+                    "or libosmesa6 and set MUJOCO_GL=osmesa)"
+                ) from err
+
+        return frame
+
+    return [source(env) for env in envs], renderer.close
 
 
 class Mp4Writer:

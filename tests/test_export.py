@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from zenpref.actors.build import actor_core, eval_env_seed
+from zenpref.actors.build import actor_core, eval_env_seed, eval_env_seeds
 from zenpref.common import export
 from zenpref.common.envs import make_env, probe_spec
 from zenpref.common.metrics import read_metrics
@@ -48,6 +48,9 @@ def test_export_writes_safetensors_and_model_json(exported):
     assert meta["reward"]["members"] == cfg.reward.members and meta["reward"]["version"] >= 1
     assert meta["reward"]["labels"] == cfg.reward.queries_per_round
     assert meta["config"] == cfg.to_dict() and meta["run"]["env_steps"] == STEPS
+    seeds = meta["eval_env_seeds"]  # actor-0's evaluation environments, one an episode
+    assert seeds == eval_env_seeds(cfg) and seeds[0] == meta["eval_env_seed"]
+    assert len(seeds) == cfg.schedule.eval_episodes
     # safetensors, not pickles: a header of names, dtypes and shapes, then raw float32.
     from safetensors import safe_open
 
@@ -59,34 +62,45 @@ def test_export_writes_safetensors_and_model_json(exported):
 
 FRESH_PROCESS = """
 import json, sys
+import numpy as np
+import torch
 import zenpref
 from zenpref.common.envs import make_env
 directory = sys.argv[1]
 meta = json.load(open(directory + "/model.json"))
 policy = zenpref.load_policy(directory)
-env = make_env(meta["task"], meta["eval_env_seed"])
-returns = []
-for _ in range(int(sys.argv[2])):
-    obs, total, done = env.reset(), 0.0, False
-    while not done:
-        step = env.step(policy(obs))
-        total, obs, done = total + step.reward, step.obs, step.terminated or step.truncated
-    returns.append(total)
+# The evaluator's torch threads (the smoke preset's one): a batch's rows may round otherwise
+# on two threads than on one (a single row rounds the same).
+torch.set_num_threads(meta["config"]["threads"])
+# As an actor evaluates: an environment an episode, stepped together, one batched call a step
+# over the episodes still running (a batch's rows round otherwise than single rows).
+envs = [make_env(meta["task"], seed) for seed in meta["eval_env_seeds"]]
+obs = [env.reset() for env in envs]
+returns, running = [0.0] * len(envs), list(range(len(envs)))
+while running:
+    actions, still = policy(np.stack([obs[i] for i in running])), []
+    for i, action in zip(running, actions):
+        step = envs[i].step(action)
+        returns[i], obs[i] = returns[i] + step.reward, step.obs
+        if not (step.terminated or step.truncated):
+            still.append(i)
+    running = still
 print(json.dumps(returns))
 """
 
 
 def test_load_policy_in_a_fresh_process_reproduces_the_runs_evaluation(exported):
     """The run's evaluation at its last step used the policy that was exported (publish_every=1:
-    the actor held the learner's latest weights), on actor-0's evaluation environment; played
-    again from the files alone it gives the same return, to the last bit."""
+    the actor held the learner's latest weights), on actor-0's evaluation environments; played
+    again from the files alone, stepped as the actor stepped them, it gives the same return, to
+    the last bit."""
     cfg, run_dir, done = exported
     (record,) = [r for r in read_metrics(run_dir / "metrics.jsonl") if "eval/true_return" in r]
     assert record["env_steps"] == STEPS and record["policy_version"] == done.policy_version
-    episodes = str(cfg.schedule.eval_episodes)
-    command = [sys.executable, "-c", FRESH_PROCESS, str(done.out_dir), episodes]
+    command = [sys.executable, "-c", FRESH_PROCESS, str(done.out_dir)]
     out = subprocess.run(command, capture_output=True, text=True, timeout=300, check=True)
     returns = json.loads(out.stdout)
+    assert len(returns) == cfg.schedule.eval_episodes
     assert float(np.mean(returns)) == record["eval/true_return"]
 
 
@@ -169,9 +183,12 @@ def test_the_eval_seed_is_the_one_actor_0_evaluates_on():
     cfg = resolve("smoke", "ours", ["actor.envs=3"])
     actor = actor_core(cfg, "actor-0", incarnation=0)
     try:
-        ours = make_env(cfg.env.task, eval_env_seed(cfg))
-        for _ in range(3):  # the episodes continue one stream
-            np.testing.assert_array_equal(actor.eval_env.reset(), ours.reset())
+        ours = [make_env(cfg.env.task, seed) for seed in eval_env_seeds(cfg)]
+        theirs = actor.eval_envs(cfg.schedule.eval_episodes)
+        assert theirs[0] is actor.eval_env
+        for _ in range(3):  # each environment's episodes continue one stream
+            for mine, other in zip(ours, theirs, strict=True):
+                np.testing.assert_array_equal(other.reset(), mine.reset())
     finally:
         actor.close()
 

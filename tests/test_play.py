@@ -11,6 +11,7 @@ from pathlib import Path
 
 import imageio.v2 as imageio
 import pytest
+import torch
 
 from zenpref.common.metrics import read_metrics
 from zenpref.common.presets import resolve
@@ -46,7 +47,7 @@ def pendulum(tmp_path_factory):
 
 def test_play_replays_the_runs_evaluation_from_the_run_and_from_the_export(pendulum):
     run_dir, model_dir, eval_return = pendulum
-    # By default: the run's eval_episodes on actor-0's evaluation environment, whose first
+    # By default: the run's eval_episodes on actor-0's evaluation environments, whose first
     # episodes are those of the run's first evaluation (here its only one, at its last step).
     from_run, text = play(run_dir)
     assert len(from_run) == 5 and f"mean return {eval_return:.2f} over 5 episodes" in text
@@ -54,6 +55,25 @@ def test_play_replays_the_runs_evaluation_from_the_run_and_from_the_export(pendu
     assert from_export == from_run
     other_seed, _ = play(model_dir, "--episodes", 2, "--seed", 7)
     assert other_seed != from_run[:2]
+
+
+def test_play_steps_the_episodes_together_as_the_evaluation_did_so_its_return_is_the_runs(pendulum):
+    """In rounds of eval_episodes stepped together with one batched call (a batch's rows round
+    otherwise than single rows), on one torch thread as `zenpref play` and the run's actor: the
+    run's evaluation to the last bit. Fewer episodes keep a whole round's first ones."""
+    from zenpref.runtime.artefacts.play import play as run_play
+
+    _, model_dir, eval_return = pendulum
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        played, two, seven = (run_play(model_dir, n) for n in (None, 2, 7))
+    finally:
+        torch.set_num_threads(threads)
+    assert played.mean_return == eval_return and len(played.episodes) == 5
+    assert two.episodes == played.episodes[:2]
+    assert seven.episodes[:5] == played.episodes and len(seven.episodes) == 7
+    assert seven.episodes[5:] != played.episodes[:2]  # the next round: each environment's next episode
 
 
 def test_pendulum_video_has_a_frame_per_step_and_changes_no_return(pendulum, tmp_path):

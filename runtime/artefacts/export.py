@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from zenpref.actors.build import eval_env_seed
+from zenpref.actors.build import eval_env_seed, eval_env_seeds
 from zenpref.common import checkpoint, export
 from zenpref.common.config import ExperimentConfig
 from zenpref.common.envs import EnvSpec, make_env
@@ -75,6 +75,7 @@ def meta(
         "max_episode_steps": spec.max_episode_steps,
         "action": action | {"policy_range": [-1.0, 1.0]},
         "eval_env_seed": eval_env_seed(cfg),
+        "eval_env_seeds": eval_env_seeds(cfg),
         "policy": policy,
         "reward": reward,
         "run": {"name": cfg.name, "method": cfg.method, "preset": cfg.preset, "seed": cfg.seed}

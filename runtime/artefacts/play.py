@@ -1,15 +1,19 @@
 """`zenpref play`: an exported (or a run's latest) policy on its task, with returns and a video.
 
 The episodes are an actor's evaluation episodes: the deterministic policy through the same
-network in fp32, on an environment seeded, by default, as actor-0 seeds its evaluation
-environment. That environment's episodes continue one stream, so with the run's seed the first
-`schedule.eval_episodes` episodes are those of the run's first evaluation, the next as many its
-second's, and so on.
+network in fp32, on `schedule.eval_episodes` environments seeded, by default, as actor-0 seeds
+its evaluation's, and stepped together with one batched policy call a step, as it steps them.
+So episodes come in rounds of `eval_episodes`: with the run's seed the first round is the run's
+first evaluation, to the last bit (a batch's rows round otherwise than single rows: the same
+batches are what makes the bits the same), the next round its second, and so on. A round is
+always played whole; `--episodes` keeps its first ones.
 """
 
 from __future__ import annotations
 
 import json
+import os
+import subprocess
 import tempfile
 import time
 from collections.abc import Callable
@@ -20,18 +24,12 @@ from pathlib import Path
 import numpy as np
 
 from zenpref.actors import video as videos
-from zenpref.actors.build import eval_env_seed
+from zenpref.actors.build import eval_env_seed, eval_env_seeds
+from zenpref.actors.core import Episode, lockstep_episodes
 from zenpref.common import export
 from zenpref.common.config import ExperimentConfig
 from zenpref.common.envs import Env
 from zenpref.common.load import Policy
-
-
-@dataclass(frozen=True)
-class Episode:
-    ret: float
-    steps: int
-    success: float
 
 
 @dataclass
@@ -69,28 +67,58 @@ def policy_dir(source: Path, stack: ExitStack) -> Path:
     return export_run(source, tmp / "model").out_dir
 
 
-def episode(env: Env, policy: Policy, record: Callable[[int], None] | None) -> Episode:
-    """One episode as ActorCore.evaluate plays it; `record(step)` after the reset and each step."""
-    obs, total, success, steps = env.reset(), 0.0, 0.0, 0
-    if record is not None:
-        record(0)
-    while True:
-        result = env.step(policy(obs))
-        total += result.reward
-        success = max(success, result.success)
-        obs, steps = result.obs, steps + 1
-        if record is not None:
-            record(steps)
-        if result.terminated or result.truncated:
-            return Episode(total, steps, success)
+class Film:
+    """The played episodes' frames in one MP4, one episode after another. Episodes are stepped
+    together, as an evaluation steps them, so while they run each has a segment of its own (in
+    `parts`), and the segments are joined at the end without encoding anew."""
+
+    def __init__(
+        self, frames: list[Callable[[], np.ndarray]], options: VideoOptions, fps: float, parts: Path
+    ) -> None:
+        self.frames, self.options, self.fps, self.parts = frames, options, fps, parts
+        self.segments: list[Path] = []
+        self.count = 0  # frames written
+
+    def round(self, kept: int) -> tuple[Callable[[int], None], Callable[[], None]]:
+        """`lockstep_episodes`' `record` for a round whose first `kept` episodes are shown, and
+        what closes their segments once the round is played."""
+        first = len(self.segments)
+        writers = [videos.Mp4Writer(self.parts / f"episode-{first + i}.mp4", self.fps) for i in range(kept)]
+        self.segments += [w.path for w in writers]
+        steps = [0] * kept
+
+        def record(index: int) -> None:
+            if index >= kept:
+                return
+            if steps[index] % self.options.every == 0:  # a frame at the reset, then every k-th step
+                writers[index].add(self.frames[index]())
+            steps[index] += 1
+
+        def close() -> None:
+            for writer in writers:
+                writer.close()
+                self.count += writer.frames
+
+        return record, close
+
+    def finish(self) -> None:
+        join_mp4(self.segments, self.options.path)
 
 
-def recorder(frame: Callable[[], np.ndarray], out: videos.Mp4Writer, every: int) -> Callable[[int], None]:
-    def record(step: int) -> None:
-        if step % every == 0:
-            out.add(frame())
+def join_mp4(segments: list[Path], out: Path) -> None:
+    """H.264 MP4s of one size and rate as one, by ffmpeg's concat demuxer (stream copy)."""
+    if len(segments) == 1:
+        os.replace(segments[0], out)
+        return
+    import imageio_ffmpeg
 
-    return record
+    listing = segments[0].with_name("segments.txt")
+    listing.write_text("".join("file '{}'\n".format(str(p).replace("'", "'\\''")) for p in segments))
+    command = [imageio_ffmpeg.get_ffmpeg_exe(), "-v", "error", "-y", "-f", "concat", "-safe", "0"]
+    command += ["-i", str(listing), "-c", "copy", str(out)]
+    done = subprocess.run(command, capture_output=True, text=True)
+    if done.returncode != 0:
+        raise videos.VideoError(f"joining the episodes' videos failed: {done.stderr.strip()[-500:]}")
 
 
 def play(
@@ -106,24 +134,33 @@ def play(
         meta = export.read_meta(directory)
         cfg = ExperimentConfig.from_json(json.dumps(meta["config"]))
         env_seed = eval_env_seed(cfg) if seed is None else seed
-        env = videos.open_env(cfg, env_seed, video is not None)
-        stack.callback(env.close)
+        envs = [videos.open_env(cfg, s, video is not None) for s in eval_env_seeds(cfg, env_seed)]
+        for env in envs:
+            stack.callback(env.close)
         policy = Policy(directory, deterministic=deterministic, seed=env_seed)
         played = Played(cfg.env.task, env_seed, policy.version)
-        out = record = None
-        if video is not None:
-            frame, release = videos.frame_source(env, cfg, video.width, video.height)
-            stack.callback(release)
-            fps = video.fps or getattr(env, "fps", videos.DEFAULT_FPS)
-            out = videos.Mp4Writer(video.path, fps)
-            record = recorder(frame, out, video.every)
-            played.video, played.fps = video.path, fps
+        film = open_film(cfg, envs, video, stack) if video is not None else None
+        wanted = episodes or cfg.schedule.eval_episodes
         started = time.perf_counter()
-        try:
-            for _ in range(episodes or cfg.schedule.eval_episodes):
-                played.episodes.append(episode(env, policy, record))
-        finally:
-            if out is not None:
-                out.close()
-                played.frames, played.video_s = out.frames, time.perf_counter() - started
+        while len(played.episodes) < wanted:
+            kept = min(len(envs), wanted - len(played.episodes))
+            record, close = film.round(kept) if film is not None else (None, lambda: None)
+            try:
+                played.episodes += lockstep_episodes(envs, policy, record)[:kept]
+            finally:
+                close()
+        if film is not None:
+            film.finish()
+            played.video, played.fps, played.frames = film.options.path, film.fps, film.count
+            played.video_s = time.perf_counter() - started
         return played
+
+
+def open_film(cfg: ExperimentConfig, envs: list[Env], video: VideoOptions, stack: ExitStack) -> Film:
+    frames, release = videos.frame_sources(envs, cfg, video.width, video.height)
+    stack.callback(release)
+    fps = video.fps or getattr(envs[0], "fps", videos.DEFAULT_FPS)
+    video.path.parent.mkdir(parents=True, exist_ok=True)
+    # Segments beside the video, so that the one of a single episode is moved, not copied.
+    parts = tempfile.TemporaryDirectory(prefix=f".{video.path.name}-", dir=video.path.parent)
+    return Film(frames, video, fps, Path(stack.enter_context(parts)))

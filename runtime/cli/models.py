@@ -49,8 +49,9 @@ def play(
     from zenpref.runtime.artefacts.play import VideoOptions
     from zenpref.runtime.artefacts.play import play as run_play
 
-    # One observation at a time: a second thread only adds synchronisation (3x slower for
-    # quadruped's 1024-wide policy on a busy 2-core machine).
+    # A batch of an evaluation's observations at a time: a second thread only adds
+    # synchronisation (3x slower for quadruped's 1024-wide policy on a busy 2-core machine, one
+    # observation a call), and one is what an actor evaluates with, so the batches round as its.
     torch.set_num_threads(1)
     options = VideoOptions(video, width, height, fps, every) if video is not None else None
     try:
