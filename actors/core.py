@@ -45,9 +45,10 @@ class Episode:
 
 def eval_seeds(eval_seed: int, episodes: int) -> list[int]:
     """The seeds of an evaluation's environments, one an episode. Episode 0's is `eval_seed`
-    itself, the environment evaluations ran on when they played their episodes one after
-    another, so its episodes (and videos) are those of before; episode k's is drawn from it with
-    spawn key k, so it does not depend on how many episodes there are."""
+    itself, the one environment evaluations played all their episodes on, one after another,
+    before they were stepped together: so the first evaluation's first episode (and its video)
+    starts as it did. Episode k's is drawn from it with spawn key k, so it does not depend on
+    how many episodes there are."""
     return [
         eval_seed if k == 0 else int(np.random.SeedSequence(eval_seed, spawn_key=(k,)).generate_state(1)[0])
         for k in range(episodes)
