@@ -92,9 +92,13 @@ class EnsembleMLP(nn.Module):
         out_dim: int,
         activation: str = "relu",
         output_activation: str | None = None,
+        batched: bool | None = None,
     ) -> None:
+        """`batched`: always one batched matmul per layer (True), one GEMM per member (False), or
+        by device (None, `batched_kernels`). Small stacks (SAC's seeds) gain from bmm on the CPU
+        too: there the cost is the number of calls, not the arithmetic."""
         super().__init__()
-        self.members = members
+        self.members, self.batched = members, batched
         widths = [in_dim] + [hidden] * depth
         self.hidden = nn.ModuleList(
             EnsembleLinear(members, a, b) for a, b in zip(widths[:-1], widths[1:], strict=True)
@@ -114,7 +118,7 @@ class EnsembleMLP(nn.Module):
         return self._run(x, features=False)[0]
 
     def _run(self, x: torch.Tensor, features: bool) -> tuple[torch.Tensor, torch.Tensor | None]:
-        if batched_kernels(x):
+        if self.batched if self.batched is not None else batched_kernels(x):
             for layer in self.hidden:
                 x = self.act(layer(x))
             return self.out_act(self.out(x)), x

@@ -10,13 +10,14 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from zenpref.common.compute import Compute
 from zenpref.common.config import LearnerConfig, RewardConfig, ScheduleConfig
 from zenpref.common.envs import EnvSpec
 from zenpref.common.flow import SamplesPerInsertLimiter
 from zenpref.common.reward_model import RewardEnsemble
 from zenpref.common.state_entropy import centred_entropy_reward, knn_distance, running_moments
 from zenpref.common.types import REWARD_VERSION_ENV, REWARD_VERSION_NONE, Experience
-from zenpref.common.weights import all_finite, load_arrays, module_arrays
+from zenpref.common.weights import all_finite, load_arrays
 from zenpref.learner import rune
 from zenpref.learner.replay import ReplayBuffer
 from zenpref.learner.sac import SACAgent, precision_context, sac_update
@@ -34,12 +35,14 @@ class LearnerCore:
         schedule: ScheduleConfig,
         reward_cfg: RewardConfig,
         seed: int,
+        compute: Compute | None = None,
     ) -> None:
+        """`compute`: where the SAC update runs, alone or stacked with other seeds' (a pack)."""
         self.cfg, self.schedule = cfg, schedule
         self.device = torch.device(cfg.device)
         torch.manual_seed(seed)
         self.rng = np.random.default_rng(seed)
-        self.agent = SACAgent(spec.obs_dim, spec.act_dim, cfg.sac, self.device, cfg.precision)
+        self.agent = SACAgent(spec.obs_dim, spec.act_dim, cfg.sac, self.device, cfg.precision, compute)
         self.buffer = ReplayBuffer(cfg.replay_capacity, spec.obs_dim, spec.act_dim)
         self.env_reward = cfg.reward_source == "env"
         self.reward_model = RewardEnsemble.from_config(spec.obs_dim, spec.act_dim, reward_cfg).to(self.device)
@@ -175,7 +178,7 @@ class LearnerCore:
     def policy_weights(self) -> tuple[dict[str, np.ndarray], int] | None:
         """The actor's weights under a new policy version; None (and no new version) if any
         weight is NaN or inf: such a policy is never published."""
-        arrays = module_arrays(self.agent.actor)
+        arrays = {k: v.cpu().numpy().astype(np.float32) for k, v in self.agent.actor_state().items()}
         if not all_finite(arrays):
             self.nonfinite_policies += 1
             return None

@@ -1,30 +1,28 @@
-"""Soft Actor-Critic as B-Pref runs it, with the double-Q critic as one batched ensemble."""
+"""Soft Actor-Critic as B-Pref runs it, one gradient step for every seed of a stack at once.
+
+`stacked_sac_update` is the one SAC update: it takes the batches of the seeds that asked
+(`{seed: SACRequest}`) and steps each of them as a single SAC learner would, with the seeds'
+networks stacked (`sac_stack.SACStack`) so that a layer is one batched matmul for all of them.
+What the algorithm keeps per seed stays per seed: the temperature, the non-finite skip, the
+actor and target schedules, the optimiser's step count. `SACAgent` is one seed's view of the
+stack; a single run's agent is the only member of a stack of one.
+"""
 
 from __future__ import annotations
 
 import contextlib
-import copy
-import math
+import functools
+from dataclasses import dataclass
 
 import torch
-from torch import nn
 
+from zenpref.common.compute import Compute, Solo
 from zenpref.common.config import PRECISIONS, Precision, SACConfig
-from zenpref.common.nets import EnsembleMLP, orthogonal_init
-from zenpref.common.policy import SquashedGaussianActor
+from zenpref.common.policy import SquashedGaussianActor, squashed_sample
 from zenpref.learner.replay import TransitionBatch
+from zenpref.learner.sac_stack import HEADS, SACStack, make_critic
 
-
-def make_critic(obs_dim: int, act_dim: int, cfg: SACConfig) -> EnsembleMLP:
-    """Two Q-networks over concat(obs, action), evaluated together: output `[2, B, 1]`."""
-    critic = EnsembleMLP(2, obs_dim + act_dim, cfg.hidden, cfg.depth, 1, activation="relu")
-    critic.apply(orthogonal_init)
-    return critic
-
-
-def adam(params: list[torch.Tensor] | object, lr: float) -> torch.optim.Adam:
-    """Adam with the fused kernel (one kernel for all parameters instead of a dozen per tensor)."""
-    return torch.optim.Adam(params, lr=lr, fused=True)
+__all__ = ["SACAgent", "SACRequest", "make_critic", "precision_context", "sac_update", "stacked_sac_update"]
 
 
 def precision_context(precision: Precision, device: torch.device) -> contextlib.AbstractContextManager:
@@ -37,8 +35,19 @@ def precision_context(precision: Precision, device: torch.device) -> contextlib.
     return contextlib.nullcontext()
 
 
+@dataclass(frozen=True)
+class SACRequest:
+    """One seed's gradient step: its batch, its reward `[B, 1]`, its noise, what is due."""
+
+    batch: TransitionBatch
+    reward: torch.Tensor
+    noise_next: torch.Tensor  # [B, A]: the target's next-action sample
+    noise_pi: torch.Tensor | None  # [B, A]: the actor's sample; None when no actor update is due
+    update_target: bool
+
+
 class SACAgent:
-    """Networks, target network, temperature and optimisers of one SAC learner."""
+    """One seed's SAC learner: its member of the process's `SACStack` (`compute.shared`)."""
 
     def __init__(
         self,
@@ -47,118 +56,230 @@ class SACAgent:
         cfg: SACConfig,
         device: torch.device,
         precision: Precision = "fp32",
+        compute: Compute | None = None,
     ) -> None:
-        self.cfg, self.device, self.precision = cfg, device, precision
-        self.obs_dim, self.act_dim = obs_dim, act_dim
-        self.actor = SquashedGaussianActor(
-            obs_dim, act_dim, cfg.hidden, cfg.depth, (cfg.log_std_min, cfg.log_std_max)
-        ).to(device)
-        self.log_alpha = torch.tensor(math.log(cfg.init_temperature), device=device, requires_grad=True)
-        self.target_entropy = -float(act_dim)
-        self.skipped_nonfinite = 0  # gradient steps refused because a loss was NaN or inf
-        self.actor_opt = adam(self.actor.parameters(), cfg.actor_lr)
-        self.alpha_opt = adam([self.log_alpha], cfg.alpha_lr)
-        self.reset_critic()
+        self.compute = compute or Solo()
+        self.cfg, self.device, self.act_dim = cfg, device, act_dim
+        self.stack = self.compute.shared(
+            "sac", lambda n: SACStack(n, obs_dim, act_dim, cfg, device, precision)
+        )
+        self.index = self.compute.index
+        self.stack.init_member(self.index)
 
     def reset_critic(self) -> None:
-        """Fresh critic, target and critic optimiser; the actor and temperature are kept."""
-        self.critic = make_critic(self.obs_dim, self.act_dim, self.cfg).to(self.device)
-        self.critic_target = copy.deepcopy(self.critic)
-        self.critic_target.requires_grad_(False)
-        self.critic_opt = adam(self.critic.parameters(), self.cfg.critic_lr)
+        self.stack.reset_critic(self.index)
 
     @property
-    def alpha(self) -> torch.Tensor:
-        return self.log_alpha.exp()
+    def alpha(self) -> float:
+        return float(self.stack.log_alpha.detach()[self.index].exp())
 
-    _PARTS = ("actor", "critic", "critic_target", "actor_opt", "critic_opt", "alpha_opt")
+    @property
+    def skipped_nonfinite(self) -> int:
+        return self.stack.skipped_nonfinite[self.index]
+
+    def actor_state(self) -> dict[str, torch.Tensor]:
+        """The actor in `SquashedGaussianActor`'s layout: what is published and exported."""
+        return self.stack.actor_state(self.index)
+
+    def load_actor(self, state: dict[str, torch.Tensor]) -> None:
+        self.stack.load_actor(self.index, state)
+
+    def actor_module(self) -> SquashedGaussianActor:
+        """A copy of the actor as a network of its own (to check and load an exported policy into)."""
+        stack = self.stack
+        with torch.device("meta"):  # no initialisation drawn: the weights are copied in
+            actor = SquashedGaussianActor(
+                stack.obs_dim,
+                stack.act_dim,
+                self.cfg.hidden,
+                self.cfg.depth,
+                (self.cfg.log_std_min, self.cfg.log_std_max),
+            )
+        actor = actor.to_empty(device=self.device)
+        actor.load_state_dict(self.actor_state())
+        return actor
+
+    def critic_state(self) -> dict[str, torch.Tensor]:
+        return self.stack.member_state(self.index)["critic"]
 
     def state_dict(self) -> dict:
-        return {k: getattr(self, k).state_dict() for k in self._PARTS} | {
-            "log_alpha": self.log_alpha.detach().cpu(),
-            "skipped_nonfinite": self.skipped_nonfinite,
-        }
+        return self.stack.member_state(self.index)
 
     def load_state_dict(self, state: dict) -> None:
-        for key in self._PARTS:
-            getattr(self, key).load_state_dict(state[key])
-        with torch.no_grad():
-            self.log_alpha.copy_(state["log_alpha"].to(self.device))
-        self.skipped_nonfinite = int(state["skipped_nonfinite"])
+        self.stack.load_member_state(self.index, state)
 
+    def update(
+        self, batch: TransitionBatch, reward: torch.Tensor, step: int, update_actor: bool = True
+    ) -> dict:
+        """One gradient step on `batch`; the noise is drawn here, in this seed's own RNG stream,
+        in the order a single agent draws it (the target's sample, then the actor's)."""
+        cfg, shape = self.cfg, (batch.obs.shape[0], self.act_dim)
+        noise_next = torch.randn(shape, device=self.device)
+        actor_due = update_actor and step % cfg.actor_update_every == 0
+        noise_pi = torch.randn(shape, device=self.device) if actor_due else None
+        request = SACRequest(batch, reward, noise_next, noise_pi, step % cfg.critic_target_update_every == 0)
+        return self.compute.call(self.stack_update, request)
 
-def _sa(obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-    return torch.cat([obs, action], dim=-1)
+    @property
+    def stack_update(self) -> functools.partial:
+        """The stack's update, one object per stack: the pack groups calls by it."""
+        update = getattr(self.stack, "_update_fn", None)
+        if update is None:
+            update = self.stack._update_fn = functools.partial(stacked_sac_update, self.stack)
+        return update
 
 
 def sac_update(
-    agent: SACAgent,
-    batch: TransitionBatch,
-    reward: torch.Tensor,
-    step: int,
-    update_actor: bool = True,
+    agent: SACAgent, batch: TransitionBatch, reward: torch.Tensor, step: int, update_actor: bool = True
 ) -> dict[str, float]:
-    """One SAC gradient step on `batch` with `reward` `[B, 1]`; returns namespaced metrics."""
-    cfg = agent.cfg
-    alpha = agent.alpha.detach()
-    mixed = precision_context(agent.precision, agent.device)
+    """One SAC gradient step of `agent`'s seed on `batch` with `reward` `[B, 1]`; namespaced metrics."""
+    return agent.update(batch, reward, step, update_actor)
+
+
+def _rows(
+    requests: dict[int, SACRequest], seeds: int, field: str, only: list[int] | None = None
+) -> torch.Tensor:
+    """One field of the requests stacked `[N, ...]`; zeros for the seeds not asking (or not in `only`)."""
+    asked = only if only is not None else list(requests)
+    first = _field(requests[asked[0]], field)
+    if len(asked) == seeds:
+        return torch.stack([_field(requests[i], field) for i in range(seeds)])
+    zero = torch.zeros_like(first)
+    return torch.stack([_field(requests[i], field) if i in asked else zero for i in range(seeds)])
+
+
+def _field(request: SACRequest, field: str) -> torch.Tensor:
+    if field in ("reward", "noise_next", "noise_pi"):
+        return getattr(request, field)
+    return getattr(request.batch, field)
+
+
+def _heads(x: torch.Tensor) -> torch.Tensor:
+    """`[N, B, D]` -> `[2N, B, D]`: each seed's input for both of its Q-heads."""
+    n, b, d = x.shape
+    return x.unsqueeze(1).expand(n, HEADS, b, d).reshape(n * HEADS, b, d)
+
+
+def _min_q(critic: torch.nn.Module, sa: torch.Tensor) -> torch.Tensor:
+    n, b, _ = sa.shape
+    return critic(_heads(sa)).view(n, HEADS, b, 1).min(dim=1).values
+
+
+def _mask(seeds: int, chosen: list[int], device: torch.device) -> torch.Tensor:
+    mask = torch.zeros(seeds, dtype=torch.bool)
+    mask[chosen] = True
+    return mask.to(device)
+
+
+def stacked_sac_update(stack: SACStack, requests: dict[int, SACRequest]) -> dict[int, dict[str, float]]:
+    """One SAC gradient step (Haarnoja et al. 2018, as B-Pref's `SACAgent.update`) for each seed
+    in `requests`; the other seeds' members are computed on zeros and left untouched."""
+    n, cfg, device = stack.seeds, stack.cfg, stack.device
+    asked = sorted(requests)
+    mixed = precision_context(stack.precision, device)
+    obs, next_obs = _rows(requests, n, "obs"), _rows(requests, n, "next_obs")
+    reward, not_done = _rows(requests, n, "reward"), _rows(requests, n, "not_done")
+    alpha = stack.log_alpha.detach().exp().view(n, 1, 1)
 
     # Critic: soft Bellman target from the target critic, min over the two heads.
     with torch.no_grad(), mixed:
-        next_action, next_log_prob = agent.actor.sample(batch.next_obs)
-        target_q = agent.critic_target(_sa(batch.next_obs, next_action)).min(dim=0).values.float()
-    target_q = reward + batch.not_done * cfg.discount * (target_q - alpha * next_log_prob.float())
+        next_action, next_log_prob = squashed_sample(
+            *stack.actor.distribution(next_obs), _rows(requests, n, "noise_next")
+        )
+        target_q = _min_q(stack.critic_target, torch.cat([next_obs, next_action], dim=-1)).float()
+    target_q = reward + not_done * cfg.discount * (target_q - alpha * next_log_prob.float())
+    b = obs.shape[1]
     with mixed:
-        q = agent.critic(batch.obs_action).float()  # [2, B, 1]
-    critic_loss = (q - target_q).pow(2).mean(dim=(1, 2)).sum()  # MSE per head, summed
-    if not torch.isfinite(critic_loss):
-        # A NaN reward or a diverged critic: skip the whole step rather than poison the weights.
-        agent.skipped_nonfinite += 1
-        return {"learner/skipped_nonfinite": float(agent.skipped_nonfinite)}
-    agent.critic_opt.zero_grad(set_to_none=True)
-    critic_loss.backward()
-    agent.critic_opt.step()
-    metrics = {
-        "losses/critic_loss": float(critic_loss.detach()),
-        "values/q": float(q.detach().mean()),
-        "values/batch_reward": float(reward.mean()),
-    }
+        q = stack.critic(_heads(_rows(requests, n, "obs_action"))).float().view(n, HEADS, b, 1)
+    critic_loss = (q - target_q.unsqueeze(1)).pow(2).mean(dim=(2, 3)).sum(dim=1)  # MSE per head, summed
+    finite = torch.isfinite(critic_loss).tolist()
+    # A NaN reward or a diverged critic: that seed skips the whole step rather than poison its weights.
+    critic_steps = [i for i in asked if finite[i]]
+    stack.critic_opt.zero_grad()
+    if critic_steps:
+        torch.where(_mask(n, critic_steps, device), critic_loss, 0.0).sum().backward()
+        stack.critic_opt.step(critic_steps)
+    metrics: dict[int, dict[str, float]] = {i: {} for i in asked}
+    for i in asked:
+        if not finite[i]:
+            stack.skipped_nonfinite[i] += 1
+            metrics[i]["learner/skipped_nonfinite"] = float(stack.skipped_nonfinite[i])
+    if critic_steps:
+        losses, qs, rewards = (
+            critic_loss.tolist(),
+            q.detach().mean(dim=(1, 2, 3)).tolist(),
+            reward.mean(dim=(1, 2)).tolist(),
+        )
+        for i in critic_steps:
+            metrics[i] |= {
+                "losses/critic_loss": losses[i],
+                "values/q": qs[i],
+                "values/batch_reward": rewards[i],
+            }
 
     # Actor and temperature, against the just-updated critic (frozen for this step).
-    if update_actor and step % cfg.actor_update_every == 0:
-        with mixed:
-            action, log_prob = agent.actor.sample(batch.obs)
-            agent.critic.requires_grad_(False)
-            q_pi = agent.critic(_sa(batch.obs, action)).min(dim=0).values.float()
-            agent.critic.requires_grad_(True)
-        log_prob = log_prob.float()
-        actor_loss = (alpha * log_prob - q_pi).mean()
-        if not torch.isfinite(actor_loss):
-            agent.skipped_nonfinite += 1
-            return metrics | {"learner/skipped_nonfinite": float(agent.skipped_nonfinite)}
-        alpha_loss = (agent.alpha * (-log_prob - agent.target_entropy).detach()).mean()
-        # One backward for both: the actor loss holds alpha detached and the temperature loss
-        # log_prob detached, so each parameter gets exactly its own loss's gradient.
-        agent.actor_opt.zero_grad(set_to_none=True)
-        agent.alpha_opt.zero_grad(set_to_none=True)
-        (actor_loss + alpha_loss).backward()
-        agent.actor_opt.step()
-        agent.alpha_opt.step()
-        metrics.update(
-            {
-                "losses/actor_loss": float(actor_loss.detach()),
-                "losses/alpha_loss": float(alpha_loss.detach()),
-                "values/alpha": float(agent.alpha.detach()),
-                "values/entropy": float(-log_prob.detach().mean()),
-            }
-        )
-
-    if step % cfg.critic_target_update_every == 0:
-        soft_update(agent.critic, agent.critic_target, cfg.critic_tau)
+    actor_due = [i for i in critic_steps if requests[i].noise_pi is not None]
+    actor_steps = _actor_step(stack, requests, actor_due, obs, alpha, metrics) if actor_due else []
+    skipped_actor = set(actor_due) - set(actor_steps)
+    targets = [i for i in critic_steps if requests[i].update_target and i not in skipped_actor]
+    if targets:
+        _soft_update(stack, targets, cfg.critic_tau)
     return metrics
 
 
+def _actor_step(
+    stack: SACStack, requests: dict[int, SACRequest], due: list[int], obs: torch.Tensor, alpha: torch.Tensor,
+    metrics: dict[int, dict[str, float]],
+) -> list[int]:  # fmt: skip
+    """The actor and temperature step of the seeds in `due`; returns those that took it."""
+    n, device = stack.seeds, stack.device
+    with precision_context(stack.precision, device):
+        action, log_prob = squashed_sample(
+            *stack.actor.distribution(obs), _rows(requests, n, "noise_pi", due)
+        )
+        stack.critic.requires_grad_(False)
+        q_pi = _min_q(stack.critic, torch.cat([obs, action], dim=-1)).float()
+        stack.critic.requires_grad_(True)
+    log_prob = log_prob.float()
+    actor_loss = (alpha * log_prob - q_pi).mean(dim=(1, 2))
+    finite = torch.isfinite(actor_loss).tolist()
+    steps = [i for i in due if finite[i]]
+    for i in due:
+        if not finite[i]:
+            stack.skipped_nonfinite[i] += 1
+            metrics[i]["learner/skipped_nonfinite"] = float(stack.skipped_nonfinite[i])
+    if not steps:
+        return []
+    alpha_loss = (stack.log_alpha.exp().view(n, 1, 1) * (-log_prob - stack.target_entropy).detach()).mean(
+        dim=(1, 2)
+    )
+    # One backward for both: the actor loss holds alpha detached and the temperature loss
+    # log_prob detached, so each parameter gets exactly its own loss's gradient.
+    stack.actor_opt.zero_grad()
+    stack.alpha_opt.zero_grad()
+    torch.where(_mask(n, steps, device), actor_loss + alpha_loss, 0.0).sum().backward()
+    stack.actor_opt.step(steps)
+    stack.alpha_opt.step(steps)
+    actor_losses, alpha_losses = actor_loss.tolist(), alpha_loss.tolist()
+    alphas, entropy = stack.log_alpha.detach().exp().tolist(), (-log_prob.detach()).mean(dim=(1, 2)).tolist()
+    for i in steps:
+        metrics[i] |= {
+            "losses/actor_loss": actor_losses[i],
+            "losses/alpha_loss": alpha_losses[i],
+            "values/alpha": alphas[i],
+            "values/entropy": entropy[i],
+        }
+    return steps
+
+
 @torch.no_grad()
-def soft_update(source: nn.Module, target: nn.Module, tau: float) -> None:
-    """target <- target + tau (source - target), all parameters in one foreach call."""
-    torch._foreach_lerp_(list(target.parameters()), list(source.parameters()), tau)
+def _soft_update(stack: SACStack, seeds: list[int], tau: float) -> None:
+    """target <- target + tau (source - target) for `seeds`' members, in one foreach call."""
+    target, source = list(stack.critic_target.parameters()), list(stack.critic.parameters())
+    if len(seeds) == stack.seeds:
+        torch._foreach_lerp_(target, source, tau)
+        return
+    weight = torch.zeros(stack.seeds, device=stack.device)
+    weight[seeds] = tau
+    weight = weight.repeat_interleave(HEADS).view(-1, 1, 1)
+    torch._foreach_lerp_(target, source, [weight] * len(target))

@@ -15,6 +15,7 @@ import torch
 
 from zenpref.common import wire
 from zenpref.common.checkpoint import Checkpointer
+from zenpref.common.compute import Compute
 from zenpref.common.config import ExperimentConfig
 from zenpref.common.envs import probe_spec
 from zenpref.common.ingest import Ingest
@@ -45,10 +46,13 @@ def run_learner(
         log.info("learner stopping: %s", bus.stop_reason)
 
 
-def open_learner(cfg: ExperimentConfig, bus: Transport, run_dir: str | Path | None = None) -> LearnerShell:
-    """The learner role on `bus`: its core, driver, ingest and checkpoint (resumed if one is there)."""
+def open_learner(
+    cfg: ExperimentConfig, bus: Transport, run_dir: str | Path | None = None, compute: Compute | None = None
+) -> LearnerShell:
+    """The learner role on `bus`: its core, driver, ingest and checkpoint (resumed if one is there);
+    `compute`: where its SAC updates run (stacked with other seeds' in a pack, else alone)."""
     spec = probe_spec(cfg.env.task, cfg.env.metaworld_mode)
-    core = learner_core(cfg, spec)
+    core = learner_core(cfg, spec, compute)
     # A new incarnation at each start tells the actors that what this learner never took in
     # is no longer in flight.
     driver = LearnerDriver(core, cfg, incarnation=bus.incarnation(), now=bus.now(), clock=bus.now)

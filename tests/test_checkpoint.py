@@ -73,8 +73,8 @@ def test_a_restored_learner_takes_exactly_the_updates_the_original_would(tmp_pat
     twin.load_state_dict(state)  # also rewinds torch's global RNG to the checkpoint's
     assert (twin.env_steps, twin.updates, twin.policy_version, twin.reward_version) == (60, 5, 1, 1)
     assert twin.update() == a
-    for p, q in zip(core.agent.actor.parameters(), twin.agent.actor.parameters(), strict=True):
-        assert torch.equal(p, q)
+    mine, theirs = core.agent.actor_state(), twin.agent.actor_state()
+    assert all(torch.equal(mine[k], theirs[k]) for k in mine)
 
 
 def test_nan_rewards_skip_the_update_and_a_nan_policy_is_never_published():
@@ -82,12 +82,14 @@ def test_nan_rewards_skip_the_update_and_a_nan_policy_is_never_published():
     core.observe(experience(length=60))
     core.set_reward_weights(reward_arrays(), 1)
     core.buffer.reward[:] = np.nan
-    before = [p.clone() for p in core.agent.critic.parameters()]
+    before = core.agent.critic_state()
     core.update()
     assert core.agent.skipped_nonfinite == 1
-    assert all(torch.equal(p, q) for p, q in zip(before, core.agent.critic.parameters(), strict=True))
-    with torch.no_grad():
-        next(core.agent.actor.parameters()).fill_(float("nan"))
+    after = core.agent.critic_state()
+    assert all(torch.equal(before[k], after[k]) for k in before)
+    actor = core.agent.actor_state()
+    actor["trunk.0.weight"].fill_(float("nan"))
+    core.agent.load_actor(actor)
     version = core.policy_version
     assert core.policy_weights() is None
     assert core.policy_version == version and core.nonfinite_policies == 1

@@ -147,13 +147,13 @@ def test_a_run_starts_from_exported_models(exported, tmp_path):
     reward = reward_core(started, spec, tmp_path)
     policy, _ = export.policy_net(directory)
     ensemble, _ = export.reward_net(directory)
-    for mine, theirs in ((learner.agent.actor, policy), (reward.model, ensemble)):
+    for mine, theirs in ((learner.agent.actor_module(), policy), (reward.model, ensemble)):
         for key, value in theirs.state_dict().items():
             torch.testing.assert_close(mine.state_dict()[key], value, rtol=0, atol=0)
     reward.store.close()
     # Without init the same seed builds other weights: the init is what made them equal.
     fresh = learner_core(resolve("smoke", "ours"), spec)
-    assert not torch.equal(fresh.agent.actor.trunk[0].weight, policy.trunk[0].weight)
+    assert not torch.equal(fresh.agent.actor_state()["trunk.0.weight"], policy.trunk[0].weight)
     bigger = resolve("smoke", "ours", [f"reward.init={directory}", "reward.hidden=32"])
     with pytest.raises(export.ExportError, match="sizes differ"):
         reward_core(bigger, spec, tmp_path / "other")

@@ -1,3 +1,5 @@
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -9,6 +11,7 @@ from zenpref.common.reward_model import RewardEnsemble
 from zenpref.common.types import REWARD_VERSION_ENV, REWARD_VERSION_NONE
 from zenpref.common.weights import WeightsError, module_arrays
 from zenpref.learner.core import LearnerCore, LearnerError
+from zenpref.learner.sac_stack import make_critic
 
 SPEC = EnvSpec("test", 3, 2, 100, False)
 SCHEDULE = ScheduleConfig(total_env_steps=1000, seed_steps=20, unsup_steps=30)
@@ -64,12 +67,18 @@ def test_a_new_reward_version_relabels_every_row_and_new_rows_are_labelled_on_ar
 def test_first_reward_model_resets_the_critic_but_keeps_the_actor():
     core = learner()
     core.observe(experience(length=40))
-    actor = [p.clone() for p in core.agent.actor.parameters()]
-    critic = core.agent.critic
-    core.set_reward_weights(reward_arrays(), 1)
-    assert core.agent.critic is not critic
-    # The actor was then trained by the reset updates, but it is the same network.
-    assert [p.shape for p in core.agent.actor.parameters()] == [p.shape for p in actor]
+    actor, critic = core.agent.actor_state(), core.agent.critic_state()
+    # What the reset draws: a fresh critic from the RNG as it stands (no reset updates to train it).
+    core.cfg = dataclasses.replace(core.cfg, reset_updates=0)
+    arrays = reward_arrays()  # (which draws a fresh ensemble's weights itself)
+    rng = torch.get_rng_state()
+    core.set_reward_weights(arrays, 1)
+    torch.set_rng_state(rng)
+    fresh = make_critic(core.agent.stack.obs_dim, core.agent.stack.act_dim, core.cfg.sac).state_dict()
+    after = core.agent.critic_state()
+    assert all(torch.equal(after[k], fresh[k]) for k in fresh)
+    assert not all(torch.equal(after[k], critic[k]) for k in critic)
+    assert all(torch.equal(actor[k], core.agent.actor_state()[k]) for k in actor)  # kept
 
 
 def test_model_learner_refuses_the_environment_reward():

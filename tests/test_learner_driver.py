@@ -427,10 +427,11 @@ def test_nan_weights_are_never_published_and_the_next_update_tries_again():
     sent = Sent()
     d.tick(0.0, None, sent)
     assert sent.versions == [1]
-    actor = d.core.agent.actor
-    healthy = {k: v.clone() for k, v in actor.state_dict().items()}
-    with torch.no_grad():
-        next(actor.parameters()).fill_(float("nan"))
+    agent = d.core.agent
+    healthy = agent.actor_state()
+    agent.load_actor(
+        {k: torch.full_like(v, float("nan")) if k == "trunk.0.weight" else v for k, v in healthy.items()}
+    )
     clock.now = 1.0  # the bound passed: each update of this burst offers a NaN policy
     feed(d, 10, start=SEED + 10)
     d.tick(1.0, None, sent)
@@ -439,7 +440,7 @@ def test_nan_weights_are_never_published_and_the_next_update_tries_again():
     assert tried == 10
     d.tick(1.0, None, sent)  # an idle tick: no update since, the same weights are not tried again
     assert d.core.nonfinite_policies == tried
-    actor.load_state_dict(healthy)
+    agent.load_actor(healthy)
     feed(d, 10, start=SEED + 20)
     d.tick(1.0, None, sent)  # no time passed, but none went out since 0.0: the next one goes
     assert sent.versions == [1, 2] and all(np.isfinite(a).all() for a in sent[1].arrays.values())

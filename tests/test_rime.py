@@ -164,10 +164,11 @@ def test_the_pre_training_reward_is_centred_and_clipped_and_the_critic_is_kept()
                             reset_updates=0, critic_reset=reset)  # fmt: skip
         core = LearnerCore(spec, cfg, schedule, reward, seed=0)
         core.observe(experience(length=20))
-        before = [p.clone() for p in core.agent.critic.parameters()]
+        before = core.agent.critic_state()
         torch.manual_seed(1)
         core.set_reward_weights(module_arrays(RewardEnsemble.from_config(3, 2, reward)), 1)
-        same = all(torch.equal(a, b) for a, b in zip(before, core.agent.critic.parameters(), strict=True))
+        after = core.agent.critic_state()
+        same = all(torch.equal(before[k], after[k]) for k in before)
         assert same is not reset
 
 

@@ -43,6 +43,11 @@ PRESET_HELP = f"Preset: {', '.join(PRESETS)}."
 METHOD_HELP = f"Method: {', '.join(METHODS)}."
 # `zenpref run`'s longer options, named here so that its signature reads as a list.
 SerialOpt = typer.Option(False, help="Every role in this process, in turn, over an in-memory bus (no Zenoh).")
+SeedsOpt = typer.Option(
+    None,
+    help="With --serial: run these seeds (e.g. 1,2,3,4) as one pack in this process, their compute "
+    "stacked; each seed writes RUN_DIR/seed-S/.",
+)
 ListenOpt = typer.Option(
     None, help="Endpoint to listen on, e.g. tcp/0.0.0.0:7447, so that remote actors can join."
 )
@@ -92,6 +97,7 @@ def run(
     run_dir: Path = typer.Option(None, help="Run directory (default: runs/NAME-sSEED-TIME)."),
     name: str = typer.Option(None, help="Run name, the Zenoh key space (default: PRESET-METHOD)."),
     serial: bool = SerialOpt,
+    seeds: str = SeedsOpt,
     actors: int = typer.Option(1, min=1, help="Actor processes."),
     listen: str = ListenOpt,
     timeout: float = typer.Option(None, help="Give up after this many seconds."),
@@ -126,6 +132,9 @@ def run(
     typer.echo(f"zenpref: {cfg.method} on {cfg.env.task}, {cfg.schedule.total_env_steps:,} env steps, {how}")
     if cfg.oracle.backend == "human" and cfg.uses_reward_model and not serial:
         typer.echo(f"labelling page: http://{web.host}:{web.port}/ (the run goes on while people label)")
+    if seeds is not None:
+        _run_pack(cfg, seeds, run_dir, serial and seed is None, logged)
+        return
     if serial:
         result = _with_progress(cfg, lambda say, tick, _bar: _serial(cfg, directory, say, tick, logged))
     else:
@@ -178,6 +187,39 @@ def _serial(
     from zenpref.runtime.run.serial import run_serial
 
     return run_serial(cfg, directory, progress=say, on_tick=on_tick, wandb_settings=logged)
+
+
+def _run_pack(
+    cfg: ExperimentConfig, seeds_text: str, run_dir: Path | None, allowed: bool, logged: object
+) -> None:
+    """`--serial --seeds`: the pack's runs, each reported; exit 1 unless every seed finished."""
+    import dataclasses
+
+    from zenpref.runtime.run.serial_pack import PackError, parse_seeds, run_pack, seed_dir
+
+    if not allowed:
+        fail("--seeds runs a pack of serial runs: use it with --serial and without --seed")
+    try:
+        seeds = parse_seeds(seeds_text)
+    except ValueError as err:
+        fail(str(err))
+        raise
+    directory = run_dir or Path("runs") / f"{cfg.name}-seeds-{time.strftime('%Y%m%d-%H%M%S')}"
+    typer.echo(f"a pack of {len(seeds)} seeds ({', '.join(map(str, seeds))}) in {directory}")
+    try:
+        results = run_pack(cfg, seeds, directory, progress=typer.echo, wandb_settings=logged)
+    except (FileExistsError, ValueError, PackError) as err:
+        fail(str(err))
+        raise
+    unfinished = []
+    for seed, result in zip(seeds, results, strict=True):
+        typer.echo(f"seed {seed}:")
+        try:
+            report_run(dataclasses.replace(cfg, seed=seed), seed_dir(directory, seed), result)
+        except typer.Exit:
+            unfinished.append(seed)
+    if unfinished:
+        raise typer.Exit(1)
 
 
 def _distributed(

@@ -293,6 +293,37 @@ def load_(
     _emit(measure(launch, actors, seconds), json_out)
 
 
+@bench_app.command("pack")
+def pack(
+    method: str = typer.Option("pebble"),
+    labels: int = typer.Option(40, help="The study cell's label budget."),
+    sizes: str = typer.Option("1,2,4,8,16", help="Pack sizes N (comma-separated)."),
+    steps: int = typer.Option(None, help="Env steps a run (default: the cell's 40 000)."),
+    core: int = typer.Option(0, help="The core every run is pinned to (-1: not pinned)."),
+    out: Path = typer.Option(None, help="Also write the result as JSON here."),
+    json_out: bool = JsonOpt,
+) -> None:
+    """Runs per core-hour of the CPU study's cell as packs of N seeds (`run --serial --seeds`)
+    against N separate serial runs, whole processes pinned to one core, start-up included."""
+    from zenpref.bench.pack import measure
+    from zenpref.runtime.study.study import CARTPOLE, budget_overrides
+
+    args = ["--preset", CARTPOLE.preset, "--method", method]
+    for override in budget_overrides(CARTPOLE, labels):
+        args += ["--set", override]
+    if steps is not None:
+        args += ["--steps", str(steps)]
+    result = measure(
+        args, tuple(int(n) for n in sizes.split(",")), core=None if core < 0 else core, say=typer.echo
+    )
+    if out is not None:
+        out.write_text(json.dumps(result, indent=2) + "\n")
+    if json_out:
+        typer.echo(json.dumps(result, indent=2))
+        return
+    print_rows(result["packs"], False)
+
+
 def register(app: typer.Typer) -> None:
     app.add_typer(bench_app, name="bench")
 

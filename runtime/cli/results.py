@@ -12,6 +12,13 @@ from zenpref.common.config import METHODS
 from zenpref.common.presets import PRESETS
 from zenpref.runtime.cli.common import SET_HELP, fail
 
+PackOpt = typer.Option(
+    8,
+    min=1,
+    help="Serial cells that differ only in their seed run this many seeds to a process, their "
+    "compute stacked (`run --serial --seeds`); 1: one run a process.",
+)
+
 
 def sweep(
     preset: str = typer.Option(..., help=f"Preset: {', '.join(PRESETS)}."),
@@ -23,6 +30,7 @@ def sweep(
     sets: list[str] = typer.Option([], "--set", help=SET_HELP),
     device: str = typer.Option(None, help="cpu or cuda for every run's learner and reward service."),
     serial: bool = typer.Option(False, "--serial", help="Each cell in serial mode (one process)."),
+    pack: int = PackOpt,
 ) -> None:
     """Run a methods x seeds grid; each cell a full distributed run. Re-run to resume."""
     from zenpref.runtime.study.sweep import sweep as run_sweep
@@ -36,7 +44,16 @@ def sweep(
         fail(f"unknown method(s) {unknown} or preset {preset!r}")
     directory = out or Path("runs") / f"grid-{preset}"
     dirs = run_sweep(
-        preset, chosen, seeds, directory, parallel, list(sets), actors, say=typer.echo, serial=serial
+        preset,
+        chosen,
+        seeds,
+        directory,
+        parallel,
+        list(sets),
+        actors,
+        say=typer.echo,
+        serial=serial,
+        pack=pack,
     )
     typer.echo(f"grid done: {len(dirs)} runs in {directory}")
     typer.echo(f"next: zenpref plot {directory}/*/ && zenpref report {directory}/*/")
@@ -105,6 +122,7 @@ def reproduce_cpu(
         help="Instead: RIME vs PEBBLE with a mislabelling teacher, and RUNE and QPA at the middle budget "
         "(40 runs, ~1.2 h) -> cpu-extended.md beside cpu.md; grid default runs/cpu-extended.",
     ),
+    pack: int = PackOpt,
 ) -> None:
     """The CPU study: six methods x label budgets x seeds on cartpole-swingup -> cpu.md, cpu-study.json."""
     from zenpref.runtime.study.reproduce import cpu, cpu_extended
@@ -113,10 +131,10 @@ def reproduce_cpu(
     if extended:
         out = out.with_name("cpu-extended.md") if out.name == "cpu.md" else out
         grid = Path("runs/cpu-extended") if grid == Path("runs/cpu-study") else grid
-        written = cpu_extended(out, grid, seeds, parallel, say=typer.echo, run=not page_only)
+        written = cpu_extended(out, grid, seeds, parallel, say=typer.echo, run=not page_only, pack=pack)
         typer.echo(f"wrote {written}")
         return
-    typer.echo(f"wrote {cpu(out, grid, seeds, parallel, full, say=typer.echo, run=not page_only)}")
+    typer.echo(f"wrote {cpu(out, grid, seeds, parallel, full, say=typer.echo, run=not page_only, pack=pack)}")
 
 
 @reproduce_app.command("gpu")
@@ -127,6 +145,7 @@ def reproduce_gpu(
     full: bool = typer.Option(False, "--full", help="Also triplet, ad and surf at every budget."),
     out: Path = typer.Option(None, help="Default docs/results/gpu-TASK.md."),
     grid: Path = typer.Option(Path("runs/gpu-study")),
+    pack: int = PackOpt,
 ) -> None:
     """The CPU study's grid at paper scale on a GPU: half, the paper's and twice its labels."""
     from zenpref.runtime.study.reproduce import paper
@@ -136,7 +155,7 @@ def reproduce_gpu(
         fail(f"--task must be one of {', '.join(GPU_STUDIES)}")
     out = out or Path("docs/results") / f"gpu-{task}.md"
     out.parent.mkdir(parents=True, exist_ok=True)
-    typer.echo(f"wrote {paper(task, out, grid, seeds, parallel, full, say=typer.echo)}")
+    typer.echo(f"wrote {paper(task, out, grid, seeds, parallel, full, say=typer.echo, pack=pack)}")
 
 
 @reproduce_app.command("gpu-10min")

@@ -18,9 +18,11 @@ from pathlib import Path
 import torch
 
 from zenpref.common import wire
+from zenpref.common.compute import Compute
 from zenpref.common.config import ExperimentConfig
 from zenpref.common.memory_bus import Hub, MemoryBus
 from zenpref.common.shell import RoleShell
+from zenpref.runtime.run.pack import Seat
 from zenpref.runtime.run.recorder import Recorder
 from zenpref.runtime.run.result import RunResult
 from zenpref.runtime.run.run_state import prepare_run_dir, run_is_over, status_line, update_result
@@ -37,8 +39,11 @@ TICK_EVERY = 100  # rounds between progress updates (`on_tick`)
 STATUS_EVERY_S = 2.0  # wall seconds between status lines, as the launcher prints them
 
 
-def open_role(cfg: ExperimentConfig, spec: RoleSpec, hub: Hub, run_dir: Path) -> RoleShell:
-    """One role instance of the topology as a shell on `hub` (its modules imported only here)."""
+def open_role(
+    cfg: ExperimentConfig, spec: RoleSpec, hub: Hub, run_dir: Path, compute: Compute | None = None
+) -> RoleShell:
+    """One role instance of the topology as a shell on `hub` (its modules imported only here);
+    `compute`: where its heavy steps run (a pack's seat, or alone)."""
     bus = MemoryBus(hub, cfg.name, spec.role, spec.instance)
     if spec.role == "actor":
         from zenpref.actors.service import open_actor
@@ -47,7 +52,7 @@ def open_role(cfg: ExperimentConfig, spec: RoleSpec, hub: Hub, run_dir: Path) ->
     if spec.role == "learner":
         from zenpref.learner.service import open_learner
 
-        return open_learner(cfg, bus, run_dir)
+        return open_learner(cfg, bus, run_dir, compute)
     if spec.role == "reward":
         from zenpref.reward_service.service import open_reward
 
@@ -66,8 +71,11 @@ class SerialRun:
     """The roles of one run, in the order a round ticks them: actors (they step), learner,
     reward service, oracle."""
 
-    def __init__(self, cfg: ExperimentConfig, run_dir: Path, recorder: Recorder) -> None:
-        self.cfg, self.recorder = cfg, recorder
+    def __init__(
+        self, cfg: ExperimentConfig, run_dir: Path, recorder: Recorder, seat: Seat | None = None
+    ) -> None:
+        """`seat`: this run's place in a pack (`pack.py`); it waits there at the end of each round."""
+        self.cfg, self.recorder, self.seat = cfg, recorder, seat
         self.hub = Hub()
         # What the launcher is on Zenoh: the one that records every role's metrics.
         self.watcher = MemoryBus(self.hub, cfg.name, "launcher", "launcher")
@@ -80,7 +88,7 @@ class SerialRun:
             # Actors first: an evaluator that records videos picks MuJoCo's GL backend before
             # anything else makes an environment.
             for spec in self.specs:
-                self.shells[spec.instance] = open_role(cfg, spec, self.hub, run_dir)
+                self.shells[spec.instance] = open_role(cfg, spec, self.hub, run_dir, seat)
         except BaseException:
             self.close_roles()
             raise
@@ -99,6 +107,8 @@ class SerialRun:
                     del live[instance]
             self.hub.clock.advance(ROUND_S)
             rounds += 1
+            if self.seat is not None:
+                self.seat.round_end()
             # Whether the run is over changes only with a record or a role gone: most rounds
             # bring neither.
             changed = self.record() or len(live) != before

@@ -21,7 +21,7 @@ from zenpref.common.presets import resolve
 from zenpref.runtime.study.analysis import load_runs
 from zenpref.runtime.study.plots import plot
 from zenpref.runtime.study.report import report
-from zenpref.runtime.study.sweep import sweep
+from zenpref.runtime.study.sweep import PACK, sweep
 
 GPU_OVERRIDES = (
     "schedule.total_env_steps=40000",
@@ -46,21 +46,28 @@ def cpu(
     full: bool,
     say: Callable[[str], None] = print,
     run: bool = True,
+    pack: int = PACK,
 ) -> Path:
-    """The issue-13 study (runtime/study/study.py) on two CPU cores."""
+    """The issue-13 study (runtime/study/study.py) on two CPU cores, `pack` seeds a process."""
     from zenpref.runtime.study.study import CPU_STUDY
 
-    return run_and_write(replace(CPU_STUDY, seeds=seeds), out, grid_dir, parallel, full, say, run)
+    return run_and_write(replace(CPU_STUDY, seeds=seeds, pack=pack), out, grid_dir, parallel, full, say, run)
 
 
 def cpu_extended(
-    out: Path, grid_dir: Path, seeds: int, parallel: int, say: Callable[[str], None] = print, run: bool = True
+    out: Path,
+    grid_dir: Path,
+    seeds: int,
+    parallel: int,
+    say: Callable[[str], None] = print,
+    run: bool = True,
+    pack: int = PACK,
 ) -> Path:
     """Issue 17's grid beside the study (runtime/study/study_extended.py) -> cpu-extended.md."""
     from zenpref.runtime.study import study_extended_page
     from zenpref.runtime.study.study_extended import EXTENDED, run_extended
 
-    study = replace(EXTENDED, seeds=seeds)
+    study = replace(EXTENDED, seeds=seeds, pack=pack)
     command = "zenpref " + " ".join(shlex.quote(a) for a in sys.argv[1:])
 
     def rewrite(_job) -> None:  # noqa: ANN001
@@ -75,11 +82,14 @@ def cpu_extended(
     return out
 
 
-def paper(task: str, out: Path, grid_dir: Path, seeds: int, parallel: int, full: bool, say=print) -> Path:  # noqa: ANN001
-    """The same grid at paper scale on a GPU (quadruped-walk or sweep-into)."""
+def paper(  # noqa: ANN201
+    task: str, out: Path, grid_dir: Path, seeds: int, parallel: int, full: bool, say=print, pack: int = PACK  # noqa: ANN001
+):
+    """The same grid at paper scale on a GPU (quadruped-walk or sweep-into), each cell's seeds
+    packed so that one process runs them at once on the GPU."""
     from zenpref.runtime.study.study import GPU_STUDIES
 
-    study = replace(GPU_STUDIES[task], seeds=seeds)
+    study = replace(GPU_STUDIES[task], seeds=seeds, pack=pack)
     resolve(study.main.preset, "ours", list(study.main.overrides))  # fail early on a bad override
     return run_and_write(study, out, grid_dir, parallel, full, say)
 

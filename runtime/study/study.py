@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from zenpref.common.config import METHODS
-from zenpref.runtime.study.sweep import BPREF_SEEDS, Cell, Job, done, run_jobs
+from zenpref.runtime.study.sweep import BPREF_SEEDS, PACK, Cell, Job, done, run_jobs
 
 
 @dataclass(frozen=True)
@@ -36,6 +36,7 @@ class Study:
     middle_methods: tuple[str, ...]  # run at the middle budget only, unless --full
     sanity_methods: tuple[str, ...]
     seeds: int
+    pack: int = PACK  # seeds a serial process runs together (`run --seeds`)
     why: str = ""  # the page's paragraph on why this task and these budgets
     sizing: str = ""  # the page's paragraph on why the grid has the shape it has
 
@@ -201,5 +202,5 @@ def run_study(
 ) -> list[Job]:
     todo = jobs(study, grid, full)
     say(f"study {grid}: {len(todo)} cells, {sum(done(j.run_dir) for j in todo)} done, {parallel} at a time")
-    run_jobs(todo, parallel, say=say, serial=serial, on_done=on_done)
+    run_jobs(todo, parallel, say=say, serial=serial, on_done=on_done, pack=study.pack)
     return todo

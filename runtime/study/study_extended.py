@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from zenpref.runtime.study.study import CARTPOLE, budget_overrides, middle
-from zenpref.runtime.study.sweep import BPREF_SEEDS, Cell, Job, run_jobs
+from zenpref.runtime.study.sweep import BPREF_SEEDS, PACK, Cell, Job, run_jobs
 
 
 @dataclass(frozen=True)
@@ -39,6 +39,7 @@ class ExtendedStudy:
     clean_methods: tuple[str, ...]  # run with the rational teacher
     reference_methods: tuple[str, ...]  # the same, after every other cell (the study has them too)
     seeds: int
+    pack: int = PACK  # seeds a process runs together (serial packs)
 
 
 EXTENDED = ExtendedStudy(
@@ -84,5 +85,5 @@ def run_extended(
     say: Callable[[str], None] = print,
 ) -> list[Job]:
     todo = jobs(study, grid)
-    run_jobs(todo, parallel, say=say, serial=True, on_done=on_done)
+    run_jobs(todo, parallel, say=say, serial=True, on_done=on_done, pack=study.pack)
     return todo

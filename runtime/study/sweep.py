@@ -17,6 +17,9 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+PACK = 8
+"""Seeds a serial cell's process runs together by default (`run --serial --seeds`): the stacked
+SAC update's gain per seed levels off from about 4 to 8 seeds (docs/performance.md)."""
 # B-Pref's seeds; `--seeds N` takes the first N.
 BPREF_SEEDS = (12345, 23451, 34512, 45123, 51234, 67890, 78906, 89067, 90678, 6789)
 
@@ -133,12 +136,14 @@ def sweep(
     actors: int = 1,
     say: Callable[[str], None] = print,
     serial: bool = False,
+    pack: int = PACK,
 ) -> list[Path]:
-    """Run every cell not done yet; returns the run directories of the whole grid."""
+    """Run every cell not done yet; returns the run directories of the whole grid. Serial cells
+    run `pack` seeds to a process."""
     out.mkdir(parents=True, exist_ok=True)
     jobs = [Job(c, out / c.name, tuple(overrides or [])) for c in grid(preset, methods, seeds)]
     say(f"sweep {out}: {len(jobs)} cells, {sum(done(j.run_dir) for j in jobs)} done, {parallel} at a time")
-    run_jobs(jobs, parallel, actors, say, serial)
+    run_jobs(jobs, parallel, actors, say, serial, pack=pack)
     return [j.run_dir for j in jobs]
 
 
@@ -149,37 +154,75 @@ def run_jobs(
     say: Callable[[str], None] = print,
     serial: bool = False,
     on_done: Callable[[Job], None] | None = None,
+    pack: int = 1,
 ) -> None:
-    """Run the jobs not done yet, `parallel` at a time, in the order given; `on_done` after each
-    success (so a caller can write its results as they come)."""
-    todo = [j for j in jobs if not finished_as_planned(j, say)]
+    """Run the jobs not done yet, `parallel` processes at a time, in the order given; `on_done`
+    after each success (so a caller can write its results as they come). Serial cells that
+    differ only in their seed run `pack` seeds to a process (`packing.py`)."""
+    from zenpref.runtime.study import packing
+
+    todo = packing.units([j for j in jobs if not finished_as_planned(j, say)], pack if serial else 1)
     code = code_version()  # the commit the cells run (a grid is one study only if it ran one version)
     tag = time.strftime("%H%M%S")  # a fresh Zenoh key space for every invocation
-    running: list[tuple[Job, subprocess.Popen, float]] = []
+    running: list[tuple[list[Job], subprocess.Popen, float]] = []
     while todo or running:
         while todo and len(running) < parallel:
-            job = todo.pop(0)
-            shutil.rmtree(job.run_dir, ignore_errors=True)  # a half-done cell starts over
-            job.run_dir.parent.mkdir(parents=True, exist_ok=True)
-            log = job.run_dir.with_name(job.run_dir.name + ".log").open("w")
-            cmd = command(job.cell, job.run_dir, list(job.overrides), actors, tag, serial)
-            proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
-            running.append((job, proc, time.monotonic()))
+            unit = todo.pop(0)
+            running.append((unit, _start(unit, actors, tag, serial), time.monotonic()))
         for item in list(running):
-            job, proc, started = item
+            unit, proc, started = item
             if proc.poll() is None:
                 continue
             running.remove(item)
             wall = time.monotonic() - started
-            cell = job.cell
-            if proc.returncode == 0:
+            filed = _file(unit, proc.returncode, packed=len(unit) > 1)
+            for job in unit:
+                if job not in filed:
+                    say(f"  FAILED {job.run_dir} (exit {proc.returncode}); see {_log(unit)}")
+                    continue
+                cell = job.cell
                 summary = {"preset": cell.preset, "method": cell.method, "seed": cell.seed}
-                summary["wall_s"] = round(wall, 1)
-                summary["code"] = code
+                summary |= {"wall_s": round(wall, 1), "code": code, "pack": len(unit)}
                 (job.run_dir / "result.json").write_text(json.dumps(summary))
-                say(f"  done {job.run_dir} in {wall:.0f}s")
+                say(
+                    f"  done {job.run_dir} in {wall:.0f}s"
+                    + (f" (a pack of {len(unit)})" if len(unit) > 1 else "")
+                )
                 if on_done is not None:
                     on_done(job)
-            else:
-                say(f"  FAILED {job.run_dir} (exit {proc.returncode}); see {job.run_dir}.log")
         time.sleep(0.5)
+
+
+def _log(unit: list[Job]) -> Path:
+    from zenpref.runtime.study import packing
+
+    if len(unit) == 1:
+        return unit[0].run_dir.with_name(unit[0].run_dir.name + ".log")
+    return packing.pack_dir(unit).with_name(packing.pack_dir(unit).name + ".log")
+
+
+def _start(unit: list[Job], actors: int, tag: str, serial: bool) -> subprocess.Popen:
+    from zenpref.runtime.study import packing
+
+    for job in unit:
+        shutil.rmtree(job.run_dir, ignore_errors=True)  # a half-done cell starts over
+        job.run_dir.parent.mkdir(parents=True, exist_ok=True)
+    if len(unit) == 1:
+        job = unit[0]
+        cmd = command(job.cell, job.run_dir, list(job.overrides), actors, tag, serial)
+    else:
+        shutil.rmtree(packing.pack_dir(unit), ignore_errors=True)
+        cmd = packing.pack_command(unit, tag)
+    log = _log(unit).open("w")
+    return subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
+
+
+def _file(unit: list[Job], code: int, packed: bool) -> list[Job]:
+    """The jobs of a finished process that finished: a pack's are moved into their cells' places."""
+    from zenpref.runtime.study import packing
+
+    if not packed:
+        return unit if code == 0 else []
+    filed = packing.file_seeds(unit)
+    shutil.rmtree(packing.pack_dir(unit), ignore_errors=True)
+    return filed

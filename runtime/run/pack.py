@@ -1,0 +1,176 @@
+"""A pack: N seeds of one configuration in one process, their heavy compute stacked.
+
+Each seed is a whole serial run (`serial.SerialRun`: its own environments, replay, reward
+ensemble, queries, teacher, RNGs and directory `RUN_DIR/seed-<S>/`), on a thread of its own. Only
+one seed's thread runs at a time; it runs until it waits: for a stacked step (`Seat.call`, e.g.
+its SAC update) or for the end of its round (`Seat.round_end`). When every seed waits, each
+stacked step asked for is run once for all the seeds that asked it, and those seeds go on; when
+they all wait at the end of the round, the next round starts. So the seeds take their turns in
+a fixed order, every stacked step sees the same seeds whatever the machine's speed, and a
+seed's numbers do not depend on which other seeds share its pack (of the same size): its
+member of each stack is computed from its own inputs alone.
+
+The global torch RNG is swapped at each turn, so every seed draws from its own stream as a
+single run does.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, TypeVar
+
+import torch
+
+from zenpref.common.compute import Stacked
+
+T = TypeVar("T")
+
+
+@dataclass
+class _Wait:
+    """What a parked seed waits for: a stacked step (`fn`, `request`), or the next round."""
+
+    fn: Stacked | None = None
+    request: Any = None
+
+
+@dataclass
+class _Failed:
+    error: BaseException
+
+
+@dataclass
+class _SeedThread:
+    index: int
+    wake: threading.Semaphore = field(default_factory=lambda: threading.Semaphore(0))
+    rng: torch.Tensor | None = None
+    cuda_rng: torch.Tensor | None = None
+    waiting: _Wait | None = None
+    answer: Any = None
+    done: bool = False
+    result: Any = None
+    error: BaseException | None = None
+
+
+class Seat:
+    """One seed's `Compute` in a pack."""
+
+    def __init__(self, pack: Pack, index: int) -> None:
+        self.pack, self.index, self.size = pack, index, pack.size
+
+    def shared(self, key: str, make: Callable[[int], T]) -> T:
+        return self.pack.shared(key, make)
+
+    def call(self, fn: Stacked, request: Any) -> Any:
+        answer = self.pack.park(self.index, _Wait(fn, request))
+        if isinstance(answer, _Failed):
+            raise answer.error
+        return answer
+
+    def round_end(self) -> None:
+        self.pack.park(self.index, _Wait())
+
+
+class Pack:
+    def __init__(self, size: int) -> None:
+        self.size = size
+        self._objects: dict[str, Any] = {}
+        self._seeds = [_SeedThread(i) for i in range(size)]
+        self._scheduler = threading.Semaphore(0)
+        self._cuda = torch.cuda.is_available() and torch.cuda.is_initialized()
+
+    def seat(self, index: int) -> Seat:
+        return Seat(self, index)
+
+    def shared(self, key: str, make: Callable[[int], T]) -> T:
+        if key not in self._objects:
+            self._objects[key] = make(self.size)
+        return self._objects[key]
+
+    # -- the global RNG of the seed whose turn it is -------------------------------------------
+    def save_rng(self, index: int) -> None:
+        """Keep the global RNG's state as seed `index`'s (after building it, and at each wait)."""
+        seed = self._seeds[index]
+        seed.rng = torch.get_rng_state()
+        if self._cuda:
+            seed.cuda_rng = torch.cuda.get_rng_state()
+
+    def _restore_rng(self, index: int) -> None:
+        seed = self._seeds[index]
+        if seed.rng is not None:
+            torch.set_rng_state(seed.rng)
+        if seed.cuda_rng is not None:
+            torch.cuda.set_rng_state(seed.cuda_rng)
+
+    # -- a seed's side ---------------------------------------------------------------------------
+    def park(self, index: int, wait: _Wait) -> Any:
+        """Called on seed `index`'s thread: hand the turn back and sleep until it is this seed's
+        again; returns the stacked step's answer."""
+        seed = self._seeds[index]
+        seed.waiting = wait
+        self.save_rng(index)
+        self._scheduler.release()
+        seed.wake.acquire()
+        self._restore_rng(index)
+        answer, seed.answer = seed.answer, None
+        return answer
+
+    def _body(self, index: int, work: Callable[[], Any]) -> None:
+        seed = self._seeds[index]
+        seed.wake.acquire()
+        self._restore_rng(index)
+        try:
+            seed.result = work()
+        except BaseException as error:  # reported by `run`, on the caller's thread
+            seed.error = error
+        finally:
+            seed.done = True
+            self._scheduler.release()
+
+    # -- the scheduler's side ------------------------------------------------------------------
+    def _turn(self, index: int) -> None:
+        """Let seed `index` run until it waits again or ends."""
+        self._seeds[index].wake.release()
+        self._scheduler.acquire()
+
+    def run(self, works: list[Callable[[], Any]]) -> list[Any]:
+        """Run `works[i]` as seed i, to the end of all of them; their results (or errors) in order."""
+        threads = [
+            threading.Thread(target=self._body, args=(i, work), name=f"seed-{i}", daemon=True)
+            for i, work in enumerate(works)
+        ]
+        for thread in threads:
+            thread.start()
+        runnable = list(range(self.size))
+        while True:
+            for index in runnable:
+                self._turn(index)
+            live = [s for s in self._seeds if not s.done]
+            if not live:
+                break
+            asked = [s for s in live if s.waiting is not None and s.waiting.fn is not None]
+            if asked:
+                self._run_steps(asked)
+                runnable = [s.index for s in asked]
+            else:  # every seed is at the end of its round
+                runnable = [s.index for s in live]
+            for index in runnable:
+                self._seeds[index].waiting = None
+        for thread in threads:
+            thread.join()
+        return [_Failed(s.error) if s.error is not None else s.result for s in self._seeds]
+
+    def _run_steps(self, asked: list[_SeedThread]) -> None:
+        """Each stacked step once, for all the seeds that asked it (in the order first asked)."""
+        by_fn: dict[Any, list[_SeedThread]] = {}
+        for seed in asked:
+            by_fn.setdefault(seed.waiting.fn, []).append(seed)
+        for fn, seeds in by_fn.items():
+            try:
+                answers = fn({s.index: s.waiting.request for s in seeds})
+            except Exception as error:  # every seed that asked gets it, on its own thread
+                answers = {s.index: _Failed(error) for s in seeds}
+            for seed in seeds:
+                seed.answer = answers[seed.index]

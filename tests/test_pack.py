@@ -1,0 +1,92 @@
+"""The pack's scheduler: seeds on threads, one at a time, stacked steps run once for all who ask."""
+
+import pytest
+import torch
+
+from zenpref.runtime.run.pack import Pack, _Failed
+
+
+def test_every_seed_that_asks_in_a_round_is_served_by_one_stacked_call():
+    calls: list[dict] = []
+
+    def double(requests):
+        calls.append(dict(requests))
+        return {i: 2 * r for i, r in requests.items()}
+
+    pack = Pack(3)
+    seats = [pack.seat(i) for i in range(3)]
+
+    def work(i):
+        def go():
+            got = []
+            for round_ in range(4):
+                if i != 2 or round_ % 2 == 0:  # seed 2 asks every other round
+                    got.append(seats[i].call(double, 10 * i + round_))
+                seats[i].round_end()
+            return got
+
+        return go
+
+    results = pack.run([work(i) for i in range(3)])
+    assert results == [[0, 2, 4, 6], [20, 22, 24, 26], [40, 44]]
+    assert calls == [{0: 0, 1: 10, 2: 20}, {0: 1, 1: 11}, {0: 2, 1: 12, 2: 22}, {0: 3, 1: 13}]
+
+
+def test_each_seed_draws_from_its_own_rng_stream_as_if_alone():
+    def alone(seed):
+        torch.manual_seed(seed)
+        return [torch.rand(1).item() for _ in range(3)]
+
+    pack = Pack(2)
+    seats = [pack.seat(i) for i in range(2)]
+    for index, seed in enumerate((7, 8)):
+        torch.manual_seed(seed)
+        pack.save_rng(index)
+
+    def work(i):
+        def go():
+            draws = []
+            for _ in range(3):
+                draws.append(torch.rand(1).item())
+                seats[i].round_end()  # the other seed draws in between
+            return draws
+
+        return go
+
+    assert pack.run([work(0), work(1)]) == [alone(7), alone(8)]
+
+
+def test_a_failing_seed_is_reported_and_the_others_finish():
+    pack = Pack(2)
+    seats = [pack.seat(i) for i in range(2)]
+
+    def fails():
+        seats[0].round_end()
+        raise RuntimeError("seed 0 broke")
+
+    def goes_on():
+        for _ in range(3):
+            seats[1].round_end()
+        return "done"
+
+    first, second = pack.run([fails, goes_on])
+    assert isinstance(first, _Failed) and "seed 0 broke" in str(first.error)
+    assert second == "done"
+
+
+def test_an_error_in_a_stacked_step_reaches_every_seed_that_asked():
+    pack = Pack(2)
+    seats = [pack.seat(i) for i in range(2)]
+
+    def broken(_requests):
+        raise ValueError("no")
+
+    def asks(i):
+        def go():
+            with pytest.raises(ValueError, match="no"):
+                seats[i].call(broken, i)
+            return i
+
+        return go
+
+    assert pack.run([asks(0), asks(1)]) == [0, 1]
