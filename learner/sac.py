@@ -136,12 +136,12 @@ def sac_update(
     return agent.update(batch, reward, step, update_actor)
 
 
-def _rows(
-    requests: dict[int, SACRequest], seeds: int, field: str, only: list[int] | None = None
-) -> torch.Tensor:
+def _rows(requests: dict[int, SACRequest], seeds: int, field: str, only: list[int] | None = None) -> torch.Tensor:
     """One field of the requests stacked `[N, ...]`; zeros for the seeds not asking (or not in `only`)."""
     asked = only if only is not None else list(requests)
     first = _field(requests[asked[0]], field)
+    if seeds == 1:
+        return first.unsqueeze(0)  # a view: a single run copies nothing
     if len(asked) == seeds:
         return torch.stack([_field(requests[i], field) for i in range(seeds)])
     zero = torch.zeros_like(first)
@@ -154,21 +154,25 @@ def _field(request: SACRequest, field: str) -> torch.Tensor:
     return getattr(request.batch, field)
 
 
-def _heads(x: torch.Tensor) -> torch.Tensor:
-    """`[N, B, D]` -> `[2N, B, D]`: each seed's input for both of its Q-heads."""
-    n, b, d = x.shape
-    return x.unsqueeze(1).expand(n, HEADS, b, d).reshape(n * HEADS, b, d)
+def _q(critic: torch.nn.Module, sa: torch.Tensor) -> torch.Tensor:
+    """Both Q-heads of every seed: `[N, B, D]` -> `[N, 2, B, 1]`."""
+    n, b, d = sa.shape
+    if n == 1:  # one seed: both heads read the same batch, no copy for each
+        return critic(sa[0]).view(1, HEADS, b, 1)
+    return critic(sa.unsqueeze(1).expand(n, HEADS, b, d).reshape(n * HEADS, b, d)).view(n, HEADS, b, 1)
 
 
 def _min_q(critic: torch.nn.Module, sa: torch.Tensor) -> torch.Tensor:
-    n, b, _ = sa.shape
-    return critic(_heads(sa)).view(n, HEADS, b, 1).min(dim=1).values
+    return _q(critic, sa).min(dim=1).values
 
 
-def _mask(seeds: int, chosen: list[int], device: torch.device) -> torch.Tensor:
-    mask = torch.zeros(seeds, dtype=torch.bool)
+def _masked_sum(loss: torch.Tensor, chosen: list[int]) -> torch.Tensor:
+    """The sum of the chosen seeds' losses: the others' (not asking, or NaN) get no gradient."""
+    if len(chosen) == loss.shape[0]:
+        return loss.sum()
+    mask = torch.zeros(loss.shape[0], dtype=torch.bool)
     mask[chosen] = True
-    return mask.to(device)
+    return torch.where(mask.to(loss.device), loss, 0.0).sum()
 
 
 def stacked_sac_update(stack: SACStack, requests: dict[int, SACRequest]) -> dict[int, dict[str, float]]:
@@ -188,16 +192,15 @@ def stacked_sac_update(stack: SACStack, requests: dict[int, SACRequest]) -> dict
         )
         target_q = _min_q(stack.critic_target, torch.cat([next_obs, next_action], dim=-1)).float()
     target_q = reward + not_done * cfg.discount * (target_q - alpha * next_log_prob.float())
-    b = obs.shape[1]
     with mixed:
-        q = stack.critic(_heads(_rows(requests, n, "obs_action"))).float().view(n, HEADS, b, 1)
+        q = _q(stack.critic, _rows(requests, n, "obs_action")).float()
     critic_loss = (q - target_q.unsqueeze(1)).pow(2).mean(dim=(2, 3)).sum(dim=1)  # MSE per head, summed
     finite = torch.isfinite(critic_loss).tolist()
     # A NaN reward or a diverged critic: that seed skips the whole step rather than poison its weights.
     critic_steps = [i for i in asked if finite[i]]
     stack.critic_opt.zero_grad()
     if critic_steps:
-        torch.where(_mask(n, critic_steps, device), critic_loss, 0.0).sum().backward()
+        _masked_sum(critic_loss, critic_steps).backward()
         stack.critic_opt.step(critic_steps)
     metrics: dict[int, dict[str, float]] = {i: {} for i in asked}
     for i in asked:
@@ -257,7 +260,7 @@ def _actor_step(
     # log_prob detached, so each parameter gets exactly its own loss's gradient.
     stack.actor_opt.zero_grad()
     stack.alpha_opt.zero_grad()
-    torch.where(_mask(n, steps, device), actor_loss + alpha_loss, 0.0).sum().backward()
+    _masked_sum(actor_loss + alpha_loss, steps).backward()
     stack.actor_opt.step(steps)
     stack.alpha_opt.step(steps)
     actor_losses, alpha_losses = actor_loss.tolist(), alpha_loss.tolist()

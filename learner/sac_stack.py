@@ -174,7 +174,7 @@ def make_critic_like(critic: EnsembleMLP) -> EnsembleMLP:
     """A target network: the critic's shape, no gradients (values set member by member)."""
     with torch.device("meta"):
         target = EnsembleMLP(critic.members, critic.hidden[0].in_features, critic.out.in_features,
-                             len(critic.hidden), 1, activation="relu", batched=True)  # fmt: skip
+                             len(critic.hidden), 1, activation="relu", batched=critic.batched)  # fmt: skip
     target = target.to_empty(device=critic.out.weight.device)
     target.requires_grad_(False)
     return target
