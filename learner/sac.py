@@ -136,7 +136,9 @@ def sac_update(
     return agent.update(batch, reward, step, update_actor)
 
 
-def _rows(requests: dict[int, SACRequest], seeds: int, field: str, only: list[int] | None = None) -> torch.Tensor:
+def _rows(
+    requests: dict[int, SACRequest], seeds: int, field: str, only: list[int] | None = None
+) -> torch.Tensor:
     """One field of the requests stacked `[N, ...]`; zeros for the seeds not asking (or not in `only`)."""
     asked = only if only is not None else list(requests)
     first = _field(requests[asked[0]], field)
