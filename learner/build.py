@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 
 from zenpref.common import initial
+from zenpref.common.compute import Compute
 from zenpref.common.config import CorePrecision, ExperimentConfig
 from zenpref.common.envs import EnvSpec
 from zenpref.common.precision import NetShape, resolve_for_role
@@ -23,9 +24,14 @@ def learner_precision(cfg: ExperimentConfig, spec: EnvSpec) -> CorePrecision:
     )
 
 
-def learner_core(cfg: ExperimentConfig, spec: EnvSpec) -> LearnerCore:
+def learner_core(cfg: ExperimentConfig, spec: EnvSpec, compute: Compute | None = None) -> LearnerCore:
+    """`compute`: where the SAC updates run (a pack's seat, or alone)."""
     learner_cfg = dataclasses.replace(cfg.learner, precision=learner_precision(cfg, spec))
-    core = LearnerCore(spec, learner_cfg, cfg.schedule, cfg.reward, seed=cfg.seed + LEARNER_SEED)
+    core = LearnerCore(
+        spec, learner_cfg, cfg.schedule, cfg.reward, seed=cfg.seed + LEARNER_SEED, compute=compute
+    )
     if cfg.learner.init:  # after the core's own seeding, so nothing else it draws changes
-        initial.policy_into(core.agent.actor, cfg.learner.init, spec)
+        actor = core.agent.actor_module()
+        initial.policy_into(actor, cfg.learner.init, spec)
+        core.agent.load_actor(actor.state_dict())
     return core
