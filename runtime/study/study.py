@@ -59,15 +59,18 @@ BPREF_PEBBLE = (
     "reward.bpref_entropy_moments=true",
     "learner.publish_every_s=0",
 )
+# The study's runs were made in fp32; `precision=auto` would pick bf16 for some passes on a CPU
+# with native bf16, so the cells keep fp32 wherever they run.
+FP32 = ("learner.precision=fp32", "reward.precision=fp32", "actor.precision=fp32")
 CARTPOLE = StudyTask(
     name="cartpole-swingup",
     preset="smoke",
-    overrides=("env.task=dmc:cartpole-swingup", "schedule.total_env_steps=40000", *BPREF_PEBBLE),
+    overrides=("env.task=dmc:cartpole-swingup", "schedule.total_env_steps=40000", *BPREF_PEBBLE, *FP32),
     budgets=(20, 40, 80),
     rounds=10,
 )
 # Pendulum (the smoke preset's own task) at 40 labels: every method is expected near sac-gt.
-PENDULUM = StudyTask(name="pendulum", preset="smoke", overrides=(), budgets=(40,), rounds=10)
+PENDULUM = StudyTask(name="pendulum", preset="smoke", overrides=FP32, budgets=(40,), rounds=10)
 
 CPU_WHY = """\
 **Why this task.** On Pendulum (the smoke preset's own task) every method reaches SAC on the true
