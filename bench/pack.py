@@ -89,3 +89,62 @@ def measure(
         "single_runs_per_core_hour": round(3600 / alone, 2),
         "packs": rows,
     }
+
+
+def _bootstrap_diff(
+    a: list[float], b: list[float], draws: int = 10_000, seed: int = 0
+) -> tuple[float, float, float]:
+    """mean(a) - mean(b) and its 95 % percentile bootstrap interval (each side resampled)."""
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    xa, xb = np.asarray(a), np.asarray(b)
+    diffs = rng.choice(xa, (draws, xa.size)).mean(1) - rng.choice(xb, (draws, xb.size)).mean(1)
+    low, high = np.percentile(diffs, [2.5, 97.5])
+    return float(xa.mean() - xb.mean()), float(low), float(high)
+
+
+def equivalence(
+    base_args: list[str],
+    seeds: list[int],
+    cores: tuple[int, int] = (0, 1),
+    say: Callable[[str], None] = print,
+) -> dict:
+    """The same seeds as one pack (on `cores[0]`) and each alone, one after another (on
+    `cores[1]`), at the same time (one after the other if the cores are the same): their final
+    returns and the difference in means."""
+    import concurrent.futures
+
+    common = [*base_args, "--serial", "--set", "threads=1"]
+    with tempfile.TemporaryDirectory(prefix="zenpref-pack-eq-") as tmp:
+        root = Path(tmp)
+
+        def packed() -> float:
+            seeds_arg = ",".join(map(str, seeds))
+            wall = _run(["run", *common, "--seeds", seeds_arg, "--run-dir", str(root / "pack")], cores[0])
+            say(f"the pack of {len(seeds)}: {wall:.0f} s")
+            return wall
+
+        def alone() -> list[float]:
+            walls = []
+            for seed in seeds:
+                walls.append(
+                    _run(["run", *common, "--seed", str(seed), "--run-dir", str(root / f"s{seed}")], cores[1])
+                )
+                say(f"seed {seed} alone: {walls[-1]:.0f} s")
+            return walls
+
+        with concurrent.futures.ThreadPoolExecutor(2 if cores[0] != cores[1] else 1) as pool:
+            pack_job, alone_job = pool.submit(packed), pool.submit(alone)
+            pack_wall, alone_walls = pack_job.result(), alone_job.result()
+        packed_returns = _final_returns(root / "pack")
+        alone_returns = [_final_returns(root / f"s{seed}")[0] for seed in seeds]
+    diff, low, high = _bootstrap_diff(packed_returns, alone_returns)
+    return {
+        "machine": machine() | {"cores": list(cores)},
+        "args": common,
+        "seeds": seeds,
+        "packed": {"final_returns": packed_returns, "wall_s": round(pack_wall, 1)},
+        "alone": {"final_returns": alone_returns, "wall_s": [round(w, 1) for w in alone_walls]},
+        "packed_minus_alone": {"mean": round(diff, 1), "ci95": [round(low, 1), round(high, 1)]},
+    }

@@ -8,6 +8,7 @@ from pathlib import Path
 import typer
 
 from zenpref.common.presets import PRESETS
+from zenpref.runtime.study.sweep import BPREF_SEEDS
 
 bench_app = typer.Typer(no_args_is_help=True, help="Benchmarks and measurements (figures only).")
 
@@ -322,6 +323,38 @@ def pack(
         typer.echo(json.dumps(result, indent=2))
         return
     print_rows(result["packs"], False)
+
+
+@bench_app.command("pack-equivalence")
+def pack_equivalence(
+    method: str = typer.Option("pebble"),
+    labels: int = typer.Option(40, help="The study cell's label budget."),
+    seeds: str = typer.Option(",".join(map(str, BPREF_SEEDS)), help="Comma-separated seeds."),
+    cores: str = typer.Option(
+        "0,1", help="The pack's core and the single runs' core (the same: one after the other)."
+    ),
+    out: Path = typer.Option(None, help="Also write the result as JSON here."),
+) -> None:
+    """The study's cell for the same seeds as one pack and each alone, pinned to one core each:
+    final returns and the bootstrap interval of the difference in means."""
+    from zenpref.bench.pack import equivalence
+
+    pack_core, alone_core = (int(c) for c in cores.split(","))
+    chosen = [int(s) for s in seeds.split(",")]
+    result = equivalence(_cell_args(method, labels, None), chosen, (pack_core, alone_core), say=typer.echo)
+    if out is not None:
+        out.write_text(json.dumps(result, indent=2) + "\n")
+    typer.echo(json.dumps(result["packed_minus_alone"]))
+
+
+def _cell_args(method: str, labels: int, steps: int | None) -> list[str]:
+    """`zenpref run` arguments of the CPU study's cell."""
+    from zenpref.runtime.study.study import CARTPOLE, budget_overrides
+
+    args = ["--preset", CARTPOLE.preset, "--method", method]
+    for override in budget_overrides(CARTPOLE, labels):
+        args += ["--set", override]
+    return args + (["--steps", str(steps)] if steps is not None else [])
 
 
 def register(app: typer.Typer) -> None:
