@@ -78,7 +78,7 @@ def evaluator(task="gym:Pendulum-v1", policy=None):
         torch.manual_seed(0)
         policy = SquashedGaussianActor(3, 1, 16, 1)
     sac = SACConfig(hidden=policy.trunk[0].out_features, depth=1)
-    core = ActorCore("act", EnvConfig(task=task), ActorConfig(envs=1), sac, seed=0)
+    core = ActorCore("act", EnvConfig(task=task), ActorConfig(envs=1, precision="fp32"), sac, seed=0)
     assert core.set_policy(module_arrays(policy), 1)
     return core
 
