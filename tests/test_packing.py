@@ -34,7 +34,8 @@ def test_a_packed_grid_files_each_seed_in_its_cell_and_skips_them_next_time(tmp_
         assert json.loads((j.run_dir / "config.json").read_text())["seed"] == j.cell.seed
         assert json.loads((j.run_dir / "result.json").read_text())["pack"] == (2 if j.cell.seed < 3 else 1)
         assert any('"eval/true_return"' in line for line in (j.run_dir / "metrics.jsonl").open())
-    assert not list((tmp_path / "labels-40").glob(".pack-*"))  # the pack's own directory is gone
+    left = [p.name for p in (tmp_path / "labels-40").glob(".pack-*")]
+    assert left == [".pack-smoke-sac-gt-s1.log"]  # the pack's own directory is gone, its log kept
     again = []
     run_jobs(jobs, parallel=1, say=lambda _: None, serial=True, on_done=again.append, pack=2)
     assert again == []
