@@ -128,6 +128,7 @@ class SACAgent:
         update = getattr(self.stack, "_update_fn", None)
         if update is None:
             update = self.stack._update_fn = functools.partial(stacked_sac_update, self.stack)
+            update.gather = True  # a pack waits for every seed's update (runtime/run/pack.py)
         return update
 
 

@@ -17,7 +17,15 @@ from torch import nn
 
 from zenpref.common.config import CorePrecision, SACConfig
 from zenpref.common.nets import EnsembleMLP, orthogonal_init
-from zenpref.common.policy import SquashedGaussianActor, gaussian_from_trunk
+from zenpref.common.policy import SquashedGaussianActor
+from zenpref.common.policy_stack import (
+    StackedActor,
+    actor_keys,
+    load_member,
+    member_state,
+    to_single,
+    to_stacked,
+)
 from zenpref.learner.adam import BETAS, EPS, StackedAdam
 
 HEADS = 2  # the double-Q critic
@@ -32,20 +40,6 @@ def make_critic(obs_dim: int, act_dim: int, cfg: SACConfig, members: int = HEADS
     return critic
 
 
-class StackedActor(nn.Module):
-    """One `SquashedGaussianActor` per seed, evaluated together: obs `[N, B, O]`."""
-
-    def __init__(self, seeds: int, obs_dim: int, act_dim: int, cfg: SACConfig) -> None:
-        super().__init__()
-        self.trunk = EnsembleMLP(
-            seeds, obs_dim, cfg.hidden, cfg.depth, 2 * act_dim, activation="relu", batched=True
-        )
-        self.log_std_min, self.log_std_max = cfg.log_std_min, cfg.log_std_max
-
-    def distribution(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        return gaussian_from_trunk(self.trunk(obs), self.log_std_min, self.log_std_max)
-
-
 def _layers(net: EnsembleMLP) -> list[nn.Module]:
     return [*net.hidden, net.out]
 
@@ -53,24 +47,6 @@ def _layers(net: EnsembleMLP) -> list[nn.Module]:
 def _ensemble_keys(depth: int) -> list[str]:
     """`EnsembleMLP`'s state-dict keys, in parameter order."""
     return [f"hidden.{k}.{p}" for k in range(depth) for p in ("weight", "bias")] + ["out.weight", "out.bias"]
-
-
-def _actor_keys(depth: int) -> list[str]:
-    """`SquashedGaussianActor`'s keys: Linear layers at every other index of its Sequential trunk."""
-    return [f"trunk.{2 * k}.{p}" for k in range(depth + 1) for p in ("weight", "bias")]
-
-
-def _actor_to_single(key: str) -> Callable[[torch.Tensor], torch.Tensor]:
-    """A stacked actor tensor's member (`[in, out]` weight, `[1, out]` bias) as nn.Linear holds it."""
-    if key.endswith("weight"):
-        return lambda t: t.T.clone()
-    return lambda t: t[0].clone()
-
-
-def _actor_to_stacked(key: str) -> Callable[[torch.Tensor], torch.Tensor]:
-    if key.endswith("weight"):
-        return lambda t: t.T
-    return lambda t: t.unsqueeze(0)
 
 
 class SACStack:
@@ -120,13 +96,10 @@ class SACStack:
 
     def actor_state(self, seed: int) -> dict[str, torch.Tensor]:
         """Seed `seed`'s actor as `SquashedGaussianActor.state_dict()` (copies)."""
-        tensors = [t.detach()[seed] for t in self.actor.parameters()]
-        return {k: _actor_to_single(k)(t) for k, t in zip(_actor_keys(self.cfg.depth), tensors, strict=True)}
+        return member_state(self.actor, seed, self.cfg.depth)
 
     def load_actor(self, seed: int, state: dict[str, torch.Tensor]) -> None:
-        with torch.no_grad():
-            for key, stacked in zip(_actor_keys(self.cfg.depth), self.actor.parameters(), strict=True):
-                stacked[seed] = _actor_to_stacked(key)(state[key].to(self.device, torch.float32))
+        load_member(self.actor, seed, self.cfg.depth, state)
 
     def _critic_state(self, net: EnsembleMLP, seed: int) -> dict[str, torch.Tensor]:
         rows = slice(HEADS * seed, HEADS * (seed + 1))
@@ -144,13 +117,13 @@ class SACStack:
     def member_state(self, seed: int) -> dict:
         """Seed `seed`'s agent as a single SAC agent's state dict (networks, optimisers, temperature)."""
         depth = self.cfg.depth
-        actor_keys, critic_keys = _actor_keys(depth), _ensemble_keys(depth)
+        a_keys, c_keys = actor_keys(depth), _ensemble_keys(depth)
         return {
             "actor": self.actor_state(seed),
             "critic": self._critic_state(self.critic, seed),
             "critic_target": self._critic_state(self.critic_target, seed),
-            "actor_opt": _adam_state(self.actor_opt, seed, [_actor_to_single(k) for k in actor_keys]),
-            "critic_opt": _adam_state(self.critic_opt, seed, [torch.clone] * len(critic_keys)),
+            "actor_opt": _adam_state(self.actor_opt, seed, [to_single(k) for k in a_keys]),
+            "critic_opt": _adam_state(self.critic_opt, seed, [torch.clone] * len(c_keys)),
             "alpha_opt": _adam_state(self.alpha_opt, seed, [lambda t: t.reshape(()).clone()]),
             "log_alpha": self.log_alpha.detach()[seed].cpu().clone(),
             "skipped_nonfinite": self.skipped_nonfinite[seed],
@@ -161,8 +134,8 @@ class SACStack:
         self.load_actor(seed, state["actor"])
         self._load_critic(self.critic, seed, state["critic"])
         self._load_critic(self.critic_target, seed, state["critic_target"])
-        actor_keys = _actor_keys(self.cfg.depth)
-        _load_adam(self.actor_opt, seed, state["actor_opt"], [_actor_to_stacked(k) for k in actor_keys])
+        a_keys = actor_keys(self.cfg.depth)
+        _load_adam(self.actor_opt, seed, state["actor_opt"], [to_stacked(k) for k in a_keys])
         _load_adam(self.critic_opt, seed, state["critic_opt"], [lambda t: t] * len(critic_keys))
         _load_adam(self.alpha_opt, seed, state["alpha_opt"], [lambda t: t.reshape(1)])
         with torch.no_grad():

@@ -90,3 +90,35 @@ def test_an_error_in_a_stacked_step_reaches_every_seed_that_asked():
         return go
 
     assert pack.run([asks(0), asks(1)]) == [0, 1]
+
+
+def test_seeds_out_of_step_meet_again_at_a_gathered_step():
+    """Seed 1 takes two rounds more before its first update (as a reward training that took
+    longer would): with the update gathered, every call still serves both seeds."""
+    import functools
+
+    calls: list[list[int]] = []
+
+    def update(requests):
+        calls.append(sorted(requests))
+        return dict.fromkeys(requests, "ok")
+
+    gathered = functools.partial(update)
+    gathered.gather = True
+    pack = Pack(2)
+    seats = [pack.seat(i) for i in range(2)]
+
+    def work(i):
+        def go():
+            for _ in range(2 * i):  # seed 1: two rounds of something else first
+                seats[i].round_end()
+            for _ in range(3):
+                seats[i].call(gathered, None)
+                seats[i].round_end()
+            return i
+
+        return go
+
+    assert pack.run([work(0), work(1)]) == [0, 1]
+    assert calls == [[0, 1]] * 3
+    assert pack.stats == {"update": {"calls": 3, "seeds": 6}}

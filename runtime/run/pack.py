@@ -80,6 +80,7 @@ class Pack:
         self._seeds = [_SeedThread(i) for i in range(size)]
         self._scheduler = threading.Semaphore(0)
         self._cuda = torch.cuda.is_available() and torch.cuda.is_initialized()
+        self.stats: dict[str, dict[str, int]] = {}  # per stacked step: calls made, seeds served
 
     def seat(self, index: int) -> Seat:
         return Seat(self, index)
@@ -150,27 +151,51 @@ class Pack:
             live = [s for s in self._seeds if not s.done]
             if not live:
                 break
-            asked = [s for s in live if s.waiting is not None and s.waiting.fn is not None]
-            if asked:
-                self._run_steps(asked)
-                runnable = [s.index for s in asked]
-            else:  # every seed is at the end of its round
-                runnable = [s.index for s in live]
+            runnable = self._next(live)
             for index in runnable:
                 self._seeds[index].waiting = None
         for thread in threads:
             thread.join()
         return [_Failed(s.error) if s.error is not None else s.result for s in self._seeds]
 
-    def _run_steps(self, asked: list[_SeedThread]) -> None:
-        """Each stacked step once, for all the seeds that asked it (in the order first asked)."""
+    def _next(self, live: list[_SeedThread]) -> list[int]:
+        """With every live seed waiting: which run next. A step marked `gather` (the SAC update)
+        runs once every live seed asks for it, so that seeds out of step (one's reward training
+        took more rounds) meet again at it instead of each taking it alone at the stack's full
+        cost; the seeds at the end of their round go on to their next one meanwhile. Any other
+        step runs at once for those that asked it. Only when every seed waits on a gathered step
+        and they are not all the same one do those run as they are."""
         by_fn: dict[Any, list[_SeedThread]] = {}
-        for seed in asked:
-            by_fn.setdefault(seed.waiting.fn, []).append(seed)
+        for seed in live:
+            if seed.waiting is not None and seed.waiting.fn is not None:
+                by_fn.setdefault(seed.waiting.fn, []).append(seed)
+        ready = {fn: seeds for fn, seeds in by_fn.items() if not _gathered(fn) or len(seeds) == len(live)}
+        if not ready:
+            at_round_end = [s.index for s in live if s.waiting is None or s.waiting.fn is None]
+            if at_round_end:
+                return at_round_end
+            ready = by_fn
+        self._run_steps(ready)
+        return sorted(s.index for seeds in ready.values() for s in seeds)
+
+    def _run_steps(self, by_fn: dict[Any, list[_SeedThread]]) -> None:
+        """Each stacked step once, for all the seeds that asked it."""
         for fn, seeds in by_fn.items():
+            stats = self.stats.setdefault(_name(fn), {"calls": 0, "seeds": 0})
+            stats["calls"] += 1
+            stats["seeds"] += len(seeds)
             try:
                 answers = fn({s.index: s.waiting.request for s in seeds})
             except Exception as error:  # every seed that asked gets it, on its own thread
                 answers = {s.index: _Failed(error) for s in seeds}
             for seed in seeds:
                 seed.answer = answers[seed.index]
+
+
+def _gathered(fn: Stacked) -> bool:
+    return bool(getattr(fn, "gather", False))
+
+
+def _name(fn: Stacked) -> str:
+    inner = getattr(fn, "func", fn)
+    return getattr(inner, "__name__", repr(inner))

@@ -48,7 +48,7 @@ def open_role(
     if spec.role == "actor":
         from zenpref.actors.service import open_actor
 
-        return open_actor(cfg, bus, spec.instance, spec.evaluator, run_dir)
+        return open_actor(cfg, bus, spec.instance, spec.evaluator, run_dir, compute)
     if spec.role == "learner":
         from zenpref.learner.service import open_learner
 

@@ -84,7 +84,7 @@ def run_pack(
     for result in outcomes:
         if isinstance(result, RunResult):
             result.wall_s = wall
-    write_summary(Path(run_dir), seeds, outcomes, wall)
+    write_summary(Path(run_dir), seeds, outcomes, wall, pack.stats)
     failed = [
         (seed, out.error) for seed, out in zip(seeds, outcomes, strict=True) if isinstance(out, _Failed)
     ]
@@ -97,8 +97,9 @@ def run_pack(
 SUMMARY = "pack.json"
 
 
-def write_summary(run_dir: Path, seeds: list[int], outcomes: list, wall: float) -> None:
-    """`RUN_DIR/pack.json`: which seeds finished (a sweep files those), and the pack's wall time."""
+def write_summary(run_dir: Path, seeds: list[int], outcomes: list, wall: float, stats: dict) -> None:
+    """`RUN_DIR/pack.json`: which seeds finished (a sweep files those), the pack's wall time, and
+    how many seeds each stacked step served on average (`size` when they kept in step)."""
     rows = []
     for seed, out in zip(seeds, outcomes, strict=True):
         finished = isinstance(out, RunResult) and out.finished
@@ -108,7 +109,12 @@ def write_summary(run_dir: Path, seeds: list[int], outcomes: list, wall: float) 
         else:
             row["error"] = repr(out.error) if isinstance(out, _Failed) else "did not finish"
         rows.append(row)
-    (run_dir / SUMMARY).write_text(json.dumps({"seeds": rows, "wall_s": round(wall, 1)}, indent=2) + "\n")
+    steps = {
+        name: {"calls": c["calls"], "mean_seeds": round(c["seeds"] / max(c["calls"], 1), 2)}
+        for name, c in stats.items()
+    }
+    summary = {"seeds": rows, "wall_s": round(wall, 1), "stacked_steps": steps}
+    (run_dir / SUMMARY).write_text(json.dumps(summary, indent=2) + "\n")
 
 
 def _work(run: SerialRun, seed: int, say: Callable[[str], None]) -> Callable[[], RunResult]:
