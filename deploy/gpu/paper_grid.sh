@@ -7,7 +7,9 @@
 #   ./deploy/gpu/paper_grid.sh [quadruped-walk|sweep-into|both] [extra reproduce-gpu options]
 #
 # Writes docs/results/gpu-TASK.md and gpu-TASK-study.json, rewritten after every finished run.
-# Each run takes most of a day of one GPU shared by PARALLEL runs (default 4); see README.md.
+# Each run takes most of a day of one GPU shared by PARALLEL processes (default 4); see README.md.
+# A cell's seeds run as one pack (`--pack`, default 8 seeds a process: `run --serial --seeds`),
+# their SAC updates stacked, so the GPU runs them at once instead of one small run at a time.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 export MUJOCO_GL=disabled PYTHONUNBUFFERED=1
@@ -18,5 +20,5 @@ shift || true
 tasks=(quadruped-walk sweep-into)
 [ "$which" != both ] && tasks=("$which")
 for task in "${tasks[@]}"; do
-    $ZENPREF reproduce gpu --task "$task" --parallel "${PARALLEL:-4}" --grid "runs/gpu-study" "$@"
+    $ZENPREF reproduce gpu --task "$task" --parallel "${PARALLEL:-4}" --pack "${PACK:-8}" --grid "runs/gpu-study" "$@"
 done
