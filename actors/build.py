@@ -9,7 +9,6 @@ import numpy as np
 
 from zenpref.actors import video
 from zenpref.actors.core import ActorCore, eval_seeds
-from zenpref.common.compute import Compute
 from zenpref.common.config import CorePrecision, ExperimentConfig
 from zenpref.common.envs import probe_spec
 from zenpref.common.precision import NetShape, resolve_for_role
@@ -42,14 +41,9 @@ def eval_env_seeds(cfg: ExperimentConfig, seed: int | None = None) -> list[int]:
 
 
 def actor_core(
-    cfg: ExperimentConfig,
-    actor_id: str,
-    incarnation: int | None = None,
-    videos: bool = False,
-    compute: Compute | None = None,
+    cfg: ExperimentConfig, actor_id: str, incarnation: int | None = None, videos: bool = False
 ) -> ActorCore:
-    """`videos`: this actor records evaluation videos, so its evaluation environment renders;
-    `compute`: where its policy runs (a pack's seat, or alone)."""
+    """`videos`: this actor records evaluation videos, so its evaluation environment renders."""
     # Before the core makes any environment: MuJoCo takes its GL backend when first imported.
     make_eval_env = video.eval_env_factory(cfg) if videos else None
     return ActorCore(
@@ -62,5 +56,4 @@ def actor_core(
         # A person labels from clips rendered of these states; a script needs none.
         record_physics=cfg.oracle.backend == "human",
         make_eval_env=make_eval_env,
-        compute=compute,
     )

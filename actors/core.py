@@ -14,14 +14,12 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from zenpref.common.compute import Compute, Solo
 from zenpref.common.config import ActorConfig, EnvConfig, SACConfig
 from zenpref.common.envs import Env, make_env
 from zenpref.common.policy import SquashedGaussianActor
-from zenpref.common.policy_stack import ActRequest, PolicyStack
 from zenpref.common.precision import require_resolved
 from zenpref.common.types import EvalResult, Experience, TrajectoryChunk
-from zenpref.common.weights import load_arrays, module_arrays
+from zenpref.common.weights import load_arrays
 
 
 @dataclass
@@ -124,12 +122,10 @@ class ActorCore:
         record_physics: bool = False,
         incarnation: int = 0,
         make_eval_env: Callable[[int], Env] | None = None,
-        compute: Compute | None = None,
     ) -> None:
         """`make_eval_env(seed)`: the evaluation environment (`eval_env`, episode 0's), when it
         must be another kind than the training ones' (one that renders, for evaluation videos);
-        its seed is drawn as ever. The other episodes' environments are always plain ones.
-        `compute`: where the policy runs (stacked with the other seeds' in a pack, else alone)."""
+        its seed is drawn as ever. The other episodes' environments are always plain ones."""
         self.actor_id, self.cfg, self.env_cfg = actor_id, cfg, env_cfg
         self.incarnation = incarnation
         seeds = np.random.SeedSequence(seed).generate_state(cfg.envs + 2)
@@ -159,14 +155,6 @@ class ActorCore:
         self.policy.requires_grad_(False)
         self.dtype = torch.bfloat16 if require_resolved(cfg.precision) == "bf16" else torch.float32
         self.policy.to(self.dtype)
-        # The policy acts from the process's stack of policies, one member a seed (a single run's
-        # stack has one); `self.policy` is the same weights as a network of its own, for checks.
-        self.compute = compute or Solo()
-        spec, dtype = self.spec, self.dtype
-        self.acting = self.compute.shared(
-            "policy", lambda n: PolicyStack(n, spec.obs_dim, spec.act_dim, policy_cfg, dtype)
-        )
-        self.acting.load(self.compute.index, module_arrays(self.policy))
         self.policy_version = 0
         self.record_physics = record_physics
         self.seq = 0
@@ -185,7 +173,6 @@ class ActorCore:
         if version <= self.policy_version:
             return False
         load_arrays(self.policy, arrays)
-        self.acting.load(self.compute.index, arrays)
         self.policy_version = version
         return True
 
@@ -193,10 +180,7 @@ class ActorCore:
         """The policy on a batch of observations `[n, obs_dim]` -> actions `[n, act_dim]`. Every
         call of the network (training steps, evaluations) comes through here, so that a policy
         held elsewhere (one stacked across seeds) can take its place in one spot."""
-        obs_t = torch.from_numpy(np.require(obs, requirements="W")).to(self.dtype)
-        # A sample's noise from this seed's own stream, as `policy.act` would draw it.
-        noise = None if deterministic else torch.randn(obs_t.shape[0], self.spec.act_dim)
-        return self.compute.call(self.acting.act, ActRequest(obs_t, noise))
+        return self.policy.act(torch.from_numpy(obs).to(self.dtype), deterministic=deterministic).numpy()
 
     def _actions(self, obs: np.ndarray) -> np.ndarray:
         if self.policy_version == 0:

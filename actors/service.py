@@ -27,7 +27,6 @@ from zenpref.actors.driver import (
 )
 from zenpref.common import wire
 from zenpref.common.checkpoint import Checkpointer
-from zenpref.common.compute import Compute
 from zenpref.common.config import ExperimentConfig
 from zenpref.common.metrics import eval_fields
 from zenpref.common.precision import precision_fields
@@ -68,15 +67,13 @@ def open_actor(
     actor_id: str,
     evaluator: bool = False,
     run_dir: str | Path | None = None,
-    compute: Compute | None = None,
 ) -> ActorShell:
-    """The actor role on `bus`: its core, driver and checkpoint (resumed if one is there);
-    `compute`: where its policy runs (stacked with other seeds' in a pack, else alone)."""
+    """The actor role on `bus`: its core, driver and checkpoint (resumed if one is there)."""
     recording = evaluator and cfg.schedule.video_every > 0
     if recording and run_dir is None:
         log.warning("actor %s: no run directory to keep evaluation videos in; none are made", actor_id)
         recording = False
-    core = actor_core(cfg, actor_id, incarnation=bus.incarnation(), videos=recording, compute=compute)
+    core = actor_core(cfg, actor_id, incarnation=bus.incarnation(), videos=recording)
     eval_videos = videos.EvalVideos(cfg, core.eval_env, Path(run_dir)) if recording else None
     # The limits are read from this module when the actor starts, so that a test can shorten them.
     driver = ActorDriver(actor_id, cfg.schedule, cfg.actor, evaluator, bus.now(), LOST_AFTER_S, DONE_QUIET_S)

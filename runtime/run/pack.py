@@ -2,13 +2,13 @@
 
 Each seed is a whole serial run (`serial.SerialRun`: its own environments, replay, reward
 ensemble, queries, teacher, RNGs and directory `RUN_DIR/seed-<S>/`), on a thread of its own. Only
-one seed's thread runs at a time; it runs until it waits: for a stacked step (`Seat.call`, e.g.
-its SAC update) or for the end of its round (`Seat.round_end`). When every seed waits, each
-stacked step asked for is run once for all the seeds that asked it, and those seeds go on; when
-they all wait at the end of the round, the next round starts. So the seeds take their turns in
-a fixed order, every stacked step sees the same seeds whatever the machine's speed, and a
-seed's numbers do not depend on which other seeds share its pack (of the same size): its
-member of each stack is computed from its own inputs alone.
+one seed's thread runs at a time; it runs until it waits for a stacked step (`Seat.call`: its
+acting, its SAC update). When every seed waits, the stacked steps run once each for the seeds
+that asked them (`Pack._next` says which: the SAC update gathers every seed), and those seeds go
+on. So the seeds take their turns in a fixed order, every stacked step sees the same seeds
+whatever the machine's speed, and a seed's numbers do not depend on which other seeds share its
+pack (of the same size): its member of each stack is computed from its own inputs alone. A pack
+of one runs on the caller's thread and its steps at once.
 
 The global torch RNG is swapped at each turn, so every seed draws from its own stream as a
 single run does.
@@ -64,13 +64,17 @@ class Seat:
         return self.pack.shared(key, make)
 
     def call(self, fn: Stacked, request: Any) -> Any:
+        if self.size == 1:  # a pack of one waits for nobody: no threads, no hand-offs
+            return fn({self.index: request})[self.index]
         answer = self.pack.park(self.index, _Wait(fn, request))
         if isinstance(answer, _Failed):
             raise answer.error
         return answer
 
     def round_end(self) -> None:
-        self.pack.park(self.index, _Wait())
+        """Wait for the other seeds without asking anything (they run meanwhile)."""
+        if self.size > 1:
+            self.pack.park(self.index, _Wait())
 
 
 class Pack:
@@ -138,6 +142,11 @@ class Pack:
 
     def run(self, works: list[Callable[[], Any]]) -> list[Any]:
         """Run `works[i]` as seed i, to the end of all of them; their results (or errors) in order."""
+        if self.size == 1:
+            try:
+                return [works[0]()]
+            except Exception as error:  # reported as a failed seed, as a pack's are
+                return [_Failed(error)]
         threads = [
             threading.Thread(target=self._body, args=(i, work), name=f"seed-{i}", daemon=True)
             for i, work in enumerate(works)

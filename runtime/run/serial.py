@@ -48,7 +48,7 @@ def open_role(
     if spec.role == "actor":
         from zenpref.actors.service import open_actor
 
-        return open_actor(cfg, bus, spec.instance, spec.evaluator, run_dir, compute)
+        return open_actor(cfg, bus, spec.instance, spec.evaluator, run_dir)
     if spec.role == "learner":
         from zenpref.learner.service import open_learner
 
@@ -74,7 +74,8 @@ class SerialRun:
     def __init__(
         self, cfg: ExperimentConfig, run_dir: Path, recorder: Recorder, seat: Seat | None = None
     ) -> None:
-        """`seat`: this run's place in a pack (`pack.py`); it waits there at the end of each round."""
+        """`seat`: this run's place in a pack (`pack.py`): its roles' stacked steps wait there for
+        the other seeds'. A round itself waits for nobody: seeds meet at their stacked steps."""
         self.cfg, self.recorder, self.seat = cfg, recorder, seat
         self.hub = Hub()
         # What the launcher is on Zenoh: the one that records every role's metrics.
@@ -107,8 +108,6 @@ class SerialRun:
                     del live[instance]
             self.hub.clock.advance(ROUND_S)
             rounds += 1
-            if self.seat is not None:
-                self.seat.round_end()
             # Whether the run is over changes only with a record or a role gone: most rounds
             # bring neither.
             changed = self.record() or len(live) != before
