@@ -21,7 +21,7 @@ from zenpref.common.config import CORE_PRECISIONS, CorePrecision, SACConfig
 from zenpref.common.policy import SquashedGaussianActor, squashed_sample
 from zenpref.common.precision import require_resolved
 from zenpref.learner.replay import TransitionBatch
-from zenpref.learner.sac_stack import HEADS, SACStack, make_critic
+from zenpref.learner.sac_stack import HEADS, SACStack, make_critic, single_actor
 
 __all__ = ["SACAgent", "SACRequest", "make_critic", "precision_context", "sac_update", "stacked_sac_update"]
 
@@ -88,15 +88,8 @@ class SACAgent:
 
     def actor_module(self) -> SquashedGaussianActor:
         """A copy of the actor as a network of its own (to check and load an exported policy into)."""
-        stack = self.stack
         with torch.device("meta"):  # no initialisation drawn: the weights are copied in
-            actor = SquashedGaussianActor(
-                stack.obs_dim,
-                stack.act_dim,
-                self.cfg.hidden,
-                self.cfg.depth,
-                (self.cfg.log_std_min, self.cfg.log_std_max),
-            )
+            actor = single_actor(self.stack.obs_dim, self.stack.act_dim, self.cfg)
         actor = actor.to_empty(device=self.device)
         actor.load_state_dict(self.actor_state())
         return actor

@@ -40,8 +40,9 @@ def make_critic(obs_dim: int, act_dim: int, cfg: SACConfig, members: int = HEADS
     return critic
 
 
-def _layers(net: EnsembleMLP) -> list[nn.Module]:
-    return [*net.hidden, net.out]
+def single_actor(obs_dim: int, act_dim: int, cfg: SACConfig) -> SquashedGaussianActor:
+    """One seed's actor as a network of its own, in the layout published and exported."""
+    return SquashedGaussianActor(obs_dim, act_dim, cfg.hidden, cfg.depth, (cfg.log_std_min, cfg.log_std_max))
 
 
 def _ensemble_keys(depth: int) -> list[str]:
@@ -77,14 +78,7 @@ class SACStack:
     def init_member(self, seed: int) -> None:
         """Seed `seed`'s networks, drawn from the global RNG as a single SAC agent draws them:
         the actor first, then the critic."""
-        actor = SquashedGaussianActor(
-            self.obs_dim,
-            self.act_dim,
-            self.cfg.hidden,
-            self.cfg.depth,
-            (self.cfg.log_std_min, self.cfg.log_std_max),
-        )
-        self.load_actor(seed, actor.state_dict())
+        self.load_actor(seed, single_actor(self.obs_dim, self.act_dim, self.cfg).state_dict())
         self.reset_critic(seed)
 
     def reset_critic(self, seed: int) -> None:
