@@ -13,7 +13,7 @@ from zenpref.runtime.study import study_page
 from zenpref.runtime.study.analysis import load_runs
 from zenpref.runtime.study.study import CPU_STUDY, Study, StudyTask, budget_overrides, jobs
 from zenpref.runtime.study.study_verdicts import judge, plain_words, verdicts
-from zenpref.runtime.study.sweep import Job, run_jobs
+from zenpref.runtime.study.sweep import BPREF_SEEDS, SEEDS, Job, run_jobs
 
 SMALL = Study(
     main=StudyTask("toy", "smoke", ("schedule.total_env_steps=2000",), budgets=(20, 40, 80), rounds=10),
@@ -25,20 +25,31 @@ SMALL = Study(
 )
 
 
-def test_the_reduced_grid_runs_six_methods_at_the_middle_budget_first_and_the_sanity_row_last(tmp_path):
+def test_the_grid_runs_pebble_and_ours_first_on_20_seeds_the_rest_on_10_and_the_sanity_row_last(tmp_path):
     reduced, full = jobs(CPU_STUDY, tmp_path, full=False), jobs(CPU_STUDY, tmp_path, full=True)
-    assert len(reduced) == 6 * 5 + 2 * 2 * 5 + 3 * 5 and len(full) == len(reduced) + 3 * 2 * 5
-    middle = reduced[:30]
-    assert {j.run_dir.parent.name for j in middle} == {"labels-40"}
-    assert [j.cell.seed for j in middle] == sorted(j.cell.seed for j in middle)  # seed-major
-    assert {j.cell.method for j in middle} == {"sac-gt", "pebble", "ours", "triplet", "ad", "surf"}
-    others = {(j.run_dir.parent.name, j.cell.method) for j in reduced[30:50]}
+    core, rest, sanity = 2 * 3 * 20, 4 * 10, 3 * 5
+    assert len(reduced) == core + rest + sanity and len(full) == len(reduced) + 3 * 2 * 10
+    first = reduced[:40]  # pebble and ours at the middle budget, every seed
+    assert {(j.run_dir.parent.name, j.cell.method) for j in first} == {
+        ("labels-40", "pebble"),
+        ("labels-40", "ours"),
+    }
+    assert [j.cell.seed for j in first] == [s for s in SEEDS[:20] for _ in range(2)]  # seed-major
+    others = {(j.run_dir.parent.name, j.cell.method) for j in reduced[40:core]}
     assert others == {(f"labels-{b}", m) for b in (20, 80) for m in ("pebble", "ours")}
-    assert all("pendulum" in str(j.run_dir) for j in reduced[50:])
+    middle = reduced[core : core + rest]
+    assert {j.run_dir.parent.name for j in middle} == {"labels-40"}
+    assert {j.cell.method for j in middle} == {"sac-gt", "triplet", "ad", "surf"}
+    assert {j.cell.seed for j in middle} == set(BPREF_SEEDS)  # B-Pref's ten
+    assert all("pendulum" in str(j.run_dir) for j in reduced[core + rest :])
     sac = [j for j in full if j.cell.method == "sac-gt" and "cartpole" in str(j.run_dir)]
-    assert len(sac) == 5 and all(j.run_dir.parent.name == "labels-40" for j in sac)
+    assert len(sac) == 10 and all(j.run_dir.parent.name == "labels-40" for j in sac)
     by_dir = {j.run_dir: j for j in full}
     assert len(by_dir) == len(full)  # no two cells share a directory
+
+
+def test_the_ten_seeds_beyond_bprefs_are_written_down_and_distinct():
+    assert SEEDS[:10] == BPREF_SEEDS and len(set(SEEDS)) == 20
 
 
 def test_each_budget_is_spent_in_the_same_rounds_only_their_size_changes():

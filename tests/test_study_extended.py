@@ -8,18 +8,19 @@ from tests.test_results import GRID, clone_with_returns
 from zenpref.common.presets import resolve
 from zenpref.runtime.study import study_extended_page
 from zenpref.runtime.study.study_extended import EXTENDED, jobs
-from zenpref.runtime.study.sweep import BPREF_SEEDS
+from zenpref.runtime.study.sweep import BPREF_SEEDS, SEEDS
 
 
 def test_every_mistake_cell_comes_first_then_rune_and_qpa_and_the_reference_pebble_last(tmp_path):
-    planned = jobs(EXTENDED, tmp_path)
-    assert len(planned) == 5 * (2 * 2 + 3) + 5 and len({j.run_dir for j in planned}) == len(planned)
-    assert all(j.run_dir.parent.name.startswith("mistake") for j in planned[:20])
-    assert [j.cell.seed for j in planned[:20]] == sorted(j.cell.seed for j in planned[:20])  # seed-major
+    planned, n = jobs(EXTENDED, tmp_path), EXTENDED.seeds
+    assert n == 10 and EXTENDED.reference_methods == ()  # the study's own pebble is the reference
+    assert len(planned) == n * (2 * 2 + 3) and len({j.run_dir for j in planned}) == len(planned)
+    mistakes = planned[: 4 * n]
+    assert all(j.run_dir.parent.name.startswith("mistake") for j in mistakes)
+    assert [j.cell.seed for j in mistakes] == [s for s in SEEDS[:n] for _ in range(4)]  # seed-major
     assert [j.run_dir.parent.name for j in planned[:4]] == ["mistake-0.3"] * 2 + ["mistake-0.1"] * 2
-    assert {j.cell.method for j in planned[20:30]} == {"rune", "qpa"}
-    assert {j.cell.method for j in planned[30:35]} == {"rime"}
-    assert all(j.cell.method == "pebble" and j.run_dir.parent.name == "oracle" for j in planned[-5:])
+    assert {j.cell.method for j in planned[4 * n : 6 * n]} == {"rune", "qpa"}
+    assert {j.cell.method for j in planned[6 * n :]} == {"rime"}
     cfg = resolve("smoke", "rime", list(planned[0].overrides))
     assert (cfg.oracle.teacher, cfg.oracle.eps_mistake) == ("mistake", 0.3)
     budget = (cfg.reward.max_feedback, cfg.reward.queries_per_round, cfg.env.task)

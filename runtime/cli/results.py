@@ -23,7 +23,9 @@ PackOpt = typer.Option(
 def sweep(
     preset: str = typer.Option(..., help=f"Preset: {', '.join(PRESETS)}."),
     methods: str = typer.Option(",".join(METHODS), help="Comma-separated methods."),
-    seeds: int = typer.Option(5, min=1, max=10, help="The first N of B-Pref's ten seeds."),
+    seeds: int = typer.Option(
+        5, min=1, max=20, help="The first N seeds: B-Pref's ten, then ten more (sweep.SEEDS)."
+    ),
     parallel: int = typer.Option(1, min=1, help="Runs at a time."),
     out: Path = typer.Option(None, help="Grid directory (default runs/grid-PRESET)."),
     actors: int = typer.Option(1, min=1),
@@ -110,7 +112,10 @@ reproduce_app = typer.Typer(no_args_is_help=True, help="One command from nothing
 
 @reproduce_app.command("cpu")
 def reproduce_cpu(
-    seeds: int = typer.Option(5, min=1, max=10),
+    seeds: int = typer.Option(
+        None, min=1, max=20, help="Seeds for every method (default: the study's, 10; 20 for pebble and ours)."
+    ),
+    core_seeds: int = typer.Option(None, min=1, max=20, help="Seeds for pebble and ours (default: 20)."),
     parallel: int = typer.Option(2, min=1),
     full: bool = typer.Option(False, "--full", help="Also triplet, ad and surf at every budget."),
     out: Path = typer.Option(Path("docs/results/cpu.md")),
@@ -120,9 +125,11 @@ def reproduce_cpu(
         False,
         "--extended",
         help="Instead: RIME vs PEBBLE with a mislabelling teacher, and RUNE and QPA at the middle budget "
-        "(40 runs, ~1.2 h) -> cpu-extended.md beside cpu.md; grid default runs/cpu-extended.",
+        "(70 runs at 10 seeds) -> cpu-extended.md beside cpu.md; grid default runs/cpu-extended.",
     ),
-    pack: int = PackOpt,
+    pack: int = typer.Option(
+        None, min=1, help="Seeds a serial process runs together (default: the study's, 10)."
+    ),
 ) -> None:
     """The CPU study: six methods x label budgets x seeds on cartpole-swingup -> cpu.md, cpu-study.json."""
     from zenpref.runtime.study.reproduce import cpu, cpu_extended
@@ -134,13 +141,14 @@ def reproduce_cpu(
         written = cpu_extended(out, grid, seeds, parallel, say=typer.echo, run=not page_only, pack=pack)
         typer.echo(f"wrote {written}")
         return
-    typer.echo(f"wrote {cpu(out, grid, seeds, parallel, full, say=typer.echo, run=not page_only, pack=pack)}")
+    written = cpu(out, grid, seeds, parallel, full, typer.echo, not page_only, pack, core_seeds)
+    typer.echo(f"wrote {written}")
 
 
 @reproduce_app.command("gpu")
 def reproduce_gpu(
     task: str = typer.Option("quadruped-walk", help="quadruped-walk (1000 labels) or sweep-into (10 000)."),
-    seeds: int = typer.Option(5, min=1, max=10),
+    seeds: int = typer.Option(5, min=1, max=20),
     parallel: int = typer.Option(4, min=1, help="Runs sharing the GPU at once."),
     full: bool = typer.Option(False, "--full", help="Also triplet, ad and surf at every budget."),
     out: Path = typer.Option(None, help="Default docs/results/gpu-TASK.md."),
@@ -160,7 +168,7 @@ def reproduce_gpu(
 
 @reproduce_app.command("gpu-10min")
 def reproduce_gpu_10min(
-    seeds: int = typer.Option(3, min=1, max=10),
+    seeds: int = typer.Option(3, min=1, max=20),
     parallel: int = typer.Option(6, min=1, help="Runs sharing the GPU at once."),
     out: Path = typer.Option(Path("docs/results/gpu.md")),
     grid: Path = typer.Option(Path("runs/grid-gpu")),

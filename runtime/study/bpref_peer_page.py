@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from zenpref.runtime.study.analysis import bootstrap_difference
-from zenpref.runtime.study.sweep import BPREF_SEEDS
+from zenpref.runtime.study.sweep import SEEDS
 
 ROWS = (
     ("bpref", "pebble"),
@@ -55,7 +55,7 @@ COMPARISONS = ((("zenpref", "pebble"), ("bpref", "pebble")), (("zenpref", "ours"
 
 def _seed_order(seed: int) -> tuple[int, int]:
     """B-Pref's own order of its ten seeds (6789 last), any other seed after them."""
-    return (BPREF_SEEDS.index(seed), 0) if seed in BPREF_SEEDS else (len(BPREF_SEEDS), seed)
+    return (SEEDS.index(seed), 0) if seed in SEEDS else (len(SEEDS), seed)
 
 
 def _fmt(values: list[float], digits: int = 1) -> str:

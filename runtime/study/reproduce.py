@@ -41,33 +41,43 @@ GPU_OVERRIDES = (
 def cpu(
     out: Path,
     grid_dir: Path,
-    seeds: int,
+    seeds: int | None,
     parallel: int,
     full: bool,
     say: Callable[[str], None] = print,
     run: bool = True,
-    pack: int = PACK,
+    pack: int | None = None,
+    core_seeds: int | None = None,
 ) -> Path:
-    """The issue-13 study (runtime/study/study.py) on two CPU cores, `pack` seeds a process."""
+    """The CPU study (runtime/study/study.py) on two CPU cores, `pack` seeds a process. `seeds`
+    gives every method that many (pebble and ours too, unless `core_seeds` says otherwise);
+    `None` keeps the study's own counts and pack size."""
     from zenpref.runtime.study.study import CPU_STUDY
 
-    return run_and_write(replace(CPU_STUDY, seeds=seeds, pack=pack), out, grid_dir, parallel, full, say, run)
+    study = CPU_STUDY
+    if seeds is not None:
+        study = replace(study, seeds=seeds, core_seeds=seeds, sanity_seeds=min(seeds, study.sanity_seeds))
+    if core_seeds is not None:
+        study = replace(study, core_seeds=core_seeds)
+    if pack is not None:
+        study = replace(study, pack=pack)
+    return run_and_write(study, out, grid_dir, parallel, full, say, run)
 
 
 def cpu_extended(
     out: Path,
     grid_dir: Path,
-    seeds: int,
+    seeds: int | None,
     parallel: int,
     say: Callable[[str], None] = print,
     run: bool = True,
-    pack: int = PACK,
+    pack: int | None = None,
 ) -> Path:
     """Issue 17's grid beside the study (runtime/study/study_extended.py) -> cpu-extended.md."""
     from zenpref.runtime.study import study_extended_page
     from zenpref.runtime.study.study_extended import EXTENDED, run_extended
 
-    study = replace(EXTENDED, seeds=seeds, pack=pack)
+    study = replace(EXTENDED, seeds=seeds or EXTENDED.seeds, pack=pack or EXTENDED.pack)
     command = "zenpref " + " ".join(shlex.quote(a) for a in sys.argv[1:])
 
     def rewrite(_job) -> None:  # noqa: ANN001
@@ -82,9 +92,16 @@ def cpu_extended(
     return out
 
 
-def paper(  # noqa: ANN201
-    task: str, out: Path, grid_dir: Path, seeds: int, parallel: int, full: bool, say=print, pack: int = PACK  # noqa: ANN001
-):
+def paper(
+    task: str,
+    out: Path,
+    grid_dir: Path,
+    seeds: int,
+    parallel: int,
+    full: bool,
+    say: Callable[[str], None] = print,
+    pack: int = PACK,
+) -> Path:
     """The same grid at paper scale on a GPU (quadruped-walk or sweep-into), each cell's seeds
     packed so that one process runs them at once on the GPU."""
     from zenpref.runtime.study.study import GPU_STUDIES

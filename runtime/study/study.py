@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from zenpref.common.config import METHODS
-from zenpref.runtime.study.sweep import BPREF_SEEDS, PACK, Cell, Job, done, run_jobs
+from zenpref.runtime.study.sweep import PACK, SEEDS, Cell, Job, done, run_jobs
 
 
 @dataclass(frozen=True)
@@ -35,7 +35,9 @@ class Study:
     core_methods: tuple[str, ...]  # run at every budget
     middle_methods: tuple[str, ...]  # run at the middle budget only, unless --full
     sanity_methods: tuple[str, ...]
-    seeds: int
+    seeds: int  # every method's cells take the first `seeds` of sweep.SEEDS ...
+    core_seeds: int = 0  # ... but the core methods' take this many (0: `seeds`)
+    sanity_seeds: int = 0  # ... and the sanity row's this many (0: `seeds`)
     pack: int = PACK  # seeds a serial process runs together (`run --seeds`)
     why: str = ""  # the page's paragraph on why this task and these budgets
     sizing: str = ""  # the page's paragraph on why the grid has the shape it has
@@ -89,10 +91,13 @@ goes through serial mode (one process: the distributed run's role shells over an
 two at a time on the two cores."""
 
 CPU_SIZING = """\
-Six methods × three budgets × five seeds is 80 runs (sac-gt once) at ~4 min, two at a time
-≈ 2.7 h, and with the Pendulum row over the 3 h the study may take; so, by the issue's rule, the
-triplet-only, AD-only and SURF runs are at the middle budget only and `--full` adds them at the
-others."""
+pebble and ours take 20 seeds at every budget: at 5 seeds the seed-to-seed standard deviation
+(80-100) left every difference under ~100 unresolved. sac-gt, triplet, ad and surf take 10, at
+the middle budget only (`--full` adds the single-loss and SURF runs at the others). The first
+ten seeds are B-Pref's own, the next ten were fixed before any run with them (`sweep.SEEDS`).
+A cell's seeds run as packs of up to 10 (`run --serial --seeds`), two packs at a time, in the
+order that answers the most when the grid is cut short: pebble and ours at 40 labels, then at
+20 and 80, then the rest."""
 
 CPU_STUDY = Study(
     main=CARTPOLE,
@@ -100,7 +105,10 @@ CPU_STUDY = Study(
     core_methods=("pebble", "ours"),
     middle_methods=("triplet", "ad", "surf"),
     sanity_methods=("sac-gt", "pebble", "ours"),
-    seeds=5,
+    seeds=10,
+    core_seeds=20,
+    sanity_seeds=5,
+    pack=10,
     why=CPU_WHY,
     sizing=CPU_SIZING,
 )
@@ -154,13 +162,13 @@ def cell_dir(grid: Path, task: StudyTask, labels: int) -> Path:
 
 
 def task_jobs(
-    grid: Path, task: StudyTask, methods_at: Callable[[int], tuple[str, ...]], seeds: int
+    grid: Path, task: StudyTask, budgets: tuple[int, ...], methods: tuple[str, ...], seeds: int
 ) -> list[Job]:
-    """Seed-major, so a grid cut short has every method at the first seeds."""
+    """Seed-major, so a block cut short has every one of its cells at the first seeds."""
     jobs = []
-    for seed in BPREF_SEEDS[:seeds]:
-        for labels in task.budgets:
-            for method in methods_at(labels):
+    for seed in SEEDS[:seeds]:
+        for labels in budgets:
+            for method in methods:
                 cell = Cell(task.preset, method, seed)
                 directory = cell_dir(grid, task, labels) / cell.name
                 jobs.append(Job(cell, directory, budget_overrides(task, labels)))
@@ -168,26 +176,27 @@ def task_jobs(
 
 
 def jobs(study: Study, grid: Path, full: bool) -> list[Job]:
-    """Main-task cells first (middle budget, then ours at the others, then the rest), the
-    sanity row last: the order in which a cut-short grid still answers the most."""
+    """In blocks, in the order in which a grid cut short still answers the most: the core
+    methods at the middle budget, then at the others; sac-gt and the single-loss and SURF runs
+    at the middle budget (`--full`: at every budget); the sanity row last."""
     main = study.main
-
-    def main_methods(labels: int) -> tuple[str, ...]:
-        methods = study.core_methods
-        if labels == middle(main):
-            methods = ("sac-gt", *methods, *study.middle_methods)
-        elif full:
-            methods = (*methods, *study.middle_methods)
-        return methods
-
     unknown = set(study.core_methods + study.middle_methods + study.sanity_methods) - set(METHODS)
     if unknown:
         raise ValueError(f"unknown methods {sorted(unknown)}")
-    ordered = task_jobs(grid, main, main_methods, study.seeds)
-    ordered.sort(key=lambda j: 0 if f"labels-{middle(main)}" in str(j.run_dir) else 1)
+    mid = (middle(main),)
+    others = tuple(b for b in main.budgets if b != mid[0])
+    core_seeds = study.core_seeds or study.seeds
+    ordered = task_jobs(grid, main, mid, study.core_methods, core_seeds)
+    ordered += task_jobs(grid, main, others, study.core_methods, core_seeds)
+    ordered += task_jobs(grid, main, mid, ("sac-gt", *study.middle_methods), study.seeds)
+    if full:
+        ordered += task_jobs(grid, main, others, study.middle_methods, study.seeds)
     if study.sanity is None:
         return ordered
-    return ordered + task_jobs(grid, study.sanity, lambda _: study.sanity_methods, study.seeds)
+    sanity = study.sanity
+    return ordered + task_jobs(
+        grid, sanity, sanity.budgets, study.sanity_methods, study.sanity_seeds or study.seeds
+    )
 
 
 def labels_of(job_dir: Path) -> int:

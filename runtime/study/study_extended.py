@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from zenpref.runtime.study.study import CARTPOLE, budget_overrides, middle
-from zenpref.runtime.study.sweep import BPREF_SEEDS, PACK, Cell, Job, run_jobs
+from zenpref.runtime.study.sweep import PACK, SEEDS, Cell, Job, run_jobs
 
 
 @dataclass(frozen=True)
@@ -45,8 +45,9 @@ class ExtendedStudy:
 EXTENDED = ExtendedStudy(
     noisy_methods=("pebble", "rime"),
     clean_methods=("rune", "qpa", "rime"),
-    reference_methods=("pebble",),
-    seeds=5,
+    reference_methods=(),  # the study's pebble at 40 labels runs at the same code and seeds
+    seeds=10,
+    pack=10,
 )
 LABELS = middle(CARTPOLE)
 
@@ -55,7 +56,7 @@ def jobs(study: ExtendedStudy, grid: Path) -> list[Job]:
     """In blocks, each seed-major, in the order that answers the most when a grid is cut short:
     every mistake cell (RIME's question on every seed), then RUNE and QPA, then the clean RIME
     and the reference cells."""
-    seeds = BPREF_SEEDS[: study.seeds]
+    seeds = SEEDS[: study.seeds]
     first = [(t, m) for t in reversed(MISTAKES) for m in study.noisy_methods]
     blocks = [first, [(CLEAN, m) for m in study.clean_methods if m != "rime"]]
     blocks.append([(CLEAN, m) for m in study.clean_methods if m == "rime"])

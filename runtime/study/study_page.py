@@ -252,7 +252,7 @@ def write(study: Study, grid: Path, full: bool, command: str, out: Path, paralle
         "",
         study.why,
         "",
-        f"**The grid.** Label budgets {list(study.main.budgets)}, {study.seeds} seeds (B-Pref's first), "
+        f"**The grid.** Label budgets {list(study.main.budgets)}; {_seed_counts(study)}; "
         f"{shape}. {' '.join(study.sizing.split())} sac-gt uses no labels: its runs serve every "
         f"budget. Random-policy return: {rand:.1f}.",
         "",
@@ -299,3 +299,13 @@ def write(study: Study, grid: Path, full: bool, command: str, out: Path, paralle
     if study.main == CPU_STUDY.main:  # the extended grid runs on this task
         lines += [FIELD_METHODS, ""]
     out.write_text("\n".join(lines))
+
+
+def _seed_counts(study: Study) -> str:
+    core = study.core_seeds or study.seeds
+    if core == study.seeds:
+        return f"{study.seeds} seeds a cell (the first of `sweep.SEEDS`: B-Pref's ten, then ten more)"
+    return (
+        f"{core} seeds for {' and '.join(study.core_methods)}, {study.seeds} for the others "
+        "(the first of `sweep.SEEDS`: B-Pref's ten, then ten more)"
+    )

@@ -20,8 +20,13 @@ from pathlib import Path
 PACK = 8
 """Seeds a serial cell's process runs together by default (`run --serial --seeds`): the stacked
 SAC update's gain per seed levels off from about 4 to 8 seeds (docs/performance.md)."""
-# B-Pref's seeds; `--seeds N` takes the first N.
 BPREF_SEEDS = (12345, 23451, 34512, 45123, 51234, 67890, 78906, 89067, 90678, 6789)
+"""B-Pref's ten seeds (its scripts' list): rotations of 12345 and of 67890, and 6789."""
+EXTRA_SEEDS = (13579, 35791, 57913, 79135, 91357, 24680, 46802, 68024, 80246, 2468)
+"""Ten more, fixed before any run with them (issue 26), built as B-Pref built its own: rotations
+of 13579 and of 24680, and 2468."""
+SEEDS = BPREF_SEEDS + EXTRA_SEEDS
+"""The seeds a grid takes in order: `--seeds N` takes the first N (B-Pref's ten first)."""
 
 
 @dataclass(frozen=True)
@@ -36,9 +41,9 @@ class Cell:
 
 
 def grid(preset: str, methods: list[str], seeds: int) -> list[Cell]:
-    if not 1 <= seeds <= len(BPREF_SEEDS):
-        raise ValueError(f"--seeds must be 1..{len(BPREF_SEEDS)}")
-    return [Cell(preset, m, s) for s in BPREF_SEEDS[:seeds] for m in methods]
+    if not 1 <= seeds <= len(SEEDS):
+        raise ValueError(f"--seeds must be 1..{len(SEEDS)}")
+    return [Cell(preset, m, s) for s in SEEDS[:seeds] for m in methods]
 
 
 CODE_DIRS = ("actors", "bench", "common", "learner", "oracle", "reward_service", "runtime", "zenpref_api")
