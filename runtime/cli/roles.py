@@ -201,13 +201,23 @@ def router(
     listen: list[str] = typer.Option(["tcp/0.0.0.0:7447"], "--listen", help=LISTEN_HELP),
     zenoh_config_file: str = ZConf,
     secure: Path = SecureOpt,
+    config: Path = typer.Option(
+        None,
+        "--config",
+        help="Also watch this run (a SLURM job, roles started by hand): record its metrics in "
+        "--run-dir, stop it once it is over, and exit with its status (0 finished, 1 not).",
+    ),
+    run_dir: Path = typer.Option(None, "--run-dir", help="Where a watched run's metrics.jsonl goes."),
 ) -> None:
     """A Zenoh router for multi-machine runs (zenohd is not on PyPI; this is a Python router)."""
+    settings = bus_settings([], listen, "router", zenoh_config_file, secure, "router")
+    if config is not None:
+        _watch(settings, config, run_dir)
+        return
     import zenoh
 
     from zenpref.common.zenoh_config import zenoh_config
 
-    settings = bus_settings([], listen, "router", zenoh_config_file, secure, "router")
     with zenoh.open(zenoh_config(settings)) as session:
         typer.echo(f"zenpref router {session.zid()} listening on {', '.join(listen)} (Ctrl-C to stop)")
         try:
@@ -215,6 +225,20 @@ def router(
                 time.sleep(3600)
         except KeyboardInterrupt:
             typer.echo("router stopping")
+
+
+def _watch(settings: BusSettings, config: Path, run_dir: Path | None) -> None:
+    """The router of a run that something else started: its watcher too, as `zenpref run`'s
+    launcher is (there nothing else would stop the run, nor say how it ended)."""
+    from zenpref.runtime.cli.app import report_run  # app registers this module: import late
+    from zenpref.runtime.run.watcher import watch_run
+
+    if run_dir is None:
+        fail("--config needs --run-dir: where the watched run's metrics.jsonl goes")
+    cfg = resolve_config(settings, None, config)
+    setup_logging(None)
+    typer.echo(f"zenpref router listening on {', '.join(settings.listen)}, watching run {cfg.name}")
+    report_run(cfg, run_dir, watch_run(cfg, settings, run_dir, say=typer.echo))
 
 
 def status(

@@ -202,7 +202,7 @@ def watch(
     while True:
         for rec in metrics.drain():
             recorder.add(rec)
-        _liveliness(alive, result, say)
+        follow_liveliness(alive, result, say)
         update_result(result, recorder)
         if on_tick is not None:
             on_tick(result, supervisor.procs)
@@ -244,7 +244,7 @@ def identity(spec: RoleSpec) -> str:
     return spec.instance if spec.role == "actor" else spec.role
 
 
-def _liveliness(alive: zenoh.Subscriber, result: RunResult, say: Callable[[str], None]) -> None:
+def follow_liveliness(alive: zenoh.Subscriber, result: RunResult, say: Callable[[str], None]) -> None:
     sample = alive.try_recv()
     while sample is not None:
         parsed = wire.parse_alive_key(str(sample.key_expr))
