@@ -37,21 +37,22 @@ ROUTER="tls/$HEAD:$PORT"
 # --overlap (or --exact): without it every later step waits for the router's to end.
 ON_HEAD=(srun --nodes=1 --ntasks=1 --overlap -w "$HEAD")
 
-# The singleton roles share the head node (one srun step each, one task). Clients retry for
+# The singleton roles share the head node (one srun step each, one task, named for its role:
+# `squeue -s` lists them, `scancel JOB.STEP` stops one). Clients retry for
 # a minute while the router comes up, so start order does not matter.
-"${ON_HEAD[@]}" "$ZENPREF" router --listen "tls/0.0.0.0:$PORT" --secure "$CERTS" \
+"${ON_HEAD[@]}" --job-name=router "$ZENPREF" router --listen "tls/0.0.0.0:$PORT" --secure "$CERTS" \
     --config "$RUN_DIR/config.json" --run-dir "$RUN_DIR" &
 WATCHER=$!
 ESSENTIAL=()
 for role in learner oracle; do
-    "${ON_HEAD[@]}" "$ZENPREF" "$role" --config "$RUN_DIR/config.json" \
+    "${ON_HEAD[@]}" --job-name="$role" "$ZENPREF" "$role" --config "$RUN_DIR/config.json" \
         --run-dir "$RUN_DIR" --connect "$ROUTER" --secure "$CERTS" &
     ESSENTIAL+=("$!:$role")
 done
-"${ON_HEAD[@]}" "$ZENPREF" reward --config "$RUN_DIR/config.json" \
+"${ON_HEAD[@]}" --job-name=reward "$ZENPREF" reward --config "$RUN_DIR/config.json" \
     --run-dir "$RUN_DIR" --connect "$ROUTER" --secure "$CERTS" &
 ESSENTIAL+=("$!:reward")
-"${ON_HEAD[@]}" "$ZENPREF" actor --config "$RUN_DIR/config.json" \
+"${ON_HEAD[@]}" --job-name=actor-0 "$ZENPREF" actor --config "$RUN_DIR/config.json" \
     --id actor-0 --eval --run-dir "$RUN_DIR" --connect "$ROUTER" --secure "$CERTS" &
 # Every other task is an actor; each fetches nothing but the config it was given. A lost actor
 # (its step cancelled, its node gone) leaves the run going, as under `zenpref run`.
@@ -59,7 +60,7 @@ ACTORS=$((SLURM_NTASKS - 5))
 ELSEWHERE=(--exclude="$HEAD")
 [ "$SLURM_JOB_NUM_NODES" -gt 1 ] || ELSEWHERE=()
 if [ "$ACTORS" -gt 0 ]; then
-    srun --ntasks="$ACTORS" --overlap "${ELSEWHERE[@]}" bash -c \
+    srun --job-name=actors --ntasks="$ACTORS" --overlap "${ELSEWHERE[@]}" bash -c \
         "exec $ZENPREF actor --config $RUN_DIR/config.json --id actor-\$((SLURM_PROCID + 1)) --connect $ROUTER --secure $CERTS" &
 fi
 

@@ -18,6 +18,26 @@ PackOpt = typer.Option(
     help="Serial cells that differ only in their seed run this many seeds to a process, their "
     "compute stacked (`run --serial --seeds`); 1: one run a process.",
 )
+SlurmOpt = typer.Option(
+    False,
+    "--slurm",
+    help="Submit the cells not done yet as one SLURM job array (a task per process: a cell, or a "
+    "pack of its seeds) and wait for it; --parallel K above 1 caps the tasks running at once.",
+)
+SlurmArgsOpt = typer.Option(
+    "", "--slurm-args", help="More sbatch options for the array, e.g. '--partition gpu --time 4:00:00'."
+)
+
+
+def slurm_array(slurm: bool, slurm_args: str, parallel: int):  # noqa: ANN201 -- SlurmArray | None
+    """What `--slurm` and `--slurm-args` ask for (None: run on this machine)."""
+    if not slurm:
+        if slurm_args:
+            fail("--slurm-args needs --slurm")
+        return None
+    from zenpref.runtime.study.slurm_array import SlurmArray
+
+    return SlurmArray(tuple(shlex.split(slurm_args)), parallel if parallel > 1 else None)
 
 
 def sweep(
@@ -33,6 +53,8 @@ def sweep(
     device: str = typer.Option(None, help="cpu or cuda for every run's learner and reward service."),
     serial: bool = typer.Option(False, "--serial", help="Each cell in serial mode (one process)."),
     pack: int = PackOpt,
+    slurm: bool = SlurmOpt,
+    slurm_args: str = SlurmArgsOpt,
 ) -> None:
     """Run a methods x seeds grid; each cell a full distributed run. Re-run to resume."""
     from zenpref.runtime.study.sweep import sweep as run_sweep
@@ -56,6 +78,7 @@ def sweep(
         say=typer.echo,
         serial=serial,
         pack=pack,
+        slurm=slurm_array(slurm, slurm_args, parallel),
     )
     typer.echo(f"grid done: {len(dirs)} runs in {directory}")
     typer.echo(f"next: zenpref plot {directory}/*/ && zenpref report {directory}/*/")
@@ -130,18 +153,23 @@ def reproduce_cpu(
     pack: int = typer.Option(
         None, min=1, help="Seeds a serial process runs together (default: the study's, 10)."
     ),
+    slurm: bool = SlurmOpt,
+    slurm_args: str = SlurmArgsOpt,
 ) -> None:
     """The CPU study: six methods x label budgets x seeds on cartpole-swingup -> cpu.md, cpu-study.json."""
     from zenpref.runtime.study.reproduce import cpu, cpu_extended
 
+    array = slurm_array(slurm, slurm_args, parallel)
     out.parent.mkdir(parents=True, exist_ok=True)
     if extended:
         out = out.with_name("cpu-extended.md") if out.name == "cpu.md" else out
         grid = Path("runs/cpu-extended") if grid == Path("runs/cpu-study") else grid
-        written = cpu_extended(out, grid, seeds, parallel, say=typer.echo, run=not page_only, pack=pack)
+        written = cpu_extended(
+            out, grid, seeds, parallel, say=typer.echo, run=not page_only, pack=pack, slurm=array
+        )
         typer.echo(f"wrote {written}")
         return
-    written = cpu(out, grid, seeds, parallel, full, typer.echo, not page_only, pack, core_seeds)
+    written = cpu(out, grid, seeds, parallel, full, typer.echo, not page_only, pack, core_seeds, array)
     typer.echo(f"wrote {written}")
 
 

@@ -15,6 +15,7 @@ import time
 from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from zenpref.bench.common import machine
 from zenpref.common.presets import resolve
@@ -22,6 +23,10 @@ from zenpref.runtime.study.analysis import load_runs
 from zenpref.runtime.study.plots import plot
 from zenpref.runtime.study.report import report
 from zenpref.runtime.study.sweep import PACK, sweep
+
+if TYPE_CHECKING:
+    from zenpref.runtime.study.slurm_array import SlurmArray
+    from zenpref.runtime.study.study import Study
 
 GPU_OVERRIDES = (
     "schedule.total_env_steps=40000",
@@ -48,6 +53,7 @@ def cpu(
     run: bool = True,
     pack: int | None = None,
     core_seeds: int | None = None,
+    slurm: SlurmArray | None = None,
 ) -> Path:
     """The CPU study (runtime/study/study.py) on two CPU cores, `pack` seeds a process. `seeds`
     gives every method that many (pebble and ours too, unless `core_seeds` says otherwise);
@@ -61,7 +67,7 @@ def cpu(
         study = replace(study, core_seeds=core_seeds)
     if pack is not None:
         study = replace(study, pack=pack)
-    return run_and_write(study, out, grid_dir, parallel, full, say, run)
+    return run_and_write(study, out, grid_dir, parallel, full, say, run, slurm)
 
 
 def cpu_extended(
@@ -72,6 +78,7 @@ def cpu_extended(
     say: Callable[[str], None] = print,
     run: bool = True,
     pack: int | None = None,
+    slurm: SlurmArray | None = None,
 ) -> Path:
     """Issue 17's grid beside the study (runtime/study/study_extended.py) -> cpu-extended.md."""
     from zenpref.runtime.study import study_extended_page
@@ -87,7 +94,7 @@ def cpu_extended(
             say(f"  could not rewrite {out}: {exc!r}")
 
     if run:
-        run_extended(study, grid_dir, parallel, on_done=rewrite, say=say)
+        run_extended(study, grid_dir, parallel, on_done=rewrite, say=say, slurm=slurm)
     rewrite(None)
     return out
 
@@ -111,9 +118,18 @@ def paper(
     return run_and_write(study, out, grid_dir, parallel, full, say)
 
 
-def run_and_write(study, out: Path, grid_dir: Path, parallel: int, full: bool, say, run: bool = True) -> Path:  # noqa: ANN001
-    """Every cell resumable; the page and the JSON rewritten after each finished run, so a grid
-    cut short still leaves its answer so far."""
+def run_and_write(
+    study: Study,
+    out: Path,
+    grid_dir: Path,
+    parallel: int,
+    full: bool,
+    say: Callable[[str], None],
+    run: bool = True,
+    slurm: SlurmArray | None = None,
+) -> Path:
+    """Every cell resumable; the page and the JSON rewritten after each finished run (with
+    `slurm`, once the array has ended), so a grid cut short still leaves its answer so far."""
     from zenpref.runtime.study import study_page
     from zenpref.runtime.study.study import run_study
 
@@ -128,7 +144,7 @@ def run_and_write(study, out: Path, grid_dir: Path, parallel: int, full: bool, s
             say(f"  could not rewrite {out}: {exc!r}")
 
     if run:
-        run_study(study, grid_dir, parallel, full, on_done=rewrite, say=say)
+        run_study(study, grid_dir, parallel, full, on_done=rewrite, say=say, slurm=slurm)
     rewrite(None)
     return out
 

@@ -12,9 +12,13 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from zenpref.common.config import METHODS
 from zenpref.runtime.study.sweep import PACK, SEEDS, Cell, Job, done, run_jobs
+
+if TYPE_CHECKING:
+    from zenpref.runtime.study.slurm_array import SlurmArray
 
 
 @dataclass(frozen=True)
@@ -211,8 +215,10 @@ def run_study(
     on_done: Callable[[Job], None],
     say: Callable[[str], None] = print,
     serial: bool = True,
+    slurm: SlurmArray | None = None,
 ) -> list[Job]:
     todo = jobs(study, grid, full)
-    say(f"study {grid}: {len(todo)} cells, {sum(done(j.run_dir) for j in todo)} done, {parallel} at a time")
-    run_jobs(todo, parallel, say=say, serial=serial, on_done=on_done, pack=study.pack)
+    where = "as a SLURM job array" if slurm is not None else f"{parallel} at a time"
+    say(f"study {grid}: {len(todo)} cells, {sum(done(j.run_dir) for j in todo)} done, {where}")
+    run_jobs(todo, parallel, say=say, serial=serial, on_done=on_done, pack=study.pack, slurm=slurm)
     return todo

@@ -14,9 +14,13 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from zenpref.runtime.study.study import CARTPOLE, budget_overrides, middle
 from zenpref.runtime.study.sweep import PACK, SEEDS, Cell, Job, run_jobs
+
+if TYPE_CHECKING:
+    from zenpref.runtime.study.slurm_array import SlurmArray
 
 
 @dataclass(frozen=True)
@@ -84,7 +88,8 @@ def run_extended(
     parallel: int,
     on_done: Callable[[Job], None],
     say: Callable[[str], None] = print,
+    slurm: SlurmArray | None = None,
 ) -> list[Job]:
     todo = jobs(study, grid)
-    run_jobs(todo, parallel, say=say, serial=True, on_done=on_done, pack=study.pack)
+    run_jobs(todo, parallel, say=say, serial=True, on_done=on_done, pack=study.pack, slurm=slurm)
     return todo

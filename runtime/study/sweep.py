@@ -16,6 +16,10 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from zenpref.runtime.study.slurm_array import SlurmArray
 
 PACK = 8
 """Seeds a serial cell's process runs together by default (`run --serial --seeds`): the stacked
@@ -142,13 +146,15 @@ def sweep(
     say: Callable[[str], None] = print,
     serial: bool = False,
     pack: int = PACK,
+    slurm: SlurmArray | None = None,
 ) -> list[Path]:
     """Run every cell not done yet; returns the run directories of the whole grid. Serial cells
-    run `pack` seeds to a process."""
+    run `pack` seeds to a process; with `slurm`, the processes are one SLURM job array's tasks."""
     out.mkdir(parents=True, exist_ok=True)
     jobs = [Job(c, out / c.name, tuple(overrides or [])) for c in grid(preset, methods, seeds)]
-    say(f"sweep {out}: {len(jobs)} cells, {sum(done(j.run_dir) for j in jobs)} done, {parallel} at a time")
-    run_jobs(jobs, parallel, actors, say, serial, pack=pack)
+    where = "as a SLURM job array" if slurm is not None else f"{parallel} at a time"
+    say(f"sweep {out}: {len(jobs)} cells, {sum(done(j.run_dir) for j in jobs)} done, {where}")
+    run_jobs(jobs, parallel, actors, say, serial, pack=pack, slurm=slurm)
     return [j.run_dir for j in jobs]
 
 
@@ -160,35 +166,39 @@ def run_jobs(
     serial: bool = False,
     on_done: Callable[[Job], None] | None = None,
     pack: int = 1,
+    slurm: SlurmArray | None = None,
 ) -> None:
     """Run the jobs not done yet, `parallel` processes at a time, in the order given; `on_done`
     after each success (so a caller can write its results as they come). Serial cells that
-    differ only in their seed run `pack` seeds to a process (`packing.py`)."""
+    differ only in their seed run `pack` seeds to a process (`packing.py`). With `slurm`, each
+    process is a task of one SLURM job array instead, waited for (`slurm_array.py`)."""
     from zenpref.runtime.study import packing
 
     todo = packing.units([j for j in jobs if not finished_as_planned(j, say)], pack if serial else 1)
     code = code_version()  # the commit the cells run (a grid is one study only if it ran one version)
     tag = time.strftime("%H%M%S")  # a fresh Zenoh key space for every invocation
+    if slurm is not None:
+        from zenpref.runtime.study.slurm_array import submit
+
+        submit(todo, slurm, Unit(actors, tag, serial, code), say, on_done)
+        return
     running: list[tuple[list[Job], subprocess.Popen, float]] = []
     while todo or running:
         while todo and len(running) < parallel:
             unit = todo.pop(0)
-            running.append((unit, _start(unit, actors, tag, serial), time.monotonic()))
+            running.append((unit, start_unit(unit, Unit(actors, tag, serial, code)), time.monotonic()))
         for item in list(running):
             unit, proc, started = item
             if proc.poll() is None:
                 continue
             running.remove(item)
             wall = time.monotonic() - started
-            filed = _file(unit, proc.returncode, packed=len(unit) > 1)
+            filed = file_unit(unit, proc.returncode)
             for job in unit:
                 if job not in filed:
-                    say(f"  FAILED {job.run_dir} (exit {proc.returncode}); see {_log(unit)}")
+                    say(f"  FAILED {job.run_dir} (exit {proc.returncode}); see {log_path(unit)}")
                     continue
-                cell = job.cell
-                summary = {"preset": cell.preset, "method": cell.method, "seed": cell.seed}
-                summary |= {"wall_s": round(wall, 1), "code": code, "pack": len(unit)}
-                (job.run_dir / "result.json").write_text(json.dumps(summary))
+                record(job, wall, code, len(unit))
                 say(
                     f"  done {job.run_dir} in {wall:.0f}s"
                     + (f" (a pack of {len(unit)})" if len(unit) > 1 else "")
@@ -198,7 +208,25 @@ def run_jobs(
         time.sleep(0.5)
 
 
-def _log(unit: list[Job]) -> Path:
+def record(job: Job, wall_s: float, code: str, pack: int) -> None:
+    """Mark a finished cell done (what `done` looks for), with what made it."""
+    cell = job.cell
+    summary = {"preset": cell.preset, "method": cell.method, "seed": cell.seed}
+    summary |= {"wall_s": round(wall_s, 1), "code": code, "pack": pack}
+    (job.run_dir / "result.json").write_text(json.dumps(summary))
+
+
+@dataclass(frozen=True)
+class Unit:
+    """How a grid's units run in this invocation (one process each)."""
+
+    actors: int
+    tag: str  # the invocation's Zenoh key space
+    serial: bool
+    code: str  # code_version() of the submitting process
+
+
+def log_path(unit: list[Job]) -> Path:
     from zenpref.runtime.study import packing
 
     if len(unit) == 1:
@@ -206,7 +234,8 @@ def _log(unit: list[Job]) -> Path:
     return packing.pack_dir(unit).with_name(packing.pack_dir(unit).name + ".log")
 
 
-def _start(unit: list[Job], actors: int, tag: str, serial: bool) -> subprocess.Popen:
+def start_unit(unit: list[Job], how: Unit) -> subprocess.Popen:
+    """One process for the unit (a cell, or a pack of cells), its output in `log_path(unit)`."""
     from zenpref.runtime.study import packing
 
     for job in unit:
@@ -214,19 +243,19 @@ def _start(unit: list[Job], actors: int, tag: str, serial: bool) -> subprocess.P
         job.run_dir.parent.mkdir(parents=True, exist_ok=True)
     if len(unit) == 1:
         job = unit[0]
-        cmd = command(job.cell, job.run_dir, list(job.overrides), actors, tag, serial)
+        cmd = command(job.cell, job.run_dir, list(job.overrides), how.actors, how.tag, how.serial)
     else:
         shutil.rmtree(packing.pack_dir(unit), ignore_errors=True)
-        cmd = packing.pack_command(unit, tag)
-    log = _log(unit).open("w")
+        cmd = packing.pack_command(unit, how.tag)
+    log = log_path(unit).open("w")
     return subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
 
 
-def _file(unit: list[Job], code: int, packed: bool) -> list[Job]:
+def file_unit(unit: list[Job], code: int) -> list[Job]:
     """The jobs of a finished process that finished: a pack's are moved into their cells' places."""
     from zenpref.runtime.study import packing
 
-    if not packed:
+    if len(unit) == 1:
         return unit if code == 0 else []
     filed = packing.file_seeds(unit)
     shutil.rmtree(packing.pack_dir(unit), ignore_errors=True)

@@ -1,0 +1,122 @@
+"""A grid's units (a cell, or a pack of a cell's seeds) as the tasks of one SLURM job array.
+
+`submit` writes the units to `GRID/.slurm-<tag>/units.json`, submits the array with `sbatch
+--wait` and waits for it. Each task (`python -m zenpref.runtime.study.slurm_array UNITS.json`)
+runs its unit as the local sweep runs it, in the same log, and files its cells itself, so the
+grid is whole even if the submitting process was gone when the array ended. Then `submit`
+reports each cell done or failed (with its log's end) and calls `on_done` for each done one.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shlex
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+from zenpref.runtime.study.sweep import Cell, Job, Unit, done, file_unit, log_path, record, start_unit
+
+LOG_TAIL = 8  # lines of a failed cell's log in the report
+
+
+@dataclass(frozen=True)
+class SlurmArray:
+    """How the array is submitted."""
+
+    args: tuple[str, ...] = ()  # given to sbatch as they are: partition, account, time, CPUs
+    at_once: int | None = None  # the most tasks running at a time (`--array=...%K`); None: the scheduler's
+
+
+def submit(
+    units: list[list[Job]],
+    slurm: SlurmArray,
+    how: Unit,
+    say: Callable[[str], None] = print,
+    on_done: Callable[[Job], None] | None = None,
+) -> None:
+    """Run each unit as a task of one job array and wait for it to end."""
+    if not units:
+        say("  nothing to submit: every cell is done")
+        return
+    directory = _grid(units) / f".slurm-{how.tag}"
+    directory.mkdir(parents=True, exist_ok=True)
+    spec = directory / "units.json"
+    spec.write_text(json.dumps({"how": asdict(how), "units": [[_job_json(j) for j in u] for u in units]}))
+    job_id = _sbatch(len(units), slurm, directory, spec, say)
+    for unit in units:
+        for job in unit:
+            if done(job.run_dir):
+                say(f"  done {job.run_dir} (array {job_id})")
+                if on_done is not None:
+                    on_done(job)
+            else:
+                say(f"  FAILED {job.run_dir}; its log, {_log_of(unit, directory, units.index(unit))}:")
+                for line in _tail(_log_of(unit, directory, units.index(unit))):
+                    say(f"    {line}")
+
+
+def _sbatch(tasks: int, slurm: SlurmArray, directory: Path, spec: Path, say: Callable[[str], None]) -> str:
+    """Submit the array, say its id, and return once every task has ended."""
+    array = f"0-{tasks - 1}" + (f"%{slurm.at_once}" if slurm.at_once else "")
+    task = f"{shlex.quote(sys.executable)} -m zenpref.runtime.study.slurm_array {shlex.quote(str(spec))}"
+    cmd = ["sbatch", "--parsable", "--wait", f"--array={array}", "--job-name=zenpref-sweep"]
+    cmd += [f"--output={directory / 'task-%a.out'}", *slurm.args, f"--wrap={task}"]
+    try:
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    except FileNotFoundError:
+        raise SystemExit("zenpref sweep --slurm: no sbatch here (is this a SLURM login node?)") from None
+    assert proc.stdout is not None
+    job_id = proc.stdout.readline().strip().split(";")[0]  # --parsable: "ID" or "ID;CLUSTER"
+    if not job_id:
+        raise SystemExit(f"zenpref sweep --slurm: sbatch refused the array: {proc.communicate()[1].strip()}")
+    say(f"  submitted job array {job_id}: {tasks} task(s), a unit each; waiting (scancel {job_id} stops it)")
+    proc.wait()  # --wait: its status is the highest of the tasks'; each cell is judged by its files
+    return job_id
+
+
+def _grid(units: list[list[Job]]) -> Path:
+    return Path(os.path.commonpath([job.run_dir.parent for unit in units for job in unit]))
+
+
+def _log_of(unit: list[Job], directory: Path, index: int) -> Path:
+    """The unit's log; the task's own output if the unit never started (the task failed first)."""
+    log = log_path(unit)
+    return log if log.exists() and log.stat().st_size else directory / f"task-{index}.out"
+
+
+def _tail(path: Path) -> list[str]:
+    if not path.exists():
+        return ["(no output)"]
+    return path.read_text(errors="replace").splitlines()[-LOG_TAIL:]
+
+
+def _job_json(job: Job) -> dict:
+    # Absolute: a task may start in another directory (sbatch --chdir in --slurm-args).
+    run_dir = str(job.run_dir.absolute())
+    return {"cell": asdict(job.cell), "run_dir": run_dir, "overrides": list(job.overrides)}
+
+
+def _job(row: dict) -> Job:
+    return Job(Cell(**row["cell"]), Path(row["run_dir"]), tuple(row["overrides"]))
+
+
+def run_task(spec: Path, index: int) -> int:
+    """One array task: run unit `index` of `spec` and file its cells; 0 if every cell finished."""
+    saved = json.loads(spec.read_text())
+    how, unit = Unit(**saved["how"]), [_job(row) for row in saved["units"][index]]
+    started = time.monotonic()
+    code = start_unit(unit, how).wait()
+    filed = file_unit(unit, code)
+    for job in filed:
+        record(job, time.monotonic() - started, how.code, len(unit))
+    print(f"unit {index}: {len(filed)} of {len(unit)} cell(s) finished (exit {code}); log {log_path(unit)}")
+    return 0 if len(filed) == len(unit) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(run_task(Path(sys.argv[1]), int(os.environ["SLURM_ARRAY_TASK_ID"])))
