@@ -64,6 +64,13 @@ if [ "$ACTORS" -gt 0 ]; then
         "exec $ZENPREF actor --config $RUN_DIR/config.json --id actor-\$((SLURM_PROCID + 1)) --connect $ROUTER --secure $CERTS" &
 fi
 
+# srun passes the TERM on to its tasks: the steps end now, not SLURM's KillWait after the script.
+stop_steps() {
+    # shellcheck disable=SC2046 # one pid a word
+    kill $(jobs -rp) 2>/dev/null || true
+    wait || true
+}
+
 # The run's status is the router's. A singleton that fails before it means the run cannot
 # finish (one that ends with 0 took the router's stop).
 while kill -0 "$WATCHER" 2>/dev/null; do
@@ -77,7 +84,8 @@ while kill -0 "$WATCHER" 2>/dev/null; do
         wait "${entry%%:*}" || status=$?
         if [ "$status" -ne 0 ]; then
             echo "zenpref.sbatch: the ${entry#*:} failed (exit $status) before the run was over" >&2
-            exit 1 # SLURM ends the job's other steps
+            stop_steps
+            exit 1
         fi
     done
     ESSENTIAL=("${running[@]}")
@@ -85,6 +93,7 @@ while kill -0 "$WATCHER" 2>/dev/null; do
 done
 status=0
 wait "$WATCHER" || status=$?
-# The roles end on the router's stop; whatever is left after a minute SLURM ends with the job.
+# The roles end on the router's stop; whatever is left after a minute is stopped.
 for ((i = 0; i < 30 && $(jobs -rp | wc -l) > 0; i++)); do sleep 2; done
+stop_steps
 exit "$status"
