@@ -8,6 +8,7 @@ shared run is made once; the other worker takes the unit tests meanwhile, on the
 leaves idle.
 """
 
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -54,3 +55,27 @@ def smoke_distributed_run(tmp_path_factory) -> SmokeRun:
 
     cfg, run_dir = smoke_config(), tmp_path_factory.mktemp("smoke-distributed") / "run"
     return SmokeRun(cfg, launch(cfg, run_dir, actors=2, timeout_s=400), run_dir)
+
+
+LOCAL_CLUSTER = Path(__file__).resolve().parents[1] / "deploy" / "slurm" / "local-cluster.sh"
+
+
+@pytest.fixture(scope="session")
+def slurm_cluster() -> Iterator[dict[str, str]]:
+    """A one-node SLURM cluster on this machine (deploy/slurm/local-cluster.sh, which installs its
+    Debian packages when they are missing), started once a session; the environment its clients
+    need. One already running (the script is idempotent) is used and left running."""
+    import os
+    import shutil
+    import subprocess
+
+    if shutil.which("sbatch") is None and shutil.which("apt-get") is None:
+        pytest.skip("no SLURM and no apt-get to install it (slurmctld, slurmd, slurm-client, munge)")
+    directory = Path(os.environ.get("ZENPREF_SLURM_DIR", "/tmp/zenpref-slurm"))
+    pid = directory / "slurmctld.pid"
+    running = pid.exists() and Path(f"/proc/{pid.read_text().strip()}").exists()
+    started = subprocess.run([str(LOCAL_CLUSTER), "start", str(directory)], capture_output=True, text=True)
+    assert started.returncode == 0, started.stdout + started.stderr
+    yield os.environ | {"SLURM_CONF": str(directory / "slurm.conf")}
+    if not running:
+        subprocess.run([str(LOCAL_CLUSTER), "stop", str(directory)], check=True)

@@ -1,0 +1,63 @@
+"""`zenpref sweep --slurm` on a one-node SLURM cluster (deploy/slurm/local-cluster.sh): the grid's
+units as one job array (a task a pack), finished cells skipped when submitted again, a failed
+cell reported with its log, and --slurm-args given to sbatch."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+pytestmark = [pytest.mark.slow, pytest.mark.processes]
+
+ZENPREF = str(Path(sys.executable).parent / "zenpref")
+SHORT = ["schedule.total_env_steps=1000", "schedule.eval_every=1000", "schedule.eval_episodes=1"]
+
+
+def sweep(env: dict[str, str], out: Path, *args: str, sets: list[str] = SHORT) -> subprocess.CompletedProcess:
+    cmd = [ZENPREF, "sweep", "--preset", "smoke", "--methods", "sac-gt", "--serial", "--slurm"]
+    cmd += ["--out", str(out)]
+    for override in sets:
+        cmd += ["--set", override]
+    return subprocess.run([*cmd, *args], env=env, capture_output=True, text=True, timeout=400)
+
+
+def test_a_slurm_sweep_runs_a_pack_per_array_task_and_a_second_submission_skips_the_done_cells(
+    slurm_cluster, tmp_path
+):
+    grid = tmp_path / "grid"
+    first = sweep(slurm_cluster, grid, "--seeds", "3", "--pack", "2", "--slurm-args", "--time 10")
+    assert first.returncode == 0, first.stdout + first.stderr
+    assert first.stdout.count("submitted job array") == 1, first.stdout
+    cells = sorted(p for p in grid.iterdir() if p.is_dir() and not p.name.startswith("."))
+    assert len(cells) == 3 and "FAILED" not in first.stdout, first.stdout
+    # Two array tasks: seeds 1 and 2 as one pack, seed 3 alone.
+    (submission,) = grid.glob(".slurm-*")
+    units = json.loads((submission / "units.json").read_text())["units"]
+    assert [len(unit) for unit in units] == [2, 1]
+    packed = {Path(row["run_dir"]).name for row in units[0]}
+    for cell in cells:
+        result = json.loads((cell / "result.json").read_text())
+        assert result["pack"] == (2 if cell.name in packed else 1)
+        assert any('"eval/true_return"' in line for line in (cell / "metrics.jsonl").open())
+
+    for cell in cells:
+        (cell / "kept").touch()  # a cell run again would be cleared first
+    again = sweep(slurm_cluster, grid, "--seeds", "3", "--pack", "2")
+    assert again.returncode == 0, again.stderr
+    assert "nothing to submit" in again.stdout and "submitted" not in again.stdout, again.stdout
+    assert all((cell / "kept").exists() for cell in cells)
+
+
+def test_a_failed_cell_is_reported_with_its_log_and_sbatch_options_reach_sbatch(slurm_cluster, tmp_path):
+    broken = sweep(slurm_cluster, tmp_path / "broken", "--seeds", "1", sets=["env.task=gym:NoSuchTask-v0"])
+    assert broken.returncode == 0, broken.stderr
+    assert "FAILED" in broken.stdout and "cannot make 'NoSuchTask-v0'" in broken.stdout, broken.stdout
+    assert not list((tmp_path / "broken").glob("*/result.json"))
+
+    refused = sweep(slurm_cluster, tmp_path / "x", "--seeds", "1", "--slurm-args", "--partition no-such")
+    assert refused.returncode != 0
+    assert "sbatch refused the array" in refused.stderr and "partition" in refused.stderr, refused.stderr
