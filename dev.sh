@@ -21,9 +21,10 @@ ensure_venv() {
 }
 
 # Debian packages: Mesa's EGL for offscreen MuJoCo rendering (the human oracle's clips), and
-# for the tests Chromium with its driver (the labelling page's browser test).
+# for the tests Chromium with its driver (the labelling page's browser test) and a one-node
+# SLURM cluster (deploy/slurm/local-cluster.sh: the batch script and `sweep --slurm` run for real).
 RENDER_DEBS="libegl1 libgl1-mesa-dri"
-TEST_DEBS="chromium chromium-driver"
+TEST_DEBS="chromium chromium-driver slurmctld slurmd slurm-client munge"
 
 ensure_debs() {
     local missing=() pkg
