@@ -48,16 +48,36 @@ def submit(
     spec = directory / "units.json"
     spec.write_text(json.dumps({"how": asdict(how), "units": [[_job_json(j) for j in u] for u in units]}))
     job_id = _sbatch(len(units), slurm, directory, spec, say)
-    for unit in units:
+    _report(units, job_id, directory, say, on_done)
+
+
+def _report(
+    units: list[list[Job]],
+    job_id: str,
+    directory: Path,
+    say: Callable[[str], None],
+    on_done: Callable[[Job], None] | None,
+) -> None:
+    """Each cell done or failed, a failed one with the end of its log, once the array has ended."""
+    failed = 0
+    for index, unit in enumerate(units):
         for job in unit:
             if done(job.run_dir):
                 say(f"  done {job.run_dir} (array {job_id})")
                 if on_done is not None:
                     on_done(job)
-            else:
-                say(f"  FAILED {job.run_dir}; its log, {_log_of(unit, directory, units.index(unit))}:")
-                for line in _tail(_log_of(unit, directory, units.index(unit))):
-                    say(f"    {line}")
+                continue
+            failed += 1
+            log = _log_of(unit, directory, index)
+            if not log.exists():  # cancelled, or its node lost, before the task wrote a line
+                say(f"  FAILED {job.run_dir}: task {job_id}_{index} never ran")
+                continue
+            say(f"  FAILED {job.run_dir}; the end of its log, {log}:")
+            for line in log.read_text(errors="replace").splitlines()[-LOG_TAIL:]:
+                say(f"    {line}")
+    cells = sum(len(unit) for unit in units)
+    retry = ", run again to retry the rest" if failed else ""
+    say(f"  array {job_id} ended: {cells - failed} of {cells} cell(s) done{retry}")
 
 
 def _sbatch(tasks: int, slurm: SlurmArray, directory: Path, spec: Path, say: Callable[[str], None]) -> str:
@@ -87,12 +107,6 @@ def _log_of(unit: list[Job], directory: Path, index: int) -> Path:
     """The unit's log; the task's own output if the unit never started (the task failed first)."""
     log = log_path(unit)
     return log if log.exists() and log.stat().st_size else directory / f"task-{index}.out"
-
-
-def _tail(path: Path) -> list[str]:
-    if not path.exists():
-        return ["(no output)"]
-    return path.read_text(errors="replace").splitlines()[-LOG_TAIL:]
 
 
 def _job_json(job: Job) -> dict:
