@@ -1,10 +1,11 @@
 """A grid's units (a cell, or a pack of a cell's seeds) as the tasks of one SLURM job array.
 
-`submit` writes the units to `GRID/.slurm-<tag>/units.json`, submits the array with `sbatch
---wait` and waits for it. Each task (`python -m zenpref.runtime.study.slurm_array UNITS.json`)
-runs its unit as the local sweep runs it, in the same log, and files its cells itself, so the
-grid is whole even if the submitting process was gone when the array ended. Then `submit`
-reports each cell done or failed (with its log's end) and calls `on_done` for each done one.
+`submit` writes the units to `GRID/.slurm-<tag>/units.json`, submits the array with `sbatch`
+and waits until `squeue` no longer lists it. Each task (`python -m
+zenpref.runtime.study.slurm_array UNITS.json`) runs its unit as the local sweep runs it, in the
+same log, and files its cells itself, so the grid is whole even if the submitting process was
+gone when the array ended. Then `submit` reports each cell done or failed (with its log's end)
+and calls `on_done` for each done one.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from pathlib import Path
 from zenpref.runtime.study.sweep import Cell, Job, Unit, done, file_unit, log_path, record, start_unit
 
 LOG_TAIL = 8  # lines of a failed cell's log in the report
+POLL_S = 5.0  # how often the submitter asks the controller whether the array has ended
 
 
 @dataclass(frozen=True)
@@ -84,19 +86,35 @@ def _sbatch(tasks: int, slurm: SlurmArray, directory: Path, spec: Path, say: Cal
     """Submit the array, say its id, and return once every task has ended."""
     array = f"0-{tasks - 1}" + (f"%{slurm.at_once}" if slurm.at_once else "")
     task = f"{shlex.quote(sys.executable)} -m zenpref.runtime.study.slurm_array {shlex.quote(str(spec))}"
-    cmd = ["sbatch", "--parsable", "--wait", f"--array={array}", "--job-name=zenpref-sweep"]
+    cmd = ["sbatch", "--parsable", f"--array={array}", "--job-name=zenpref-sweep"]
     cmd += [f"--output={directory / 'task-%a.out'}", *slurm.args, f"--wrap={task}"]
     try:
-        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        submitted = subprocess.run(cmd, capture_output=True, text=True)
     except FileNotFoundError:
         raise SystemExit("zenpref sweep --slurm: no sbatch here (is this a SLURM login node?)") from None
-    assert proc.stdout is not None
-    job_id = proc.stdout.readline().strip().split(";")[0]  # --parsable: "ID" or "ID;CLUSTER"
-    if not job_id:
-        raise SystemExit(f"zenpref sweep --slurm: sbatch refused the array: {proc.communicate()[1].strip()}")
+    job_id = submitted.stdout.strip().split(";")[0]  # --parsable: "ID" or "ID;CLUSTER"
+    if submitted.returncode != 0 or not job_id:
+        raise SystemExit(f"zenpref sweep --slurm: sbatch refused the array: {submitted.stderr.strip()}")
     say(f"  submitted job array {job_id}: {tasks} task(s), a unit each; waiting (scancel {job_id} stops it)")
-    proc.wait()  # --wait: its status is the highest of the tasks'; each cell is judged by its files
+    try:
+        _wait(job_id)
+    except KeyboardInterrupt:
+        say(f"  no longer waiting; array {job_id} goes on and files its cells: run this again later")
+        raise
     return job_id
+
+
+def _wait(job_id: str) -> None:
+    """Until no task of the array is queued or running. `sbatch --wait` would do, but it polls
+    ever more slowly: here it came back 20 s after a 54 s job had ended."""
+    while True:
+        listing = ["squeue", "-h", "-r", "-j", job_id, "-o", "%i"]
+        queued = subprocess.run(listing, capture_output=True, text=True)
+        if queued.returncode == 0 and not queued.stdout.strip():
+            return
+        if queued.returncode != 0 and "Invalid job id" in queued.stderr:
+            return  # ended and already purged from the controller's memory
+        time.sleep(POLL_S)  # or the controller did not answer this time: ask again
 
 
 def _grid(units: list[list[Job]]) -> Path:
