@@ -1,5 +1,6 @@
-"""The deploy files cannot run here (no container engine, no cluster); their zenpref command
-lines must at least be ones the real CLI accepts."""
+"""The Compose and Kubernetes files cannot run here (no container engine, no cluster); their
+zenpref command lines, and the SLURM script's (run for real in test_slurm_batch.py), must at
+least be ones the real CLI accepts."""
 
 import re
 import shlex

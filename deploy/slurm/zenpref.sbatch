@@ -2,7 +2,8 @@
 # A zenpref run on a SLURM allocation: router, learner, reward service, oracle and the
 # evaluator on the first node; one actor per task on the other nodes (on the first too when
 # the job has only one).
-#   zenpref certs certs --host "$(hostname)" --actors 8   # on a shared filesystem, readable by you only
+#   zenpref certs certs --actors 8 $(sinfo -h -N -o '--host %N' | sort -u)   # valid for any head node;
+#       on a shared filesystem, readable by you only
 #   zenpref config --preset quadruped-walk --method ours > config.json
 #   sbatch --nodes=3 --ntasks-per-node=4 deploy/slurm/zenpref.sbatch config.json
 #   sbatch --wait --overcommit --ntasks=5 deploy/slurm/zenpref.sbatch config.json   # one node
