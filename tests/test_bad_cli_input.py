@@ -42,6 +42,8 @@ def bad_files(tmp: Path) -> dict[str, Path]:
         ["run", "--resume", "no/such/dir"],
         ["actor", "--id", "bad id with spaces", "--config", "CONFIG"],
         ["sweep", "--preset", "smoke", "--methods", "ours,nope"],
+        ["sweep", "--preset", "smoke", "--slurm-args", "--time 10"],  # sbatch options but no --slurm
+        ["router", "--listen", "tcp/127.0.0.1:9", "--config", "CONFIG"],  # a watcher with nowhere to record
         # The labelling page: a person's oracle needs a MuJoCo task, and stays on loopback
         # unless told otherwise, with a token.
         ["run", "--oracle", "human"],  # the default preset is Gym's Pendulum: nothing to render
