@@ -119,6 +119,9 @@ case "$ACTION" in
             alive "$DIR/slurmd.pid" || slurmd -f "$SLURM_CONF"
         fi
         wait_idle
+        # zenpref.sbatch reaches its router by node name (and its certificate names it).
+        getent hosts "$(hostname -s)" >/dev/null ||
+            echo "local-cluster.sh: $(hostname -s) does not resolve; add '127.0.0.1 $(hostname -s)' to /etc/hosts" >&2
         echo "export SLURM_CONF=$SLURM_CONF"
         ;;
     stop)
