@@ -2,15 +2,18 @@
 every run, on metrics recorded from a real tiny grid (tests/data/grid)."""
 
 import json
+import math
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from tests.test_results import GRID, clone_with_returns
 from zenpref.common.presets import resolve
 from zenpref.runtime.study import study_page
 from zenpref.runtime.study.analysis import load_runs
+from zenpref.runtime.study.feedback_efficiency import crossing, labels_to_match
 from zenpref.runtime.study.study import CPU_STUDY, Study, StudyTask, budget_overrides, jobs
 from zenpref.runtime.study.study_verdicts import judge, plain_words, verdicts
 from zenpref.runtime.study.sweep import BPREF_SEEDS, SEEDS, Job, run_jobs
@@ -137,3 +140,51 @@ def test_holms_correction_adjusts_each_p_value_for_the_family_and_keeps_the_orde
 
     assert holm([0.01, 0.04, 0.03]) == pytest.approx([0.03, 0.06, 0.06])
     assert holm([0.5]) == [0.5] and holm([0.9, 0.3]) == [0.9, 0.6]  # never above 1, never out of order
+
+
+def test_labels_to_match_reads_the_crossing_off_the_mean_curve_and_censors_outside_the_grid():
+    budgets = [20, 40, 80]
+    assert crossing(budgets, [100.0, 150.0, 200.0], 150.0) == pytest.approx(40.0)
+    assert crossing(budgets, [100.0, 150.0, 200.0], 125.0) == pytest.approx(
+        2 ** (math.log2(20) + 0.5)
+    )  # halfway in log2
+    assert crossing(budgets, [100.0, 150.0, 200.0], 90.0) == 20.0  # "at most 20"
+    assert crossing(budgets, [100.0, 150.0, 200.0], 250.0) == math.inf  # "more than 80"
+    assert crossing(budgets, [100.0, 300.0, 200.0], 250.0) == pytest.approx(
+        2 ** (math.log2(20) + 0.75)
+    )  # the first
+    rng = np.random.default_rng(0)
+    ours = {b: m + rng.normal(0, 5, 20) for b, m in zip(budgets, (100.0, 150.0, 200.0), strict=True)}
+    found = labels_to_match(ours, 150.0 + rng.normal(0, 5, 20), 40)
+    assert 30 < found.estimate < 55 and found.ci_low < found.estimate < found.ci_high < 80
+    far = labels_to_match(ours, np.array([400.0, 410.0, 390.0]), 80)
+    assert math.isinf(far.estimate) and far.words(far.estimate) == "> 80"
+
+
+def test_the_page_sets_the_reference_and_the_earlier_study_beside_the_new_runs(tmp_path):
+    grid, out = tmp_path / "grid", tmp_path / "docs" / "cpu.md"
+    out.parent.mkdir()
+    study = replace(
+        SMALL, reference="bpref-peer.json", earlier=("cpu-study-v1.json", "cpu-v1.md"), changed="Why."
+    )
+    finals = {"sac-gt": 500.0, "pebble": 100.0, "ours": 150.0}
+    for j in jobs(study, grid, full=False):
+        if j.cell.method in finals and "sanity" not in str(j.run_dir):
+            clone_with_returns(
+                GRID / "smoke-ours-s12345", j.run_dir, j.cell.method, j.cell.seed, finals[j.cell.method]
+            )
+            (j.run_dir / "result.json").write_text(json.dumps({"wall_s": 100.0, "pack": 4}))
+    reference = [{"impl": "bpref", "method": "pebble", "seed": s, "labels": 40, "final_return": 120.0 + i,
+                  "mean_return": 90.0 + i, "eval_steps": [1000, 2000]}
+                 for i, s in enumerate(SEEDS[:3])]  # fmt: skip
+    (out.parent / "bpref-peer.json").write_text(json.dumps({"runs": reference}))
+    earlier = [{"method": m, "labels": 0 if m == "sac-gt" else 40, "seed": s, "final_return": f - 50.0 + i}
+               for m, f in finals.items() for i, s in enumerate(SEEDS[:2])]  # fmt: skip
+    (out.parent / "cpu-study-v1.json").write_text(json.dumps({"runs": earlier}))
+    study_page.write(study, grid, False, "zenpref reproduce cpu", out, parallel=2)
+    text = out.read_text()
+    assert "| B-Pref PEBBLE (train_PEBBLE.py) | 3 | 121.0 ±" in text
+    assert "- zenpref pebble − B-Pref PEBBLE (train_PEBBLE.py): final return -21.0" in text
+    assert "| 40 | pebble | 50.5 (n=2) | 100.0 (n=2) | 100.0 (n=2) |" in text  # SMALL has 2 seeds
+    assert "core-seconds per run" in text and "| 25–25 |" in text  # a pack of 4's wall over 4
+    assert "ours needs about" in text  # the feedback-efficiency sentence

@@ -41,6 +41,9 @@ class Study:
     pack: int = PACK  # seeds a serial process runs together (`run --seeds`)
     why: str = ""  # the page's paragraph on why this task and these budgets
     sizing: str = ""  # the page's paragraph on why the grid has the shape it has
+    reference: str = ""  # a bpref-peer JSON beside the page: B-Pref's own PEBBLE on this cell
+    earlier: tuple[str, str] = ("", "")  # an earlier run of the study kept beside it: (JSON, page)
+    changed: str = ""  # the page's paragraph on what changed since the earlier run
 
 
 # PEBBLE as B-Pref's own train_PEBBLE.py runs it on this cell (docs/results/bpref-peer.md), for
@@ -99,6 +102,16 @@ A cell's seeds run as packs of up to 10 (`run --serial --seeds`), two packs at a
 order that answers the most when the grid is cut short: pebble and ours at 40 labels, then at
 20 and 80, then the rest."""
 
+CPU_CHANGED = """\
+The earlier study ran 5 seeds (B-Pref's first five) on the cell before it took B-Pref's budget:
+20 epochs of 64 pairs a round instead of up to 200 of 128, 20 updates after the critic reset
+instead of 100, evaluation every 2 000 steps instead of 5 000, zenpref's correct state-entropy
+moments instead of B-Pref's running ones, and a policy out every 0.1 simulated seconds instead
+of after every update (docs/reference.md, "What the differences cost"). Its code also predates
+the seed packs, which give the same numbers in distribution (docs/results/pack-equivalence.json).
+"Now, on its seeds" is this grid on those five seeds: the change of cell alone. "Now, all seeds"
+adds the seeds this grid has beyond them."""
+
 CPU_STUDY = Study(
     main=CARTPOLE,
     sanity=PENDULUM,
@@ -111,6 +124,9 @@ CPU_STUDY = Study(
     pack=10,
     why=CPU_WHY,
     sizing=CPU_SIZING,
+    reference="bpref-peer.json",
+    earlier=("cpu-study-v1.json", "cpu-v1.md"),
+    changed=CPU_CHANGED,
 )
 
 # The same grid at paper scale, for a GPU: B-Pref's networks and schedules, the paper's budget

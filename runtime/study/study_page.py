@@ -16,7 +16,9 @@ import numpy as np  # noqa: E402
 
 from zenpref.bench.common import machine  # noqa: E402
 from zenpref.common.baselines import random_policy_return  # noqa: E402
+from zenpref.runtime.study import bpref_row, study_history  # noqa: E402
 from zenpref.runtime.study.analysis import Run, bootstrap_difference, load_run, mean_band, normalized_auc  # noqa: E402
+from zenpref.runtime.study.feedback_efficiency import efficiency_lines  # noqa: E402
 from zenpref.runtime.study.plots import COLORS, METHOD_ORDER, figure  # noqa: E402
 from zenpref.runtime.study.study import CPU_STUDY, Study, StudyTask, jobs, labels_of, middle  # noqa: E402
 from zenpref.runtime.study.study_verdicts import plain_words, recovery_table, table, verdicts  # noqa: E402
@@ -35,10 +37,14 @@ def _clean(value: float) -> float | None:
 
 
 def wall_s(run: Run) -> float | None:
+    """The run's share of its process's wall time: a pack of N seeds' wall over N (what a run
+    costs a core), a single run's wall."""
     try:
-        return json.loads((run.path / "result.json").read_text()).get("wall_s")
+        result = json.loads((run.path / "result.json").read_text())
     except (OSError, json.JSONDecodeError):
         return None
+    wall = result.get("wall_s")
+    return None if wall is None else wall / max(int(result.get("pack", 1)), 1)
 
 
 def record(run: Run, labels: int) -> dict:
@@ -190,7 +196,7 @@ def bottleneck_table(at: Grouped) -> list[str]:
     """The pilot's test, on the study's own runs: is pebble short of sac-gt at each budget?"""
     lines = [
         "| labels | pebble final return | sac-gt final return | sac-gt − pebble (95 % CI) "
-        "| labels the bottleneck? | time per run (s) |",
+        "| labels the bottleneck? | core-seconds per run |",
         "|---|---|---|---|---|---|",
     ]
     for labels, groups in sorted(at.items()):
@@ -216,7 +222,7 @@ def coverage(study: Study, grid: Path, full: bool) -> tuple[int, int, float, lis
     for job in planned:
         with contextlib.suppress(OSError, json.JSONDecodeError, KeyError):
             result = json.loads((job.run_dir / "result.json").read_text())
-            walls.append(result["wall_s"])
+            walls.append(result["wall_s"] / max(int(result.get("pack", 1)), 1))  # a pack's share
             codes.add(result.get("code", "not recorded"))
     return len(walls), len(planned), float(sum(walls)), sorted(codes)
 
@@ -247,8 +253,9 @@ def write(study: Study, grid: Path, full: bool, command: str, out: Path, paralle
         "",
         f"Made by `{command}` on {m['cpu']}, {m['cpus']} cores, torch {m['torch']}; the runs' code at "
         f"commit(s) {', '.join(f'`{c}`' for c in codes)}, this page rendered at `{code_version()}`. "
-        f"{done_count} of {planned} planned runs finished ({run_seconds / 3600:.1f} h of run time, "
-        f"{parallel} at a time); this page and `{out.stem}-study.json` are rewritten after each one.",
+        f"{done_count} of {planned} planned runs finished ({run_seconds / 3600:.1f} core-hours, "
+        f"{parallel} processes at a time); this page and `{out.stem}-study.json` are rewritten as "
+        "they finish.",
         "",
         study.why,
         "",
@@ -279,16 +286,26 @@ def write(study: Study, grid: Path, full: bool, command: str, out: Path, paralle
         "### In plain words",
         "",
         *plain_words(found),
+        *efficiency_lines(main),
         "",
-        "### Reward recovery, ours against pebble (the final reward model of each run)",
+        "### Reward recovery beside each claim (the final reward model of each run)",
         "",
         "Held-out accuracy on the reward service's held-out pairs (perfectly rational labels of the "
         "true reward) and the Spearman correlation of predicted with true segment returns "
-        "(measured by the oracle); shown, not judged.",
+        "(measured by the oracle), for the better and the worse side of each claim; shown, not judged.",
         "",
-        *recovery_table(main),
+        *recovery_table(found, main),
         "",
     ]
+    if study.reference:
+        reference = bpref_row.section(
+            out.parent / study.reference, middle(study.main), main[middle(study.main)]
+        )
+        lines += [*reference, ""] if reference else []
+    if study.earlier[0]:
+        json_name, page = study.earlier
+        history = study_history.section(out.parent / json_name, page, main, study.changed)
+        lines += [*history, ""] if history else []
     if sanity is not None:
         lines += [
             f"## Sanity row: `{_task_id(study.sanity, sanity)}` at {middle(study.sanity)} labels",

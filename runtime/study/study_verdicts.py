@@ -28,6 +28,8 @@ class Verdict:
     difference: dict  # bootstrap_difference of final returns
     auc_difference: dict  # the same of the mean return over training
     verdict: str
+    better: tuple[str, int] = ("", 0)  # (method, labels) of each side
+    worse: tuple[str, int] = ("", 0)
 
 
 def judge(relation: str, low: float, high: float) -> str:
@@ -38,14 +40,22 @@ def judge(relation: str, low: float, high: float) -> str:
     return "not resolved"
 
 
-def compare(claim: str, relation: str, labels: int, better: list[Run], worse: list[Run]) -> Verdict:
+def compare(
+    claim: str,
+    relation: str,
+    labels: int,
+    better: list[Run],
+    worse: list[Run],
+    sides: tuple[tuple[str, int], tuple[str, int]] = (("", 0), ("", 0)),
+) -> Verdict:
     finals = bootstrap_difference(
         np.array([r.returns[-1] for r in better]), np.array([r.returns[-1] for r in worse])
     )
     aucs = bootstrap_difference(
         np.array([normalized_auc(r) for r in better]), np.array([normalized_auc(r) for r in worse])
     )
-    return Verdict(claim, labels, finals, aucs, judge(relation, finals["ci_low"], finals["ci_high"]))
+    verdict = judge(relation, finals["ci_low"], finals["ci_high"])
+    return Verdict(claim, labels, finals, aucs, verdict, *sides)
 
 
 def verdicts(at: dict[int, dict[str, list[Run]]]) -> list[Verdict]:
@@ -58,11 +68,13 @@ def verdicts(at: dict[int, dict[str, list[Run]]]) -> list[Verdict]:
             if groups.get(better) and groups.get(worse):
                 sign = ">" if relation == ">" else "≥"
                 claim = f"{better} {sign} {worse}"
-                out.append(compare(claim, relation, labels, groups[better], groups[worse]))
+                sides = ((better, labels), (worse, labels))
+                out.append(compare(claim, relation, labels, groups[better], groups[worse], sides))
         half = labels // 2
         if labels % 2 == 0 and half in at and at[half].get("ours") and groups.get("pebble"):
             claim = f"ours at {half} labels ≥ pebble at {labels}"
-            out.append(compare(claim, ">=", labels, at[half]["ours"], groups["pebble"]))
+            sides = (("ours", half), ("pebble", labels))
+            out.append(compare(claim, ">=", labels, at[half]["ours"], groups["pebble"], sides))
     return out
 
 
@@ -77,18 +89,22 @@ def holm(p_values: list[float]) -> list[float]:
 
 
 def table(found: list[Verdict]) -> list[str]:
+    """Each claim: the final return (judged) and the mean return over training (shown), each
+    with its bootstrap interval, Welch's p and Holm's p over the family of its own measure."""
     lines = [
-        "| labels | claim | final return: difference (95 % CI) | P(better) | Welch p | Holm-adjusted p "
-        "| mean over training: difference (95 % CI) | verdict |",
-        "|---|---|---|---|---|---|---|---|",
+        "| labels | claim | final return: difference (95 % CI) | P(better) | Welch p | Holm p "
+        "| mean over training: difference (95 % CI) | Welch p | Holm p | verdict |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
-    adjusted = holm([v.difference["welch_p"] for v in found])
-    for v, p_adj in zip(found, adjusted, strict=True):
+    final_adj = holm([v.difference["welch_p"] for v in found])
+    auc_adj = holm([v.auc_difference["welch_p"] for v in found])
+    for v, p_final, p_auc in zip(found, final_adj, auc_adj, strict=True):
         d, a = v.difference, v.auc_difference
         lines.append(
             f"| {v.labels} | {v.claim} | {d['difference']:+.1f} ({d['ci_low']:+.1f}, {d['ci_high']:+.1f}) "
-            f"| {d['p_greater']:.2f} | {d['welch_p']:.3f} | {p_adj:.2f} "
-            f"| {a['difference']:+.1f} ({a['ci_low']:+.1f}, {a['ci_high']:+.1f}) | **{v.verdict}** |"
+            f"| {d['p_greater']:.2f} | {d['welch_p']:.3f} | {p_final:.2f} "
+            f"| {a['difference']:+.1f} ({a['ci_low']:+.1f}, {a['ci_high']:+.1f}) | {a['welch_p']:.3f} "
+            f"| {p_auc:.2f} | **{v.verdict}** |"
         )
     return lines
 
@@ -112,39 +128,51 @@ def plain_words(found: list[Verdict]) -> list[str]:
         f"- Overall: of {len(found)} comparisons, {held} hold, {against} go the other way, "
         f"{len(found) - held - against} are not resolved."
     )
-    adjusted = holm([v.difference["welch_p"] for v in found])
-    survive = [v.claim + f" at {v.labels}" for v, p in zip(found, adjusted, strict=True) if p < 0.05]
+    for measure, key in (("final return", "difference"), ("mean return over training", "auc_difference")):
+        adjusted = holm([getattr(v, key)["welch_p"] for v in found])
+        survive = [v.claim + f" at {v.labels}" for v, p in zip(found, adjusted, strict=True) if p < 0.05]
+        lines.append(
+            f"- {measure.capitalize()}, tested together (Welch's t-test, Holm's correction over the "
+            f"{len(found)} comparisons): "
+            + (f"these remain below 0.05: {'; '.join(survive)}." if survive else "none remains below 0.05.")
+        )
     lines.append(
-        f"- Tested together (Welch's t-test, Holm's correction over the {len(found)} comparisons), "
-        + (f"these remain below 0.05: {'; '.join(survive)}." if survive else "none remains below 0.05.")
-        + " The bootstrap interval over five seeds is narrower than a t-interval, so a single "
-        "*holds* among many comparisons is weak evidence on its own."
+        "- A bootstrap interval over few seeds is narrower than a t-interval, so a single *holds* "
+        "among many comparisons is weak evidence unless its Holm-adjusted p agrees."
     )
     return lines
 
 
-def recovery_table(
-    at: dict[int, dict[str, list[Run]]], better: str = "ours", worse: str = "pebble"
-) -> list[str]:
-    """How well each side's final reward model recovers the true reward, by budget: the
-    mechanism the paper's claim rests on, shown beside it (not judged)."""
+def recovery_table(found: list[Verdict], at: dict[int, dict[str, list[Run]]]) -> list[str]:
+    """How well each side's final reward model recovers the true reward, for every claim: the
+    mechanism the paper's claims rest on, shown beside them (not judged)."""
     lines = [
-        f"| labels | measure | {better} | {worse} | difference (95 % bootstrap CI) |",
-        "|---|---|---|---|---|",
+        "| labels | claim | held-out accuracy: better, worse | difference (95 % CI) "
+        "| Spearman: better, worse | difference (95 % CI) |",
+        "|---|---|---|---|---|---|",
     ]
-    for labels in sorted(at):
-        a_runs, b_runs = at[labels].get(better, []), at[labels].get(worse, [])
-        if not a_runs or not b_runs:
-            continue
-        for attr, name in (("heldout_accuracy", "held-out accuracy"), ("spearman", "Spearman")):
-            a = np.array([getattr(r, attr) for r in a_runs], float)
-            b = np.array([getattr(r, attr) for r in b_runs], float)
-            a, b = a[~np.isnan(a)], b[~np.isnan(b)]
+    for v in found:
+        better, worse = _sides(v, at)
+        cells = [str(v.labels), v.claim]
+        for attr in ("heldout_accuracy", "spearman"):
+            a, b = _measured(better, attr), _measured(worse, attr)
             if len(a) < 2 or len(b) < 2:
+                cells += ["—", "—"]
                 continue
             d = bootstrap_difference(a, b)
-            lines.append(
-                f"| {labels} | {name} | {a.mean():.3f} | {b.mean():.3f} "
-                f"| {d['difference']:+.3f} ({d['ci_low']:+.3f}, {d['ci_high']:+.3f}) |"
-            )
+            cells += [
+                f"{a.mean():.3f}, {b.mean():.3f}",
+                f"{d['difference']:+.3f} ({d['ci_low']:+.3f}, {d['ci_high']:+.3f})",
+            ]
+        lines.append("| " + " | ".join(cells) + " |")
     return lines
+
+
+def _sides(v: Verdict, at: dict[int, dict[str, list[Run]]]) -> tuple[list[Run], list[Run]]:
+    (b_method, b_labels), (w_method, w_labels) = v.better, v.worse
+    return at.get(b_labels, {}).get(b_method, []), at.get(w_labels, {}).get(w_method, [])
+
+
+def _measured(runs: list[Run], attr: str) -> np.ndarray:
+    values = np.array([getattr(r, attr) for r in runs], float)
+    return values[~np.isnan(values)]
