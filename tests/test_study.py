@@ -14,7 +14,17 @@ from zenpref.common.presets import resolve
 from zenpref.runtime.study import study_page
 from zenpref.runtime.study.analysis import load_runs
 from zenpref.runtime.study.feedback_efficiency import crossing, labels_to_match
-from zenpref.runtime.study.study import CPU_STUDY, Study, StudyTask, budget_overrides, jobs
+from zenpref.runtime.study.study import (
+    CPU_STUDY,
+    SECOND_CANDIDATES,
+    Study,
+    StudyTask,
+    budget_overrides,
+    jobs,
+    pilot_study,
+    second_study,
+    second_task,
+)
 from zenpref.runtime.study.study_verdicts import judge, plain_words, verdicts
 from zenpref.runtime.study.sweep import BPREF_SEEDS, SEEDS, Job, run_jobs
 
@@ -188,3 +198,21 @@ def test_the_page_sets_the_reference_and_the_earlier_study_beside_the_new_runs(t
     assert "| 40 | pebble | 50.5 (n=2) | 100.0 (n=2) | 100.0 (n=2) |" in text  # SMALL has 2 seeds
     assert "core-seconds per run" in text and "| 25–25 |" in text  # a pack of 4's wall over 4
     assert "ours needs about" in text  # the feedback-efficiency sentence
+
+
+def test_the_second_tasks_pilot_runs_sac_gt_and_pebble_alone_and_its_cells_are_the_grids_first(tmp_path):
+    assert SECOND_CANDIDATES[0] == "walker-walk"  # the order is the rule: the first that passes
+    pilot, whole = (
+        jobs(pilot_study("walker-walk"), tmp_path, False),
+        jobs(second_study("walker-walk"), tmp_path, False),
+    )
+    assert {j.cell.method for j in pilot} == {"sac-gt", "pebble"} and {j.cell.seed for j in pilot} == set(
+        SEEDS[:5]
+    )
+    assert {j.run_dir for j in pilot} <= {j.run_dir for j in whole}  # the pilot's runs are reused
+    assert len(whole) == 10 * (1 + 2 * 2) and {j.cell.method for j in whole} == {"sac-gt", "pebble", "ours"}
+    cfg = resolve("smoke", "ours", list(whole[0].overrides))
+    assert (cfg.env.task, cfg.schedule.total_env_steps) == ("dmc:walker-walk", 30_000)
+    with pytest.raises(ValueError, match="candidates"):
+        second_task("humanoid-run")
+    assert second_study("walker-walk").json_name == "cpu-study-2.json"

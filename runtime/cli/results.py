@@ -130,11 +130,28 @@ def reproduce_cpu(
     pack: int = typer.Option(
         None, min=1, help="Seeds a serial process runs together (default: the study's, 10)."
     ),
+    task: str = typer.Option(
+        None,
+        help="Instead: the second task (walker-walk, cheetah-run or reacher-hard) -> cpu-2.md and "
+        "cpu-study-2.json beside cpu.md; grid runs/cpu-TASK.",
+    ),
+    pilot: bool = typer.Option(
+        False, "--pilot", help="With --task: only its pilot (sac-gt and pebble) -> pilot-TASK.md."
+    ),
 ) -> None:
     """The CPU study: six methods x label budgets x seeds on cartpole-swingup -> cpu.md, cpu-study.json."""
     from zenpref.runtime.study.reproduce import cpu, cpu_extended
 
     out.parent.mkdir(parents=True, exist_ok=True)
+    if pilot and task is None:
+        fail("--pilot needs --task")
+    if task is not None:
+        from zenpref.runtime.study.reproduce import cpu_second
+
+        root = grid.parent if grid != Path("runs/cpu-study") else Path("runs")
+        written = cpu_second(task, pilot, out.parent, root, parallel, typer.echo, not page_only)
+        typer.echo(f"wrote {written}")
+        return
     if extended:
         out = out.with_name("cpu-extended.md") if out.name == "cpu.md" else out
         grid = Path("runs/cpu-extended") if grid == Path("runs/cpu-study") else grid

@@ -64,6 +64,25 @@ def cpu(
     return run_and_write(study, out, grid_dir, parallel, full, say, run)
 
 
+def cpu_second(
+    task: str,
+    pilot: bool,
+    results: Path,
+    grid_root: Path,
+    parallel: int,
+    say: Callable[[str], None] = print,
+    run: bool = True,
+) -> Path:
+    """The second task (runtime/study/study.py, `second_study`): its pilot (sac-gt and pebble
+    alone) -> results/pilot-TASK.md, or its whole grid -> results/cpu-2.md and cpu-study-2.json.
+    Both use one grid directory, so the pilot's runs are the grid's first cells."""
+    from zenpref.runtime.study.study import pilot_study, second_study
+
+    study = pilot_study(task) if pilot else second_study(task)
+    out = results / (f"pilot-{task}.md" if pilot else "cpu-2.md")
+    return run_and_write(study, out, grid_root / f"cpu-{task}", parallel, False, say, run)
+
+
 def cpu_extended(
     out: Path,
     grid_dir: Path,

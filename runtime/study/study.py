@@ -10,7 +10,7 @@ show it.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from zenpref.common.config import METHODS
@@ -41,6 +41,7 @@ class Study:
     pack: int = PACK  # seeds a serial process runs together (`run --seeds`)
     why: str = ""  # the page's paragraph on why this task and these budgets
     sizing: str = ""  # the page's paragraph on why the grid has the shape it has
+    json_name: str = ""  # the JSON beside the page (default: `<page>-study.json`)
     reference: str = ""  # a bpref-peer JSON beside the page: B-Pref's own PEBBLE on this cell
     earlier: tuple[str, str] = ("", "")  # an earlier run of the study kept beside it: (JSON, page)
     changed: str = ""  # the page's paragraph on what changed since the earlier run
@@ -128,6 +129,64 @@ CPU_STUDY = Study(
     earlier=("cpu-study-v1.json", "cpu-v1.md"),
     changed=CPU_CHANGED,
 )
+
+# A second task where the labels are the bottleneck (issue 26), chosen by the pilot's rule on
+# sac-gt and pebble alone and written down before any run of ours. Fixed before any run:
+# - the candidates are tried in this order, and the first that passes is the task;
+# - a pilot runs sac-gt and pebble on B-Pref's first 5 seeds at both budgets;
+# - it passes when, at both budgets, the 95 % bootstrap interval of sac-gt − pebble final return
+#   lies above 0 (the labels are the bottleneck) and pebble's mean final return is above the
+#   random policy's (it learns something, so a method that uses labels better can show it).
+# The cell is the study's (smoke sizes, B-Pref's PEBBLE budget, 10 equal rounds at steps
+# 1 000 ... 10 000) at 30 000 env steps, so that the task's whole grid (sac-gt, pebble and ours
+# on 10 seeds, pebble and ours at 2 budgets: 50 runs) fits the hour of two cores it may take.
+SECOND_STEPS = 30_000
+SECOND_BUDGETS = (40, 80)
+SECOND_CANDIDATES = ("walker-walk", "cheetah-run", "reacher-hard")
+
+
+def second_task(name: str) -> StudyTask:
+    if name not in SECOND_CANDIDATES:
+        raise ValueError(f"second-task candidates: {', '.join(SECOND_CANDIDATES)}; got {name!r}")
+    overrides = (f"env.task=dmc:{name}", f"schedule.total_env_steps={SECOND_STEPS}", *BPREF_PEBBLE, *FP32)
+    return StudyTask(name=name, preset="smoke", overrides=overrides, budgets=SECOND_BUDGETS, rounds=10)
+
+
+SECOND_WHY = """\
+**Why this task.** The second task where the labels are the bottleneck (issue 26), chosen by a
+rule fixed before any run, on sac-gt and pebble alone: candidates in the order walker-walk,
+cheetah-run, reacher-hard (dm_control, smoke sizes, 30 000 env steps, the study's B-Pref PEBBLE
+cell); a pilot of sac-gt and pebble on B-Pref's first 5 seeds at 40 and 80 labels; the first
+candidate passes where, at both budgets, the 95 % bootstrap interval of sac-gt − pebble lies
+above 0 and pebble's mean final return is above the random policy's. The pilot's page:
+[pilot-TASK.md](pilot-TASK.md)."""
+SECOND_SIZING = """\
+sac-gt, pebble and ours on 10 seeds (B-Pref's), pebble and ours at 40 and 80 labels: 50 runs,
+packs of 10, two at a time; sac-gt's runs serve both budgets."""
+
+
+def second_study(name: str) -> Study:
+    """The second task's grid: the pilot's cells are its sac-gt and pebble cells on 5 seeds."""
+    return Study(
+        main=second_task(name),
+        sanity=None,
+        core_methods=("pebble", "ours"),
+        middle_methods=(),
+        sanity_methods=(),
+        seeds=10,
+        pack=10,
+        why=SECOND_WHY.replace("TASK", name),
+        sizing=SECOND_SIZING,
+        json_name="cpu-study-2.json",
+    )
+
+
+def pilot_study(name: str) -> Study:
+    """The pilot: sac-gt and pebble alone, B-Pref's first 5 seeds, both budgets."""
+    return replace(
+        second_study(name), core_methods=("pebble",), seeds=5, pack=5, json_name=f"pilot-{name}.json"
+    )
+
 
 # The same grid at paper scale, for a GPU: B-Pref's networks and schedules, the paper's budget
 # in the middle. Quadruped spends its budget in 10 rounds (B-Pref: 100 a round, every 30 000

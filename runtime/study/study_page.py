@@ -192,12 +192,13 @@ def results_table(at: Grouped) -> list[str]:
     return lines
 
 
-def bottleneck_table(at: Grouped) -> list[str]:
-    """The pilot's test, on the study's own runs: is pebble short of sac-gt at each budget?"""
+def bottleneck_table(at: Grouped, random_return: float) -> list[str]:
+    """The pilot's test, on the study's own runs: is pebble short of sac-gt at each budget, and
+    does it learn at all (above the random policy)?"""
     lines = [
         "| labels | pebble final return | sac-gt final return | sac-gt − pebble (95 % CI) "
-        "| labels the bottleneck? | core-seconds per run |",
-        "|---|---|---|---|---|---|",
+        f"| labels the bottleneck? | pebble above random ({random_return:.1f})? | core-seconds per run |",
+        "|---|---|---|---|---|---|---|",
     ]
     for labels, groups in sorted(at.items()):
         sac, pebble = groups.get("sac-gt", []), groups.get("pebble", [])
@@ -210,9 +211,13 @@ def bottleneck_table(at: Grouped) -> list[str]:
         lines.append(
             f"| {labels} | {b.mean():.1f} (n={len(b)}) | {a.mean():.1f} (n={len(a)}) "
             f"| {d['difference']:+.1f} ({d['ci_low']:+.1f}, {d['ci_high']:+.1f}) "
-            f"| {'yes' if d['ci_low'] > 0 else 'no'} | {wall} |"
+            f"| {_yes(d['ci_low'] > 0)} | {_yes(b.mean() > random_return)} | {wall} |"
         )
     return lines
+
+
+def _yes(flag: bool) -> str:
+    return "yes" if flag else "no"
 
 
 def coverage(study: Study, grid: Path, full: bool) -> tuple[int, int, float, list[str]]:
@@ -234,7 +239,8 @@ def write(study: Study, grid: Path, full: bool, command: str, out: Path, paralle
     if sanity is not None:
         data["sanity"] = task_json(study.sanity, sanity)
     data["grid"] = "full" if full else "reduced"
-    out.with_suffix(".json").with_stem(out.stem + "-study").write_text(json.dumps(data, indent=1) + "\n")
+    json_path = out.with_name(study.json_name or f"{out.stem}-study.json")
+    json_path.write_text(json.dumps(data, indent=1) + "\n")
     if not any(main.values()):
         return
     figures_dir = out.parent / (out.stem + "-figures")
@@ -244,17 +250,17 @@ def write(study: Study, grid: Path, full: bool, command: str, out: Path, paralle
     first = next(r for groups in main.values() for group in groups.values() for r in group)
     rand = random_policy_return(first.task, episodes=10, seed=0, metaworld_mode=first.metaworld_mode)
     m = machine()
-    shape = (
-        f"all six methods at {middle(study.main)} labels, and {', '.join(study.core_methods)} "
-        f"at every budget{' and the other methods too (--full)' if full else ''}"
-    )
+    at_middle = ", ".join(("sac-gt", *study.middle_methods))
+    shape = f"{', '.join(study.core_methods)} at every budget, {at_middle} at {middle(study.main)} labels"
+    if full and study.middle_methods:
+        shape += " and the others at every budget too (--full)"
     lines = [
         f"# zenpref on two CPU cores: where unlabeled data pays, on `{data['task']}`",
         "",
         f"Made by `{command}` on {m['cpu']}, {m['cpus']} cores, torch {m['torch']}; the runs' code at "
         f"commit(s) {', '.join(f'`{c}`' for c in codes)}, this page rendered at `{code_version()}`. "
         f"{done_count} of {planned} planned runs finished ({run_seconds / 3600:.1f} core-hours, "
-        f"{parallel} processes at a time); this page and `{out.stem}-study.json` are rewritten as "
+        f"{parallel} processes at a time); this page and `{json_path.name}` are rewritten as "
         "they finish.",
         "",
         study.why,
@@ -265,7 +271,7 @@ def write(study: Study, grid: Path, full: bool, command: str, out: Path, paralle
         "",
         "## Are the labels the bottleneck? (the pilot's test, on the grid's own runs)",
         "",
-        *bottleneck_table(main),
+        *bottleneck_table(main, rand),
         "",
         "## Results",
         "",
