@@ -8,7 +8,7 @@ from tests.test_results import GRID, clone_with_returns
 from zenpref.common.presets import resolve
 from zenpref.runtime.study import study_extended_page
 from zenpref.runtime.study.study_extended import EXTENDED, jobs
-from zenpref.runtime.study.sweep import BPREF_SEEDS, SEEDS
+from zenpref.runtime.study.sweep import SEEDS
 
 
 def test_every_mistake_cell_comes_first_then_rune_and_qpa_and_the_reference_pebble_last(tmp_path):
@@ -37,8 +37,12 @@ def test_the_page_judges_rime_against_pebble_per_teacher_and_falls_back_on_the_s
         final = finals[(j.run_dir.parent.name, j.cell.method)] + 10 * (j.cell.seed % 7)
         clone_with_returns(GRID / "smoke-ours-s12345", j.run_dir, j.cell.method, j.cell.seed, final)
         (j.run_dir / "result.json").write_text(json.dumps({"wall_s": 12.5, "code": "abc1234"}))
-    study_json = {"runs": [{"method": "pebble", "labels": 40, "seed": s, "final_return": -640.0 + 60 * i}
-                           for i, s in enumerate(BPREF_SEEDS[:3])]}  # fmt: skip
+    study_json = {
+        "runs": [
+            {"method": "pebble", "labels": 40, "seed": s, "final_return": -640.0 + 60 * i}
+            for i, s in enumerate(SEEDS[:4])
+        ]
+    }  # fmt: skip  (the 4th is not this grid's)
     (out.parent / "cpu-study.json").write_text(json.dumps(study_json))
     study_extended_page.write(study, grid, "zenpref reproduce cpu --extended", out, parallel=2)
     data = json.loads(out.with_suffix(".json").read_text())
@@ -53,3 +57,9 @@ def test_the_page_judges_rime_against_pebble_per_teacher_and_falls_back_on_the_s
     pebble = next(line for line in text.splitlines() if line.startswith("| pebble |"))
     assert "| the study |" in pebble
     assert (out.parent / "cpu-extended-figures" / "rime_vs_mistakes.png").stat().st_size > 5_000
+    rational = next(
+        line for line in text.splitlines() if line.startswith("| rational (the study's teacher) | -580.0")
+    )
+    assert "(n=3)" in rational  # the study's pebble on this grid's 3 seeds only
+    noisy = [line for line in text.splitlines() if line.startswith("| mistake, ε = 0.3 | -876.7")]
+    assert any("| -296.7 (" in line for line in noisy)  # pebble at ε = 0.3 against the rational teacher's

@@ -19,7 +19,7 @@ from zenpref.runtime.study.study import CARTPOLE  # noqa: E402
 from zenpref.runtime.study.study_extended import CLEAN, LABELS, MISTAKES, ExtendedStudy, jobs, teacher_of  # noqa: E402
 from zenpref.runtime.study.study_page import record, wall_s  # noqa: E402
 from zenpref.runtime.study.study_verdicts import judge  # noqa: E402
-from zenpref.runtime.study.sweep import code_version  # noqa: E402
+from zenpref.runtime.study.sweep import SEEDS, code_version  # noqa: E402
 
 Records = dict[str, dict[str, list[dict]]]  # teacher name -> method -> one record per run
 
@@ -52,13 +52,15 @@ def finished(study: ExtendedStudy, grid: Path) -> tuple[Records, list[str], floa
     return out, codes, seconds
 
 
-def study_rows(study_json: Path) -> dict[str, list[dict]]:
-    """pebble and ours at this grid's budget from the CPU study's own runs (its JSON)."""
+def study_rows(study_json: Path, seeds: tuple[int, ...] | None = None) -> dict[str, list[dict]]:
+    """pebble and ours at this grid's budget from the CPU study's own runs (its JSON), on this
+    grid's `seeds` only (all where None), so that both sides of a comparison share their seeds."""
     if not study_json.exists():
         return {}
     rows: dict[str, list[dict]] = {}
     for rec in json.loads(study_json.read_text()).get("runs", []):
-        if rec["labels"] == LABELS and rec["method"] in ("pebble", "ours"):
+        mine = seeds is None or rec["seed"] in seeds
+        if rec["labels"] == LABELS and rec["method"] in ("pebble", "ours") and mine:
             rows.setdefault(rec["method"], []).append(rec)
     return rows
 
@@ -110,6 +112,27 @@ def noisy_table(found: Records, reference: dict[str, list[dict]]) -> list[str]:
             else "—"
         )
         cells = [summary(pebble) if pebble else "—", summary(rime) if rime else "—", diff, p, verdict, kept]
+        lines.append(f"| {teacher.label} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def teacher_table(found: Records, reference: dict[str, list[dict]], method: str = "pebble") -> list[str]:
+    """`method` under each mistake teacher against the rational one: does mislabelling cost it
+    return, and does the reward it learns recover the true one less well? (The earlier grid had
+    pebble at ε = 0.3 above pebble with the rational teacher.)"""
+    clean = found.get(CLEAN.name, {}).get(method) or reference.get(method, [])
+    lines = [
+        f"| teacher | {method} final return | − rational (95 % CI) | Welch p | mean return over training "
+        "| held-out accuracy | Spearman |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for teacher in (CLEAN, *MISTAKES):
+        recs = clean if teacher is CLEAN else found.get(teacher.name, {}).get(method, [])
+        if not recs:
+            continue
+        diff, p = ("—", "—") if teacher is CLEAN else difference(recs, clean)[:2]
+        cells = [summary(recs), diff, p, mean_of(recs, "mean_return")]
+        cells += [mean_of(recs, "heldout_accuracy"), mean_of(recs, "spearman")]
         lines.append(f"| {teacher.label} | " + " | ".join(cells) + " |")
     return lines
 
@@ -183,7 +206,7 @@ def figure(found: Records, reference: dict[str, list[dict]], path: Path) -> Path
 
 def write(study: ExtendedStudy, grid: Path, command: str, out: Path, parallel: int) -> None:
     found, codes, seconds = finished(study, grid)
-    reference = study_rows(out.with_name("cpu-study.json"))
+    reference = study_rows(out.with_name("cpu-study.json"), SEEDS[: study.seeds])
     records = [r for groups in found.values() for recs in groups.values() for r in recs]
     data = {"task": CARTPOLE.overrides[0].split("=")[1], "labels": LABELS, "runs": records}
     out.with_suffix(".json").write_text(json.dumps(data, indent=1) + "\n")
@@ -198,12 +221,13 @@ def write(study: ExtendedStudy, grid: Path, command: str, out: Path, parallel: i
         "",
         f"Made by `{command}` on {m['cpu']}, {m['cpus']} cores, torch {m['torch']}; the runs' code at "
         f"commit(s) {', '.join(f'`{c}`' for c in codes)}, this page rendered at `{code_version()}`. "
-        f"{len(records)} of {planned} planned runs finished ({seconds / 3600:.1f} h of run time, "
-        f"{parallel} at a time); this page and `{out.stem}.json` are rewritten after each one.",
+        f"{len(records)} of {planned} planned runs finished ({seconds / 3600:.1f} core-hours, "
+        f"{parallel} processes at a time); this page and `{out.stem}.json` are rewritten as they finish.",
         "",
         f"The CPU study's task and settings (cpu.md): smoke sizes, 40 000 env steps, {LABELS} labels in "
-        f"{CARTPOLE.rounds} equal rounds, B-Pref's first {study.seeds} seeds, each run through the serial "
-        "driver. Final return at the last evaluation; differences are of means over seeds with 95 % "
+        f"{CARTPOLE.rounds} equal rounds, the first {study.seeds} seeds (B-Pref's), each run through "
+        "serial mode, seeds packed. Final return at the last evaluation; differences are of means over "
+        "seeds with 95 % "
         "bootstrap intervals (10 000 draws) and Welch's p; `>` **holds** when the interval lies above "
         "0 and is **reversed** when it lies below.",
         "",
@@ -218,6 +242,15 @@ def write(study: ExtendedStudy, grid: Path, command: str, out: Path, parallel: i
         *noisy_table(found, reference),
         "",
         f"![rime vs mistakes]({fig.parent.name}/{fig.name})",
+        "",
+        "### Does mislabelling cost pebble return?",
+        "",
+        "pebble under each teacher against the rational one, with how well its final reward model "
+        "recovers the true reward (held-out accuracy on perfectly rational pairs, Spearman of "
+        "predicted against true segment returns). If the returns do not fall with ε while the "
+        "recovery does, the return on this task does not follow the reward model's accuracy.",
+        "",
+        *teacher_table(found, reference),
         "",
         "## RUNE, QPA and RIME with the study's rational teacher",
         "",
