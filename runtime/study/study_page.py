@@ -16,7 +16,9 @@ import numpy as np  # noqa: E402
 
 from zenpref.bench.common import machine  # noqa: E402
 from zenpref.common.baselines import random_policy_return  # noqa: E402
+from zenpref.runtime.study import bpref_row, study_history  # noqa: E402
 from zenpref.runtime.study.analysis import Run, bootstrap_difference, load_run, mean_band, normalized_auc  # noqa: E402
+from zenpref.runtime.study.feedback_efficiency import efficiency_lines  # noqa: E402
 from zenpref.runtime.study.plots import COLORS, METHOD_ORDER, figure  # noqa: E402
 from zenpref.runtime.study.study import CPU_STUDY, Study, StudyTask, jobs, labels_of, middle  # noqa: E402
 from zenpref.runtime.study.study_verdicts import plain_words, recovery_table, table, verdicts  # noqa: E402
@@ -35,10 +37,14 @@ def _clean(value: float) -> float | None:
 
 
 def wall_s(run: Run) -> float | None:
+    """The run's share of its process's wall time: a pack of N seeds' wall over N (what a run
+    costs a core), a single run's wall."""
     try:
-        return json.loads((run.path / "result.json").read_text()).get("wall_s")
+        result = json.loads((run.path / "result.json").read_text())
     except (OSError, json.JSONDecodeError):
         return None
+    wall = result.get("wall_s")
+    return None if wall is None else wall / max(int(result.get("pack", 1)), 1)
 
 
 def record(run: Run, labels: int) -> dict:
@@ -186,12 +192,13 @@ def results_table(at: Grouped) -> list[str]:
     return lines
 
 
-def bottleneck_table(at: Grouped) -> list[str]:
-    """The pilot's test, on the study's own runs: is pebble short of sac-gt at each budget?"""
+def bottleneck_table(at: Grouped, random_return: float) -> list[str]:
+    """The pilot's test, on the study's own runs: is pebble short of sac-gt at each budget, and
+    does it learn at all (above the random policy)?"""
     lines = [
         "| labels | pebble final return | sac-gt final return | sac-gt − pebble (95 % CI) "
-        "| labels the bottleneck? | time per run (s) |",
-        "|---|---|---|---|---|---|",
+        f"| labels the bottleneck? | pebble above random ({random_return:.1f})? | core-seconds per run |",
+        "|---|---|---|---|---|---|---|",
     ]
     for labels, groups in sorted(at.items()):
         sac, pebble = groups.get("sac-gt", []), groups.get("pebble", [])
@@ -204,9 +211,13 @@ def bottleneck_table(at: Grouped) -> list[str]:
         lines.append(
             f"| {labels} | {b.mean():.1f} (n={len(b)}) | {a.mean():.1f} (n={len(a)}) "
             f"| {d['difference']:+.1f} ({d['ci_low']:+.1f}, {d['ci_high']:+.1f}) "
-            f"| {'yes' if d['ci_low'] > 0 else 'no'} | {wall} |"
+            f"| {_yes(d['ci_low'] > 0)} | {_yes(b.mean() > random_return)} | {wall} |"
         )
     return lines
+
+
+def _yes(flag: bool) -> str:
+    return "yes" if flag else "no"
 
 
 def coverage(study: Study, grid: Path, full: bool) -> tuple[int, int, float, list[str]]:
@@ -216,7 +227,7 @@ def coverage(study: Study, grid: Path, full: bool) -> tuple[int, int, float, lis
     for job in planned:
         with contextlib.suppress(OSError, json.JSONDecodeError, KeyError):
             result = json.loads((job.run_dir / "result.json").read_text())
-            walls.append(result["wall_s"])
+            walls.append(result["wall_s"] / max(int(result.get("pack", 1)), 1))  # a pack's share
             codes.add(result.get("code", "not recorded"))
     return len(walls), len(planned), float(sum(walls)), sorted(codes)
 
@@ -228,7 +239,8 @@ def write(study: Study, grid: Path, full: bool, command: str, out: Path, paralle
     if sanity is not None:
         data["sanity"] = task_json(study.sanity, sanity)
     data["grid"] = "full" if full else "reduced"
-    out.with_suffix(".json").with_stem(out.stem + "-study").write_text(json.dumps(data, indent=1) + "\n")
+    json_path = out.with_name(study.json_name or f"{out.stem}-study.json")
+    json_path.write_text(json.dumps(data, indent=1) + "\n")
     if not any(main.values()):
         return
     figures_dir = out.parent / (out.stem + "-figures")
@@ -238,17 +250,18 @@ def write(study: Study, grid: Path, full: bool, command: str, out: Path, paralle
     first = next(r for groups in main.values() for group in groups.values() for r in group)
     rand = random_policy_return(first.task, episodes=10, seed=0, metaworld_mode=first.metaworld_mode)
     m = machine()
-    shape = (
-        f"all six methods at {middle(study.main)} labels, and {', '.join(study.core_methods)} "
-        f"at every budget{' and the other methods too (--full)' if full else ''}"
-    )
+    at_middle = ", ".join(("sac-gt", *study.middle_methods))
+    shape = f"{', '.join(study.core_methods)} at every budget, {at_middle} at {middle(study.main)} labels"
+    if full and study.middle_methods:
+        shape += " and the others at every budget too (--full)"
     lines = [
         f"# zenpref on two CPU cores: where unlabeled data pays, on `{data['task']}`",
         "",
         f"Made by `{command}` on {m['cpu']}, {m['cpus']} cores, torch {m['torch']}; the runs' code at "
         f"commit(s) {', '.join(f'`{c}`' for c in codes)}, this page rendered at `{code_version()}`. "
-        f"{done_count} of {planned} planned runs finished ({run_seconds / 3600:.1f} h of run time, "
-        f"{parallel} at a time); this page and `{out.stem}-study.json` are rewritten after each one.",
+        f"{done_count} of {planned} planned runs finished ({run_seconds / 3600:.1f} core-hours, "
+        f"{parallel} processes at a time); this page and `{json_path.name}` are rewritten as "
+        "they finish.",
         "",
         study.why,
         "",
@@ -258,7 +271,7 @@ def write(study: Study, grid: Path, full: bool, command: str, out: Path, paralle
         "",
         "## Are the labels the bottleneck? (the pilot's test, on the grid's own runs)",
         "",
-        *bottleneck_table(main),
+        *bottleneck_table(main, rand),
         "",
         "## Results",
         "",
@@ -279,16 +292,26 @@ def write(study: Study, grid: Path, full: bool, command: str, out: Path, paralle
         "### In plain words",
         "",
         *plain_words(found),
+        *efficiency_lines(main),
         "",
-        "### Reward recovery, ours against pebble (the final reward model of each run)",
+        "### Reward recovery beside each claim (the final reward model of each run)",
         "",
         "Held-out accuracy on the reward service's held-out pairs (perfectly rational labels of the "
         "true reward) and the Spearman correlation of predicted with true segment returns "
-        "(measured by the oracle); shown, not judged.",
+        "(measured by the oracle), for the better and the worse side of each claim; shown, not judged.",
         "",
-        *recovery_table(main),
+        *recovery_table(found, main),
         "",
     ]
+    if study.reference:
+        reference = bpref_row.section(
+            out.parent / study.reference, middle(study.main), main[middle(study.main)]
+        )
+        lines += [*reference, ""] if reference else []
+    if study.earlier[0]:
+        json_name, page = study.earlier
+        history = study_history.section(out.parent / json_name, page, main, study.changed)
+        lines += [*history, ""] if history else []
     if sanity is not None:
         lines += [
             f"## Sanity row: `{_task_id(study.sanity, sanity)}` at {middle(study.sanity)} labels",
