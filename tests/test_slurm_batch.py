@@ -25,12 +25,17 @@ ROOT = Path(__file__).resolve().parents[1]
 SBATCH = ROOT / "deploy" / "slurm" / "zenpref.sbatch"
 ZENPREF = str(Path(sys.executable).parent / "zenpref")
 NODE = socket.gethostname().split(".")[0]  # the local cluster's node name, as `hostname -s`
+ENDED = {"COMPLETED", "FAILED", "CANCELLED", "TIMEOUT", "NODE_FAIL", "OUT_OF_MEMORY"}
 
 
 class Batch:
-    """One `sbatch --wait --overcommit --ntasks=N zenpref.sbatch CONFIG` in a directory of its own."""
+    """One `sbatch --wait --overcommit --ntasks=N zenpref.sbatch CONFIG` in a directory of its own.
+    With `wait=False` no `--wait`: the job's state is asked of the controller every second instead
+    (`sbatch --wait` polls ever more slowly and came back 20 s after a job had ended)."""
 
-    def __init__(self, env: dict[str, str], tmp_path: Path, config: str, tasks: int) -> None:
+    def __init__(
+        self, env: dict[str, str], tmp_path: Path, config: str, tasks: int, wait: bool = True
+    ) -> None:
         certs, self.run_dir, self.output = tmp_path / "certs", tmp_path / "run", tmp_path / "job.out"
         # The script connects to the head node by name: its certificate must carry that name.
         made = subprocess.run(
@@ -42,7 +47,7 @@ class Batch:
         config_file.write_text(config)
         env = env | {"RUN_DIR": str(self.run_dir), "CERTS": str(certs), "ZENPREF": ZENPREF}
         env["ZENPREF_PORT"] = str(free_port())
-        cmd = ["sbatch", "--parsable", "--wait", "--overcommit", f"--ntasks={tasks}"]
+        cmd = ["sbatch", "--parsable", *(["--wait"] if wait else []), "--overcommit", f"--ntasks={tasks}"]
         cmd.append(f"--output={self.output}")
         self.env = env
         self.proc = subprocess.Popen(
@@ -59,7 +64,18 @@ class Batch:
         return {name: step for step, name in (line.split() for line in out.splitlines() if line.strip())}
 
     def wait(self, timeout_s: float = 400) -> int:
-        return self.proc.wait(timeout=timeout_s)
+        """The job's exit status."""
+        if self.proc.wait(timeout=timeout_s) != 0 or "--wait" in self.proc.args:
+            return self.proc.returncode
+        return int(until(self._ended, timeout_s).split(":")[0])
+
+    def _ended(self) -> str | None:
+        """The job's ExitCode (`status:signal`) once it has ended, else None."""
+        shown = subprocess.run(
+            ["scontrol", "-o", "show", "job", self.job], env=self.env, capture_output=True, text=True
+        )
+        fields = dict(word.split("=", 1) for word in shown.stdout.split() if "=" in word)
+        return fields["ExitCode"] if fields.get("JobState") in ENDED else None
 
     def tail(self, lines: int = 40) -> str:
         return "\n".join(self.output.read_text().splitlines()[-lines:]) if self.output.exists() else ""
@@ -134,7 +150,7 @@ def test_a_secure_batch_run_finishes_each_actor_as_itself_though_one_actors_step
 
 def test_a_batch_run_that_cannot_start_fails_its_job(slurm_cluster, tmp_path):
     cfg = resolve("smoke", "pebble", ["env.task=gym:NoSuchTask-v0"], name="slurm-broken")
-    batch = Batch(slurm_cluster, tmp_path, cfg.to_json(), tasks=5)
+    batch = Batch(slurm_cluster, tmp_path, cfg.to_json(), tasks=5, wait=False)
     code = batch.wait()
     assert code != 0
     assert "failed (exit" in batch.output.read_text(), batch.tail()
