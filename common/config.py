@@ -297,6 +297,21 @@ class OracleConfig:
     """A query shown to one person is offered to nobody else for this long (then it returns)."""
     human_labels_per_query: int = 1
     """Distinct people asked about each query; with more than one, the answer is their mean."""
+    human_undo: int = 3
+    """Answers a person can take back on the page (Backspace), newest first; 0: no undo."""
+    human_gold_share: float = 0.0
+    """Share of the pairs a person is shown that are gold checks: extra pairs with a clear
+    true-return gap, scored against the rational teacher, never trained on or counted against
+    the budget (docs/labelling.md). 0: none; e.g. 0.1."""
+    human_gold_min: float = 0.7
+    """A person whose gold accuracy is below this (after GOLD_MIN_ASKED gold pairs) is warned on
+    the page, and their votes are kept but marked."""
+    human_drop_marked: bool = False
+    """The reward service leaves marked votes out of the labels it trains on (the votes stay in
+    labels.sqlite); a query whose every vote is marked is then a skip."""
+    human_instructions: str = ""
+    """What "better" means, shown above the clips and on a first visit: a Markdown file, or empty
+    for the task's built-in text (oracle/instructions.py)."""
     clip_width: int = 320
     clip_height: int = 240
     clip_fps: float = 20.0
@@ -480,6 +495,9 @@ def validate(cfg: ExperimentConfig) -> ExperimentConfig:
     return cfg
 
 
+MAX_UNDO = 50  # answers a person can take back: the page keeps a short history, not a log
+
+
 def _role_problems(cfg: ExperimentConfig) -> list[str]:
     """Devices, the human oracle, the teacher's delay, policy pacing, the reward source."""
     problems: list[str] = []
@@ -497,6 +515,10 @@ def _role_problems(cfg: ExperimentConfig) -> list[str]:
             f"oracle.human_labels_per_query must be 1..{MAX_PEOPLE_PER_QUERY} "
             "and oracle.human_lease_s positive"
         )
+    if not 0 <= cfg.oracle.human_undo <= MAX_UNDO:
+        problems.append(f"oracle.human_undo must be 0..{MAX_UNDO} answers")
+    if not (0 <= cfg.oracle.human_gold_share < 1 and 0 <= cfg.oracle.human_gold_min <= 1):
+        problems.append("oracle.human_gold_share must be in [0, 1) and oracle.human_gold_min in [0, 1]")
     if cfg.reward.partial_train_labels < 1:
         problems.append("reward.partial_train_labels must be >= 1")
     if not cfg.oracle.answer_delay_s >= 0:

@@ -97,11 +97,14 @@ LABEL_FIRST, LABEL_SECOND, LABEL_EQUAL = 0.0, 1.0, 0.5
 
 @dataclass(frozen=True)
 class Vote:
-    """One person's vote on a query (`label` None: they skipped it)."""
+    """One person's vote on a query (`label` None: they skipped it). `marked`: given while
+    the person's gold-check accuracy was below `oracle.human_gold_min` (kept; the reward
+    service leaves it out of the label with `oracle.human_drop_marked`)."""
 
     labeller: str
     label: float | None
     at: float
+    marked: bool = False
 
 
 @dataclass(frozen=True)

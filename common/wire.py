@@ -414,6 +414,11 @@ class AnswerBatch:
     # The episodes behind `missing` that the oracle holds no truth for. Only those are given up
     # on: a pair of one episode it lost and one it has must not make the second unaskable too.
     unseen: list[str] = field(default_factory=list)
+    # Answers that supersede ones sent before (a person took theirs back and answered again,
+    # or a person's votes were marked since): the reward service replaces that label. Sent in
+    # every reply until the oracle stops, so one lost reply loses none; applying one twice is
+    # a no-op.
+    corrections: list[Answer] = field(default_factory=list)
 
 
 def check_answer(answer: Answer) -> None:
@@ -449,20 +454,17 @@ def check_answer(answer: Answer) -> None:
         raise WireError("range", f"label {label!r} is not the mean of its votes {given}")
 
 
+def _answer_body(a: Answer) -> dict:
+    votes = [{"by": v.labeller, "label": v.label, "at": v.at, "marked": v.marked} for v in a.votes]
+    return {"id": a.query_id, "label": a.label, "teacher": a.teacher, "at": a.answered_at, "votes": votes}
+
+
 def encode_answers(batch: AnswerBatch) -> bytes:
-    for answer in batch.answers:
+    for answer in (*batch.answers, *batch.corrections):
         check_answer(answer)
     body = {
-        "answers": [
-            {
-                "id": a.query_id,
-                "label": a.label,
-                "teacher": a.teacher,
-                "at": a.answered_at,
-                "votes": [{"by": v.labeller, "label": v.label, "at": v.at} for v in a.votes],
-            }
-            for a in batch.answers
-        ],
+        "answers": [_answer_body(a) for a in batch.answers],
+        "corrections": [_answer_body(a) for a in batch.corrections],
         "pending": batch.pending,
         "missing": batch.missing,
         "refused": batch.refused,
@@ -478,30 +480,39 @@ def _vote(raw: Any) -> Vote:
     if label is not None and (isinstance(label, bool) or not isinstance(label, float | int)):
         raise WireError("schema", f"vote label {label!r}")
     at = _field(raw, "at", float | int)
-    return Vote(_field(raw, "by", str), None if label is None else float(label), float(at))
+    marked = raw.get("marked", False)  # absent from an oracle older than the field
+    if not isinstance(marked, bool):
+        raise WireError("schema", f"vote marked {marked!r} is not true or false")
+    return Vote(_field(raw, "by", str), None if label is None else float(label), float(at), marked)
+
+
+def _decode_answer(item: Any) -> Answer:
+    if not isinstance(item, dict):
+        raise WireError("schema", "an answer is not a map")
+    label = item.get("label")
+    if label is not None and (isinstance(label, bool) or not isinstance(label, float | int)):
+        raise WireError("range", f"label {label!r} is not a number or null")
+    votes = _field(item, "votes", list)
+    if len(votes) > MAX_VOTES:
+        raise WireError("size", f"{len(votes)} votes behind one answer")
+    answer = Answer(
+        _field(item, "id", str),
+        None if label is None else float(label),
+        _field(item, "teacher", str),
+        float(_field(item, "at", float | int)),
+        tuple(_vote(v) for v in votes),
+    )
+    check_answer(answer)
+    return answer
 
 
 def decode_answers(payload: bytes) -> AnswerBatch:
     msg = _unpack(payload, "answers")
-    answers = []
-    for item in _field(msg, "answers", list):
-        if not isinstance(item, dict):
-            raise WireError("schema", "an answer is not a map")
-        label = item.get("label")
-        if label is not None and (isinstance(label, bool) or not isinstance(label, float | int)):
-            raise WireError("range", f"label {label!r} is not a number or null")
-        votes = _field(item, "votes", list)
-        if len(votes) > MAX_VOTES:
-            raise WireError("size", f"{len(votes)} votes behind one answer")
-        answer = Answer(
-            _field(item, "id", str),
-            None if label is None else float(label),
-            _field(item, "teacher", str),
-            float(_field(item, "at", float | int)),
-            tuple(_vote(v) for v in votes),
-        )
-        check_answer(answer)
-        answers.append(answer)
+    answers = [_decode_answer(item) for item in _field(msg, "answers", list)]
+    corrections = msg.get("corrections", [])  # absent from an oracle older than the field
+    if not isinstance(corrections, list) or len(corrections) > MAX_QUERIES:
+        raise WireError("schema", f"corrections must be a list of at most {MAX_QUERIES} answers")
+    corrected = [_decode_answer(item) for item in corrections]
     ids = []
     for name in ("pending", "missing"):
         values = _field(msg, name, list)
@@ -514,7 +525,7 @@ def decode_answers(payload: bytes) -> AnswerBatch:
     unseen = msg.get("unseen", [])  # absent from an oracle older than the field
     if not isinstance(unseen, list) or not all(isinstance(v, str) and _ID.match(v) for v in unseen):
         raise WireError("schema", "unseen must list episode ids")
-    return AnswerBatch(answers, ids[0], ids[1], {k: v[:200] for k, v in refused.items()}, unseen)
+    return AnswerBatch(answers, ids[0], ids[1], {k: v[:200] for k, v in refused.items()}, unseen, corrected)
 
 
 # --- flow control, metrics, control, config ----------------------------------------------------
