@@ -51,4 +51,19 @@ def answer_batch(
         missing=[q.query_id for q in missing],
         refused={q.query_id: core.refused[q.query_id] for q in queries if q.query_id in core.refused},
         unseen=sorted({episode for q in missing for episode in core.unseen(q)}),
+        corrections=_carried(core.corrected()),
     )
+
+
+def _carried(corrections: list[Answer]) -> list[Answer]:
+    """The corrections the wire carries; one it cannot is logged and kept back (the answer sent
+    before stands), never allowed to spoil the whole reply."""
+    carried = []
+    for answer in corrections:
+        try:
+            wire.check_answer(answer)
+        except wire.WireError as err:
+            log.warning("correction of %s refused, the answer before stands: %s", answer.query_id, err)
+            continue
+        carried.append(answer)
+    return carried

@@ -41,6 +41,10 @@ class OracleBackend(Protocol):
 
     def pending(self) -> list[str]: ...
 
+    def corrected(self) -> list[Answer]:
+        """Answers superseding ones already sent (a person's undo); sent with every reply."""
+        ...
+
     def unseen(self, query: Query) -> list[str]:
         """The episodes of `query` it holds too little truth for to answer (for a missing one)."""
         ...
@@ -91,6 +95,9 @@ class OracleCore:
     def unseen(self, query: Query) -> list[str]:
         refs = (query.first, query.second)
         return [ref.episode_id for ref in refs if self.truth.segment_rewards(ref) is None]
+
+    def corrected(self) -> list[Answer]:
+        return []  # a script never takes an answer back
 
     def pending(self) -> list[str]:
         """Queries asked less than `answer_delay_s` ago (none without a delay)."""

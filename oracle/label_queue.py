@@ -7,6 +7,7 @@ person left) puts it back. Pure bookkeeping: the clock is injected, no I/O.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections import OrderedDict
 from collections.abc import Callable
@@ -55,6 +56,26 @@ class LabelQueue:
         self.waiting[query.query_id] = Waiting(query, {v.labeller: v for v in votes})
         return True
 
+    def take_back(self, query_id: str, labeller: str) -> bool:
+        """Remove `labeller`'s vote from a waiting query and lease the query to them again (so
+        that it is what they see next); False if they have no vote on a waiting query."""
+        item = self.waiting.get(query_id)
+        if item is None or item.votes.pop(labeller, None) is None:
+            return False
+        item.leases[labeller] = self.clock() + self.lease_s
+        return True
+
+    def reopen(self, query: Query, votes: list[Vote], labeller: str) -> None:
+        """Queue an answered query again, with the votes that still stand, leased to `labeller`."""
+        self.waiting[query.query_id] = Waiting(query, {v.labeller: v for v in votes})
+        self.waiting[query.query_id].leases[labeller] = self.clock() + self.lease_s
+
+    def mark(self, labeller: str, marked: bool) -> None:
+        """Set the mark on every waiting vote of `labeller` (their gold accuracy changed side)."""
+        for item in self.waiting.values():
+            if (vote := item.votes.get(labeller)) is not None:
+                item.votes[labeller] = dataclasses.replace(vote, marked=marked)
+
     def remove(self, query_id: str) -> None:
         self.waiting.pop(query_id, None)
 
@@ -86,7 +107,12 @@ class LabelQueue:
         return None
 
     def give(
-        self, query_id: str, labeller: str, choice: str, commit: Callable[[Vote], object] = lambda _v: None
+        self,
+        query_id: str,
+        labeller: str,
+        choice: str,
+        commit: Callable[[Vote], object] = lambda _v: None,
+        marked: bool = False,
     ) -> tuple[Vote, Answer | None]:
         """Take `labeller`'s vote; returns it, and the query's answer once enough people voted.
 
@@ -103,7 +129,7 @@ class LabelQueue:
             self.labels_per_query
         ):
             raise QueueError(f"query {query_id} is with someone else")
-        vote = Vote(labeller, CHOICE_LABELS[choice], self.clock())
+        vote = Vote(labeller, CHOICE_LABELS[choice], self.clock(), marked)
         commit(vote)
         item.votes[labeller] = vote
         item.leases.pop(labeller, None)

@@ -28,6 +28,7 @@ from zenpref.oracle.build import oracle_backend
 from zenpref.oracle.clips import ClipRenderer, choose_gl_backend
 from zenpref.oracle.core import OracleBackend
 from zenpref.oracle.human import HumanBackend
+from zenpref.oracle.instructions import instructions
 from zenpref.oracle.web import LabellingServer
 from zenpref.oracle.web_settings import WebSettings
 
@@ -67,7 +68,8 @@ def open_oracle(
         clips = ClipRenderer(cfg.env, cfg.oracle)
         clips.check()  # no clips, no labels: fail now, with what to install, not on the first query
         about = {"name": cfg.name, "method": cfg.method, "task": cfg.env.task}
-        page = LabellingServer(web or WebSettings(), core, clips, cfg.reward.max_feedback, about)
+        text = instructions(cfg.env.task, cfg.oracle.human_instructions)
+        page = LabellingServer(web or WebSettings(), core, clips, cfg.reward.max_feedback, about, text)
     checkpoints = Checkpointer(run_dir, "oracle", cfg.to_json())
     inbox = bus.trajectories(lambda p: wire.decode_trajectory(p, spec.obs_dim, spec.act_dim))
     ingest = Ingest(inbox, core.observe, bus.rejections, (ValueError,), "truth", lambda c: c.experience)

@@ -81,6 +81,11 @@ class TruthStore:
         episode = self._episodes.get(ref.episode_id)
         return episode is not None and bool(episode.physics) and episode.length >= ref.start + ref.length
 
+    def renderable(self, min_length: int) -> list[tuple[str, int]]:
+        """(episode id, length) of the finished episodes with physics at least `min_length` long."""
+        return [(eid, e.length) for eid, e in self._episodes.items()
+                if e.finished and e.physics and e.length >= min_length]  # fmt: skip
+
     def segment_physics(self, ref: SegmentRef) -> np.ndarray | None:
         episode = self._episodes.get(ref.episode_id)
         if episode is None or not episode.physics or episode.length < ref.start + ref.length:

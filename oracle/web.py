@@ -45,10 +45,18 @@ class LabellingServer:
     """The page of one run, served from a thread; `close` stops it."""
 
     def __init__(
-        self, settings: WebSettings, backend: HumanBackend, clips: ClipRenderer, budget: int, about: dict
+        self,
+        settings: WebSettings,
+        backend: HumanBackend,
+        clips: ClipRenderer,
+        budget: int,
+        about: dict,
+        instructions: dict | None = None,
     ) -> None:
         self.settings, self.backend, self.clips, self.budget = settings, backend, clips, budget
         self.about = about  # run name, task, method: shown in the page's header
+        # {"title", "html"}: what "better" means, above the clips (oracle/instructions.py)
+        self.instructions = instructions or {"title": "", "html": ""}
         self.rejected = 0
         page = resources.files("zenpref.oracle").joinpath("static/label.html").read_bytes()
         handler = _handler(self, page)
@@ -112,6 +120,9 @@ class LabellingServer:
         vote = self.backend.give(query_id, labeller, choice)
         return {"saved": True, "id": query_id, "who": labeller, "label": vote.label, "at": vote.at}
 
+    def undo(self, body: dict) -> dict:
+        return {"undone": self.backend.undo(check_labeller(body.get("who")))}
+
     def metrics(self) -> dict:
         return {"oracle/http_port": self.port, "oracle/http_rejected": self.rejected,
                 "oracle/clips_rendered": self.clips.rendered}  # fmt: skip
@@ -120,9 +131,15 @@ class LabellingServer:
         return self.backend.progress(self.budget) | {"clips_rendered": self.clips.rendered, "run": self.about}
 
 
+# Keys of /api/progress's `agreement` beside the people's names.
+RESERVED_NAMES = ("overall", "kappa")
+
+
 def check_labeller(name: object) -> str:
     if not isinstance(name, str) or not LABELLER.match(name):
         raise QueueError("give a name: 1-40 letters, digits, or _ . @ - (starting with a letter or digit)")
+    if name.lower() in RESERVED_NAMES:
+        raise QueueError(f"{name!r} is a word the progress figures use: choose another name")
     return name
 
 
@@ -193,6 +210,8 @@ class LabellingHandler(BaseHTTPRequestHandler):
                 return self._send(HTTPStatus.OK, jpeg, "image/jpeg")
             if url.path == "/api/progress":
                 return self._json(HTTPStatus.OK, self.labelling.progress())
+            if url.path == "/api/instructions":
+                return self._json(HTTPStatus.OK, self.labelling.instructions)
         except QueueError as err:
             return self._error(HTTPStatus.BAD_REQUEST, str(err))
         except KeyError:
@@ -205,11 +224,12 @@ class LabellingHandler(BaseHTTPRequestHandler):
         url = urlparse(self.path)
         if not self._authorised(parse_qs(url.query)):
             return self._error(HTTPStatus.UNAUTHORIZED, "a token is needed")
-        if url.path != "/api/label":
+        action = {"/api/label": self.labelling.vote, "/api/undo": self.labelling.undo}.get(url.path)
+        if action is None:
             return self._error(HTTPStatus.NOT_FOUND, f"no page {url.path}")
         kind = self.headers.get("Content-Type", "")
         if self.headers.get("X-Zenpref") != "1" or not kind.startswith("application/json"):
-            return self._error(HTTPStatus.FORBIDDEN, "votes come from the page (JSON, X-Zenpref)")
+            return self._error(HTTPStatus.FORBIDDEN, "votes and undos come from the page (JSON, X-Zenpref)")
         length = int(self.headers.get("Content-Length") or 0)
         if not 0 < length <= MAX_BODY:
             return self._error(HTTPStatus.BAD_REQUEST, "a vote is a small JSON object")
@@ -217,7 +237,7 @@ class LabellingHandler(BaseHTTPRequestHandler):
             body = json.loads(self.rfile.read(length))
             if not isinstance(body, dict):
                 raise QueueError("a vote is a JSON object")
-            return self._json(HTTPStatus.OK, self.labelling.vote(body))
+            return self._json(HTTPStatus.OK, action(body))
         except (QueueError, json.JSONDecodeError, UnicodeDecodeError) as err:
             return self._error(HTTPStatus.CONFLICT if isinstance(err, QueueError) else 400, str(err))
 
