@@ -33,7 +33,8 @@ def reward_core(cfg: ExperimentConfig, spec: EnvSpec, run_dir: str | Path) -> Re
     store = LabelStore(Path(run_dir) / "labels.sqlite")
     precision = reward_precision(cfg.reward, spec.obs_dim + spec.act_dim)
     reward_cfg = dataclasses.replace(cfg.reward, precision=precision)
-    core = RewardCore(spec, reward_cfg, cfg.schedule, store, seed=cfg.seed + REWARD_SEED)
+    core = RewardCore(spec, reward_cfg, cfg.schedule, store, seed=cfg.seed + REWARD_SEED,
+                      drop_marked=cfg.oracle.human_drop_marked)  # fmt: skip
     if cfg.reward.init:
         initial.reward_into(core.model, cfg.reward.init, spec)
     return core

@@ -5,10 +5,13 @@ A round is `make_queries` -> (the oracle answers) -> `record` each answer -> `fi
 A slow teacher (a person) may accept queries without answering them yet: `defer` moves those
 out of the round, which then closes on time; their answers are `record`ed whenever they come,
 counted as feedback then, and trained on by `train_partial` without waiting for a round.
+A person may correct an answer already stored (`correct`): the label is replaced in
+labels.sqlite, counted once still, and the next training takes the corrected set in.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import uuid
 from dataclasses import dataclass
 
@@ -46,8 +49,14 @@ class RewardCore:
         schedule: ScheduleConfig,
         store: LabelStore,
         seed: int,
+        drop_marked: bool = False,
     ) -> None:
         self.spec, self.cfg = spec, cfg
+        # oracle.human_drop_marked: votes of people below the gold-check minimum are kept in
+        # labels.sqlite but left out of the label trained on.
+        self.drop_marked = drop_marked
+        self.corrected: dict[str, Answer] = {}  # corrections applied, so a resent one is a no-op
+        self.relabelled = False  # a stored label changed: the pairs are rebuilt before training
         self.rng = np.random.default_rng(seed)
         torch.manual_seed(seed)
         self.device = torch.device(cfg.device)
@@ -70,7 +79,7 @@ class RewardCore:
         )
         self.store = store
         self.segment = cfg.segment + (2 * cfg.surf_crop_window if cfg.surf else 0)
-        dim = spec.obs_dim + spec.act_dim
+        self.dim = dim = spec.obs_dim + spec.act_dim
         self.pairs = PairSet(self.segment, dim)
         self.unlabeled = PairSet(self.segment, dim, capacity=cfg.surf_unlabeled_capacity)
         self.schedule = FeedbackSchedule(
@@ -265,6 +274,7 @@ class RewardCore:
         if pending is None:
             return False
         purpose = pending.query.purpose
+        answer = self.trainable(answer)
         if not self.store.add(
             pending.query, answer, pending.first_sa, pending.second_sa, purpose, pending.asked_at_step
         ):
@@ -281,6 +291,33 @@ class RewardCore:
             self.pairs.add(pending.first_sa[None], pending.second_sa[None], np.array([answer.label]))
             self.labels += 1
             self.untrained += 1
+        return True
+
+    def trainable(self, answer: Answer) -> Answer:
+        """The answer as trained on: with `drop_marked`, the mean of the unmarked votes only (a
+        skip if every vote is marked); the votes themselves are all kept."""
+        if not self.drop_marked or not any(v.marked for v in answer.votes):
+            return answer
+        kept = [v.label for v in answer.votes if not v.marked and v.label is not None]
+        return dataclasses.replace(answer, label=float(np.mean(kept)) if kept else None)
+
+    def correct(self, answer: Answer) -> bool:
+        """A correction of a stored answer (a person took theirs back and answered again, or a
+        person's votes were marked or unmarked): the stored label is replaced and the pairs are
+        rebuilt at the next training, which it counts towards as a late answer does. The
+        budget is untouched: the query was counted when first answered. False: unknown (not
+        stored yet: its answer, already corrected, is still to come) or applied already."""
+        if self.corrected.get(answer.query_id) == answer:
+            return False
+        if not self.store.supersede(self.trainable(answer)):
+            if self.store.has(answer.query_id):
+                self.corrected[answer.query_id] = answer  # the store holds it already (a restart)
+            return False
+        self.corrected[answer.query_id] = answer
+        self.relabelled = True
+        self.untrained += 1
+        queries, skipped = self.store.count()
+        self.labels = queries - skipped
         return True
 
     def defer(self, query_id: str) -> bool:
@@ -322,6 +359,12 @@ class RewardCore:
         return self._train() if self.untrained and not self.in_round else None
 
     def _train(self) -> RoundStats:
+        if self.relabelled:  # a label was corrected: train on the set as it stands now
+            stored = self.store.load()
+            self.pairs = PairSet(self.segment, self.dim)
+            if len(stored.label):
+                self.pairs.add(stored.sa0, stored.sa1, stored.label)
+            self.relabelled = False
         stats = self.trainer.train(self.pairs, self.bank, self.unlabeled)
         self.untrained = 0
         self.version += 1

@@ -24,6 +24,7 @@ from zenpref.reward_service.training import RoundStats
 log = logging.getLogger("zenpref.reward")
 
 ORACLE_POLL_S = 0.2
+IDLE_POLL_S = 1.0  # with a person as the teacher, corrections may come with nothing open
 MISSING_TIMEOUT_S = 10.0  # a segment the oracle never saw is given up on after this
 TOP_UPS_PER_ROUND = 20  # rounds of replacement queries for those given up on (each excludes episodes)
 WARM_START_BURST = 50  # RIME's warm-start updates per tick, so the loop stays responsive
@@ -53,6 +54,7 @@ class RewardDriver:
         poll_s: float = ORACLE_POLL_S,
         missing_timeout_s: float = MISSING_TIMEOUT_S,
         top_ups_per_round: int = TOP_UPS_PER_ROUND,
+        idle_poll_s: float | None = None,
     ) -> None:
         self.core, self.cfg = core, cfg
         self.poll_s, self.missing_timeout_s, self.top_ups_per_round = (
@@ -71,6 +73,10 @@ class RewardDriver:
         self.last_trained = now
         self.last_poll = -float("inf")
         self.published: wire.FeedbackState | None = None
+        # None: ask the teacher only about open queries (a script); else also this often with
+        # none open, for corrections of answers stored already (a person's undo).
+        self.idle_poll_s = idle_poll_s
+        self.corrections = 0
 
     # -- inputs --------------------------------------------------------------------------
     def on_flow(self, flow: wire.Flow) -> None:
@@ -88,7 +94,9 @@ class RewardDriver:
         self.core.warm_up(self.env_steps, WARM_START_BURST)
         self._open_round(out)
         core = self.core
-        if (core.round_open or core.deferred) and now - self.last_poll >= self.poll_s:
+        open_queries = core.round_open or core.deferred
+        every = self.poll_s if open_queries else self.idle_poll_s
+        if every is not None and now - self.last_poll >= every:
             self.last_poll = now
             out.asked = True
             for batch in teacher(core.open_queries()):
@@ -132,17 +140,22 @@ class RewardDriver:
 
     def heartbeat_fields(self) -> dict:
         core = self.core
-        return {
-            "reward/feedback_used": core.schedule.used,
-            "reward/pending_queries": len(core.pending),
-            "reward/deferred_queries": len(core.deferred),
-            "reward/refused_answers": len(self.refused),
-            "reward/bank_episodes": len(core.bank),
-            "reward/skipped_nonfinite": core.trainer.skipped_nonfinite,
-            "reward/nonfinite_models": self.nonfinite_models,
-            "reward/version": core.version,
-            "reward_version": core.version,
-        } | precision_fields("reward", core.cfg.precision) | self._warm_start_fields()
+        return (
+            {
+                "reward/feedback_used": core.schedule.used,
+                "reward/pending_queries": len(core.pending),
+                "reward/deferred_queries": len(core.deferred),
+                "reward/refused_answers": len(self.refused),
+                "reward/corrected_labels": self.corrections,
+                "reward/bank_episodes": len(core.bank),
+                "reward/skipped_nonfinite": core.trainer.skipped_nonfinite,
+                "reward/nonfinite_models": self.nonfinite_models,
+                "reward/version": core.version,
+                "reward_version": core.version,
+            }
+            | precision_fields("reward", core.cfg.precision)
+            | self._warm_start_fields()
+        )
 
     def _warm_start_fields(self) -> dict:
         warm = self.core.warm_start
@@ -169,6 +182,10 @@ class RewardDriver:
         for answer in batch.answers:
             core.record(answer)
             self.refused.pop(answer.query_id, None)
+        for answer in batch.corrections:
+            if core.correct(answer):
+                self.corrections += 1
+                out.logs.append(f"label of {answer.query_id} corrected to {answer.label} by {answer.teacher}")
         for query_id in batch.pending:
             core.defer(query_id)  # a person has it queued: the round goes on
         for query_id, reason in batch.refused.items():

@@ -3,12 +3,16 @@
 Each row keeps the two segments' data as well as their references, so a restarted reward
 service retrains on every label even after the bank has forgotten those episodes; the env
 step its round was asked at; and, in `votes`, each person's vote behind it (several people
-may answer one query: its label is then their mean). `rounds` records each closed feedback
+may answer one query: its label is then their mean, or with `oracle.human_drop_marked` the
+mean of the unmarked ones). A person's correction replaces a query's label in place, and the
+row it replaced moves to `superseded` with the time, so the file holds both and trains on the
+newest. `rounds` records each closed feedback
 round, so that a restart in the middle of a round finishes that round instead of skipping it.
 """
 
 from __future__ import annotations
 
+import json
 import sqlite3
 import time
 from dataclasses import dataclass
@@ -42,7 +46,17 @@ CREATE TABLE IF NOT EXISTS votes (
     labeller     TEXT NOT NULL,
     label        REAL,              -- NULL: this person skipped
     answered_at  REAL NOT NULL,
+    marked       INTEGER NOT NULL DEFAULT 0,  -- given below oracle.human_gold_min
     PRIMARY KEY (query_id, labeller)
+);
+CREATE TABLE IF NOT EXISTS superseded (
+    query_id      TEXT NOT NULL,    -- the labels row that replaced this one has the same id
+    label         REAL,
+    teacher       TEXT NOT NULL,
+    answered_at   REAL NOT NULL,
+    stored_at     REAL NOT NULL,
+    superseded_at REAL NOT NULL,
+    votes         TEXT NOT NULL     -- JSON: [[labeller, label, answered_at, marked], ...]
 );
 """
 _ROUNDS = """
@@ -81,6 +95,8 @@ class LabelStore:
         columns = {row[1] for row in self._db.execute("PRAGMA table_info(labels)")}
         if "asked_at_step" not in columns:
             self._db.execute("ALTER TABLE labels ADD COLUMN asked_at_step INTEGER")
+        if "marked" not in {row[1] for row in self._db.execute("PRAGMA table_info(votes)")}:
+            self._db.execute("ALTER TABLE votes ADD COLUMN marked INTEGER NOT NULL DEFAULT 0")
         if self._db.execute("SELECT 1 FROM sqlite_master WHERE name = 'rounds'").fetchone() is None:
             self._db.executescript(_ROUNDS)
             self._db.execute(
@@ -128,10 +144,41 @@ class LabelStore:
             )
             if cursor.rowcount != 1:
                 return False
-            self._db.executemany(
-                "INSERT INTO votes VALUES (?,?,?,?)",
-                [(query.query_id, v.labeller, v.label, v.at) for v in answer.votes],
+            self._insert_votes(query.query_id, answer)
+        return True
+
+    def _insert_votes(self, query_id: str, answer: Answer) -> None:
+        self._db.executemany(
+            "INSERT INTO votes VALUES (?,?,?,?,?)",
+            [(query_id, v.labeller, v.label, v.at, int(v.marked)) for v in answer.votes],
+        )
+
+    def supersede(self, answer: Answer) -> bool:
+        """Replace a stored training label by `answer` (a correction), keeping the old row in
+        `superseded`; False if the query is not stored or already holds exactly this answer."""
+        with self._db:
+            self._db.execute("BEGIN")
+            row = self._db.execute(
+                "SELECT label, teacher, answered_at, stored_at FROM labels "
+                "WHERE query_id = ? AND purpose = 'train'",
+                (answer.query_id,),
+            ).fetchone()
+            if row is None:
+                return False
+            old = self.votes(answer.query_id)
+            same = (row[0], row[1], row[2]) == (answer.label, answer.teacher, answer.answered_at)
+            if same and old == sorted(answer.votes, key=lambda v: v.labeller):
+                return False
+            votes = json.dumps([[v.labeller, v.label, v.at, v.marked] for v in old])
+            self._db.execute(
+                "INSERT INTO superseded VALUES (?,?,?,?,?,?,?)", (answer.query_id, *row, time.time(), votes)
             )
+            self._db.execute(
+                "UPDATE labels SET label = ?, teacher = ?, answered_at = ?, stored_at = ? WHERE query_id = ?",
+                (answer.label, answer.teacher, answer.answered_at, time.time(), answer.query_id),
+            )
+            self._db.execute("DELETE FROM votes WHERE query_id = ?", (answer.query_id,))
+            self._insert_votes(answer.query_id, answer)
         return True
 
     def queried_refs(self, purpose: str = "train") -> list[SegmentRef]:
@@ -145,9 +192,10 @@ class LabelStore:
 
     def votes(self, query_id: str) -> list[Vote]:
         rows = self._db.execute(
-            "SELECT labeller, label, answered_at FROM votes WHERE query_id = ? ORDER BY labeller", (query_id,)
+            "SELECT labeller, label, answered_at, marked FROM votes WHERE query_id = ? ORDER BY labeller",
+            (query_id,),
         ).fetchall()
-        return [Vote(*row) for row in rows]
+        return [Vote(who, label, at, bool(marked)) for who, label, at, marked in rows]
 
     def close_round(self, round_: int, answered: int) -> None:
         """Commit that training round `round_` is over (answered within it: `answered`)."""

@@ -23,7 +23,7 @@ from zenpref.common.transport import Transport
 from zenpref.common.types import Query
 from zenpref.reward_service.bank import BankError
 from zenpref.reward_service.build import reward_core
-from zenpref.reward_service.driver import RewardDriver, RewardOutgoing
+from zenpref.reward_service.driver import IDLE_POLL_S, RewardDriver, RewardOutgoing
 
 if TYPE_CHECKING:
     from zenpref.common.bus_settings import BusSettings
@@ -41,7 +41,8 @@ class OracleClient:
 
     def ask(self, queries: list[Query]) -> list[wire.AnswerBatch]:
         batches = []
-        for start in range(0, len(queries), QUERIES_PER_REQUEST):
+        # No query at all is a question too: it fetches the oracle's corrections.
+        for start in range(0, max(len(queries), 1), QUERIES_PER_REQUEST):
             part = queries[start : start + QUERIES_PER_REQUEST]
             for reply in self.bus.query(self.bus.keys.oracle, wire.encode_queries(part), self.timeout):
                 try:
@@ -70,7 +71,8 @@ def open_reward(cfg: ExperimentConfig, bus: Transport, run_dir: str | Path = "."
     """The reward service on `bus`: its core (and label store), driver, ingest and checkpoint."""
     spec = probe_spec(cfg.env.task, cfg.env.metaworld_mode)
     core = reward_core(cfg, spec, run_dir)
-    driver = RewardDriver(core, cfg.reward, now=bus.now())
+    idle_poll = IDLE_POLL_S if cfg.oracle.backend == "human" else None
+    driver = RewardDriver(core, cfg.reward, now=bus.now(), idle_poll_s=idle_poll)
     checkpoints = Checkpointer(run_dir, "reward", cfg.to_json())
     saved = load_state(checkpoints, RewardState)
     if saved is not None:

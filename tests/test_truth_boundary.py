@@ -16,8 +16,9 @@ from zenpref.reward_service.core import RewardCore
 from zenpref.reward_service.label_store import LabelStore
 
 ROOT = Path(__file__).resolve().parents[1]
-# Names through which ground truth travels; none may appear in the learner or reward service.
-TRUTH_NAMES = {"true_reward", "TrajectoryChunk", "with_env_reward", "success", "physics"}
+# Names through which ground truth travels (gold: the gold checks' true answers); none may
+# appear in the learner or reward service.
+TRUTH_NAMES = {"true_reward", "TrajectoryChunk", "with_env_reward", "success", "physics", "gold"}
 
 
 def names_in(folder):
