@@ -43,6 +43,7 @@ class HumanBackend:
         self.reward_version = 0
         self.undo_depth = cfg.human_undo
         self.history: dict[str, deque[str]] = {}  # labeller -> query ids they answered, newest last
+        self.again: dict[str, str] = {}  # labeller -> the query they took back last: shown next
         self.asked: dict[str, Query] = {}  # training queries the reward service asked, by id
         # Answers the reward service has been sent: changing one now takes a correction.
         self.delivered: set[str] = set()
@@ -135,12 +136,27 @@ class HumanBackend:
         """The query to show `labeller`: a gold pair when their share of them is due (only
         beside a real query, so gold never fills an empty queue), else the queue's."""
         with self.lock:
+            if (again := self._again(labeller)) is not None:
+                return again
             if (held := self.gold.open.get(labeller)) is not None:
                 return self.gold.pairs[held].query
             query = self.queue.next_for(labeller, usable=self.showable)
             if query is not None and self.gold.due(labeller, self.by_labeller[labeller]):
                 return self.gold.draw(labeller, query, self.scripted.truth) or query
             return query
+
+    def _again(self, labeller: str) -> Query | None:
+        """What `labeller` took back last, while it still waits for them."""
+        query_id = self.again.get(labeller)
+        if query_id is None:
+            return None
+        if self.gold.is_gold(query_id):
+            query = self.gold.pairs[query_id].query if self.gold.open.get(labeller) == query_id else None
+        else:
+            query = self.queue.hold(query_id, labeller)
+        if query is None:
+            del self.again[labeller]
+        return query
 
     def queued(self, query_id: str) -> Query | None:
         """The query if it is waiting in the queue (for someone's label), or a gold pair."""
@@ -168,6 +184,8 @@ class HumanBackend:
                 if answer is not None:
                     self._answered(answer)
             self.history.setdefault(labeller, deque(maxlen=self.undo_depth)).append(query_id)
+            if self.again.get(labeller) == query_id:
+                del self.again[labeller]
             return vote
 
     def _give_gold(self, query_id: str, labeller: str, choice: str) -> Vote:
@@ -212,6 +230,7 @@ class HumanBackend:
                     del self.done[query_id]  # asked again, it is pending: simply back in the queue
             else:
                 raise QueueError(f"{labeller}'s answer to {query_id} can no longer be taken back")
+            self.again[labeller] = query_id
             return query_id
 
     def _remark(self, labeller: str) -> None:
@@ -234,6 +253,18 @@ class HumanBackend:
         votes = {q: list(a.votes) for q, a in self.done.items()}
         votes |= {q: list(item.votes.values()) for q, item in self.queue.waiting.items()}
         return votes | {q: v for q, v in self.partial.items() if q not in votes}
+
+    def quality_fields(self) -> dict:
+        """Agreement and gold accuracy as flat metric fields: the oracle's heartbeat and
+        metrics.jsonl carry them, and `zenpref status` shows them."""
+        with self.lock:
+            agree = agreement(self._votes_by_query())
+            fields = {f"oracle/kappa/{pair}": k for pair, k in agree.pop("kappa").items()}
+            fields |= {f"oracle/agreement/{who}": share for who, share in agree.items()}
+            for who, gold in self.gold.view().items():
+                for name in ("asked", "correct", "marked"):
+                    fields[f"oracle/gold_{name}/{who}"] = gold[name]
+            return fields
 
     def progress(self, budget: int) -> dict:
         with self.lock:

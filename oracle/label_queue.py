@@ -65,10 +65,20 @@ class LabelQueue:
         item.leases[labeller] = self.clock() + self.lease_s
         return True
 
+    def hold(self, query_id: str, labeller: str) -> Query | None:
+        """Renew `labeller`'s lease on a query they have not voted on yet (one they took back)."""
+        item = self.waiting.get(query_id)
+        if item is None or labeller in item.votes:
+            return None
+        item.leases[labeller] = self.clock() + self.lease_s
+        return item.query
+
     def reopen(self, query: Query, votes: list[Vote], labeller: str) -> None:
-        """Queue an answered query again, with the votes that still stand, leased to `labeller`."""
+        """Queue an answered query again, with the votes that still stand, leased to `labeller`;
+        first in the queue, as the oldest open query, so it is the next thing they see."""
         self.waiting[query.query_id] = Waiting(query, {v.labeller: v for v in votes})
         self.waiting[query.query_id].leases[labeller] = self.clock() + self.lease_s
+        self.waiting.move_to_end(query.query_id, last=False)
 
     def mark(self, labeller: str, marked: bool) -> None:
         """Set the mark on every waiting vote of `labeller` (their gold accuracy changed side)."""

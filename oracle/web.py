@@ -125,7 +125,7 @@ class LabellingServer:
 
     def metrics(self) -> dict:
         return {"oracle/http_port": self.port, "oracle/http_rejected": self.rejected,
-                "oracle/clips_rendered": self.clips.rendered}  # fmt: skip
+                "oracle/clips_rendered": self.clips.rendered} | self.backend.quality_fields()  # fmt: skip
 
     def progress(self) -> dict:
         return self.backend.progress(self.budget) | {"clips_rendered": self.clips.rendered, "run": self.about}

@@ -11,49 +11,25 @@ import signal
 import sqlite3
 import subprocess
 import time
-from pathlib import Path
 
 import pytest
 
+from tests.browser import body, chromium, open_page
 from tests.live_run import ZENPREF, progress, trained_record, wait_for
 from zenpref.common.metrics import read_metrics
 from zenpref.common.zenoh_config import free_port
 
 pytestmark = [pytest.mark.slow, pytest.mark.processes]
-CHROMIUM, CHROMEDRIVER = "/usr/bin/chromium", "/usr/bin/chromedriver"
 WHO = "browser-test"
 # Keys pressed for the five queries, and the labels they must store (left clip = first segment).
 KEYS = [("ARROW_LEFT", 0.0), ("ARROW_RIGHT", 1.0), ("ARROW_DOWN", 0.5), ("ARROW_RIGHT", 1.0),
         ("ARROW_LEFT", 0.0)]  # fmt: skip
 
 
-def chromium():
-    from selenium import webdriver
-    from selenium.webdriver.chrome.service import Service
-
-    for path in (CHROMIUM, CHROMEDRIVER):
-        assert Path(path).exists(), f"{path} is missing: ./dev.sh test installs Debian's chromium-driver"
-    options = webdriver.ChromeOptions()
-    options.binary_location = CHROMIUM
-    # This machine has no network: without the background-networking flags Chromium keeps
-    # trying (and failing) to reach Google's hosts.
-    for flag in (
-        "--headless=new", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-        "--disable-background-networking", "--disable-component-update", "--disable-sync",
-        "--window-size=1400,900",
-    ):  # fmt: skip
-        options.add_argument(flag)
-    return webdriver.Chrome(service=Service(CHROMEDRIVER), options=options)
-
-
-def body(driver, name):
-    return driver.execute_script(f"return document.body.dataset.{name}")
-
-
 def query_of_a_second_person(port):
     other = chromium()
     try:
-        other.get(f"http://127.0.0.1:{port}/?who=second-labeller")
+        open_page(other, port, "second-labeller")
         wait_for(lambda: body(other, "state") == "ready", 120, "the second person's query", 0.1)
         return body(other, "query")
     finally:
@@ -86,7 +62,7 @@ def test_a_person_labels_five_queries_with_the_keyboard_and_a_new_reward_version
         assert progress(port)["answered"] == 0
         started = time.time()
         driver = chromium()
-        driver.get(f"http://127.0.0.1:{port}/?who={WHO}")
+        open_page(driver, port, WHO)
         seen = []
         for index, (key, _label) in enumerate(KEYS):
             wait_for(

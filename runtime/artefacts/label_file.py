@@ -63,6 +63,20 @@ SCHEMA: dict[str, tuple[Column, ...]] = {
         Column("labeller", "str", (), "who voted"),
         Column("label", "float64", (), "their vote, as pairs/label (NaN: this person skipped)"),
         Column("answered_at", "float64", (), "when they voted, Unix seconds"),
+        Column(
+            "marked",
+            "int8",
+            (),
+            "1: given while this person's gold-check accuracy was below "
+            "oracle.human_gold_min (left out of pairs/label with oracle.human_drop_marked); 0: not",
+        ),
+    ),
+    "superseded": (
+        Column("query_id", "str", (), "the pair (pairs/query_id) whose label a correction replaced"),
+        Column("label", "float64", (), "the label it had before, as pairs/label"),
+        Column("teacher", "str", (), "who had given that label"),
+        Column("answered_at", "float64", (), "when that label was given, Unix seconds"),
+        Column("superseded_at", "float64", (), "when the correction replaced it, Unix seconds"),
     ),
     "rounds": (
         Column("round", "int64", (), "a closed feedback round"),
@@ -76,7 +90,9 @@ SCHEMA: dict[str, tuple[Column, ...]] = {
         Column("action", "float32", ("act_dim",), "actions, in [-1, 1], row for row with obs"),
     ),
 }
-OPTIONAL_GROUPS = ("episodes",)
+OPTIONAL_GROUPS = ("episodes", "superseded")
+# Columns files written before them lack: read as this default.
+OPTIONAL_COLUMNS: dict[tuple[str, str], int] = {("votes", "marked"): 0}
 # Root attributes: name -> (type, meaning). `config` is the only optional one.
 ATTRS: dict[str, tuple[type, str]] = {
     "format": (str, f"always {FORMAT!r}"),
@@ -191,6 +207,11 @@ def _read_open(handle: h5py.File) -> PreferenceData:
         group = handle[group_name]
         groups[group_name] = {}
         for column in columns:
+            if column.name not in group and (group_name, column.name) in OPTIONAL_COLUMNS:
+                rows = len(group[columns[0].name])
+                default = OPTIONAL_COLUMNS[group_name, column.name]
+                groups[group_name][column.name] = np.full(rows, default, np.dtype(column.dtype))
+                continue
             if column.name not in group:
                 raise DatasetError(f"no dataset /{group_name}/{column.name}")
             dataset = group[column.name]

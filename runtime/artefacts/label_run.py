@@ -70,6 +70,7 @@ def from_run(run_dir: str | Path, episodes: bool = True, spec: EnvSpec | None = 
     db = sqlite3.connect(str(db_path))
     try:
         pairs, votes, rounds = _read_db(db, spec)
+        superseded = _superseded(db)
     finally:
         db.close()
     surf = cfg.reward.surf
@@ -96,10 +97,30 @@ def from_run(run_dir: str | Path, episodes: bool = True, spec: EnvSpec | None = 
             f"{db_path}: segments of {sorted(lengths)} steps; the config says {attrs['segment_length']}"
         )
     data = PreferenceData(attrs, {"pairs": pairs, "votes": votes, "rounds": rounds})
+    if superseded:
+        data.groups["superseded"] = superseded
     if episodes and (bank := _bank(run_dir, cfg)) is not None and len(bank.finished):
         data.groups["episodes"] = _episode_columns(bank.finished, spec)
     check(data)
     return data
+
+
+def _superseded(db: sqlite3.Connection) -> dict[str, np.ndarray] | None:
+    """Labels a person's correction replaced (labels.sqlite's `superseded`), if any."""
+    if db.execute("SELECT 1 FROM sqlite_master WHERE name = 'superseded'").fetchone() is None:
+        return None
+    rows = db.execute(
+        "SELECT query_id, label, teacher, answered_at, superseded_at FROM superseded ORDER BY rowid"
+    ).fetchall()
+    if not rows:
+        return None
+    return {
+        "query_id": np.asarray([r[0] for r in rows], dtype=object),
+        "label": _labels([r[1] for r in rows]),
+        "teacher": np.asarray([r[2] for r in rows], dtype=object),
+        "answered_at": np.asarray([r[3] for r in rows], np.float64),
+        "superseded_at": np.asarray([r[4] for r in rows], np.float64),
+    }
 
 
 _TEXT = ("query_id", "purpose", "first_episode", "second_episode", "teacher")
@@ -129,7 +150,11 @@ def _read_db(db: sqlite3.Connection, spec: EnvSpec) -> tuple[dict, dict, dict]:
         for i, row in enumerate(rows):
             sa[i] = np.frombuffer(row[f"{side}_sa"], np.float32).reshape(length, dim)
         pairs[f"{side}_obs"], pairs[f"{side}_action"] = sa[..., : spec.obs_dim], sa[..., spec.obs_dim :]
-    votes = db.execute("SELECT query_id, labeller, label, answered_at FROM votes ORDER BY rowid").fetchall()
+    vote_columns = {row[1] for row in db.execute("PRAGMA table_info(votes)")}
+    marked = "marked" if "marked" in vote_columns else "0 AS marked"  # a file from before gold checks
+    votes = db.execute(
+        f"SELECT query_id, labeller, label, answered_at, {marked} FROM votes ORDER BY rowid"
+    ).fetchall()
     has_rounds = db.execute("SELECT 1 FROM sqlite_master WHERE name = 'rounds'").fetchone() is not None
     rounds = db.execute("SELECT * FROM rounds ORDER BY round").fetchall() if has_rounds else []
     return (
@@ -139,6 +164,7 @@ def _read_db(db: sqlite3.Connection, spec: EnvSpec) -> tuple[dict, dict, dict]:
             "labeller": np.asarray([r["labeller"] for r in votes], dtype=object),
             "label": _labels([r["label"] for r in votes]),
             "answered_at": np.asarray([r["answered_at"] for r in votes], np.float64),
+            "marked": np.asarray([r["marked"] for r in votes], np.int8),
         },
         {
             "round": np.asarray([r["round"] for r in rounds], np.int64),
@@ -272,6 +298,7 @@ def _write_db(path: Path, data: PreferenceData) -> None:
     ]
     votes = [
         (v["query_id"][i], v["labeller"][i], _label(v["label"][i]), float(v["answered_at"][i]))
+        + (int(v["marked"][i]),)
         for i in range(len(v["query_id"]))
     ]
     rounds = [
@@ -283,7 +310,7 @@ def _write_db(path: Path, data: PreferenceData) -> None:
             db.execute("BEGIN")
             db.executemany(_INSERT_LABEL, labels)
             db.executemany(
-                "INSERT INTO votes (query_id, labeller, label, answered_at) VALUES (?,?,?,?)", votes
+                "INSERT INTO votes (query_id, labeller, label, answered_at, marked) VALUES (?,?,?,?,?)", votes
             )
             db.executemany("INSERT INTO rounds (round, closed_at, answered) VALUES (?,?,?)", rounds)
     finally:

@@ -273,6 +273,25 @@ def status(
                     else f"{key.split('/')[-1]} {value}"
                 )
         typer.echo("  " + " | ".join(parts))
+        if quality := labelling_quality(rec):
+            typer.echo("    " + quality)
+
+
+def labelling_quality(rec: dict) -> str:
+    """The labelling page's agreement, kappa and gold figures from the oracle's heartbeat."""
+    parts = []
+    for key, value in sorted(rec.items()):
+        kind, _, who = key.removeprefix("oracle/").partition("/")
+        if not who or value is None:
+            continue
+        if kind == "agreement":
+            parts.append(f"agreement {who} {value:.2f}")
+        elif kind == "kappa":
+            parts.append(f"kappa {who} {value:.2f}")
+        elif kind == "gold_asked" and value:
+            marked = " MARKED" if rec.get(f"oracle/gold_marked/{who}") else ""
+            parts.append(f"gold {who} {rec.get(f'oracle/gold_correct/{who}', 0)}/{value}{marked}")
+    return " | ".join(parts)
 
 
 # `zenpref reward [OPTIONS]` starts the role, as before; its subcommands (cli_labels.py: fit)
