@@ -97,3 +97,20 @@ def test_all_skipped_is_a_skip_and_skips_abstain_otherwise():
     assert combine("q", [Vote("a", None, 1.0), Vote("b", None, 2.0)]).label is None
     answer = combine("q", [Vote("a", None, 1.0), Vote("b", 1.0, 3.0)])
     assert answer.label == 1.0 and answer.answered_at == 3.0
+
+
+def test_a_vote_taken_back_reopens_the_query_for_the_same_person_first():
+    queue, _ = queue_of(3, per_query=2)
+    assert queue.next_for("alice").query_id == "q0"
+    queue.give("q0", "alice", "left")
+    assert queue.take_back("q0", "alice") and not queue.take_back("q0", "alice"), "one vote to take back"
+    assert "alice" not in queue.waiting["q0"].votes and queue.next_for("alice").query_id == "q0"
+    queue.give("q1", "bob", "right")
+    queue.give("q1", "carol", "right")  # q1 answered: it leaves the queue
+    assert "q1" not in queue
+    queue.reopen(query(1), [Vote("carol", 1.0, 0.0)], "bob")  # bob took his back after it was sent
+    assert list(queue.waiting)[0] == "q1", "reopened as the oldest"
+    assert queue.hold("q1", "bob").query_id == "q1" and queue.hold("q1", "carol") is None
+    queue.mark("carol", True)
+    _, answer = queue.give("q1", "bob", "left")
+    assert answer.label == 0.5 and [v.marked for v in answer.votes] == [False, True]

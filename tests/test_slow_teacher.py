@@ -97,3 +97,36 @@ def test_queued_queries_survive_a_reward_service_restart(tmp_path):
     assert again.labels == 1 and again.schedule.used == 1
     assert again.record(answer(asked[1].query_id, 0.0)) and again.schedule.used == 2
     assert np.array_equal(again.pairs.label, [1.0, 0.0])
+
+
+def test_a_correction_replaces_the_label_keeps_the_old_row_and_counts_the_query_once(tmp_path):
+    from zenpref.common.types import Vote
+
+    core = core_with_episodes(tmp_path)
+    asked = round_a_person_queues(core, 60)
+    first = Answer(asked[0].query_id, 0.0, "human:alice", 100.0, (Vote("alice", 0.0, 100.0),))
+    assert core.record(first) and core.train_partial() is not None
+    fixed = Answer(asked[0].query_id, 1.0, "human:alice", 200.0, (Vote("alice", 1.0, 200.0),))
+    assert core.correct(fixed) and not core.correct(fixed), "a correction sent again is a no-op"
+    assert core.schedule.used == 1 and core.store.count() == (1, 0) and core.untrained == 1
+    assert core.train_partial() is not None and core.pairs.label.tolist() == [1.0], "trained on the new label"
+    rows = core.store._db.execute("SELECT label, answered_at, superseded_at FROM superseded").fetchall()
+    assert [r[:2] for r in rows] == [(0.0, 100.0)] and rows[0][2] >= 100.0
+    unknown = Answer("never-asked", 1.0, "human:alice", 1.0, (Vote("alice", 1.0, 1.0),))
+    assert not core.correct(unknown)
+
+
+def test_marked_votes_are_kept_but_left_out_of_the_label_when_told(tmp_path):
+    from zenpref.common.types import Vote
+
+    core = core_with_episodes(tmp_path)
+    core.drop_marked = True
+    asked = round_a_person_queues(core, 60)
+    votes = (Vote("alice", 1.0, 1.0), Vote("eve", 0.0, 2.0, marked=True))
+    assert core.record(Answer(asked[0].query_id, 0.5, "human:alice+eve", 2.0, votes))
+    only_eve = (Vote("eve", 0.0, 3.0, marked=True),)
+    assert core.record(Answer(asked[1].query_id, 0.0, "human:eve", 3.0, only_eve))
+    stored = dict(core.store._db.execute("SELECT query_id, label FROM labels").fetchall())
+    assert stored == {asked[0].query_id: 1.0, asked[1].query_id: None}, "eve's votes left out"
+    assert core.store.votes(asked[0].query_id) == sorted(votes, key=lambda v: v.labeller), "and kept"
+    assert core.labels == 1 and core.schedule.used == 2
