@@ -106,6 +106,19 @@ def test_votes_are_taken_once_from_the_person_holding_the_query_and_bad_ones_are
     assert progress["budget_left"] == 9 and alice not in [q["id"] for q in progress["queue"]]
     assert page.get("/api/next?who=alice")["query"]["id"] != alice
 
+    # Taking an answer back: only from the page (JSON, X-Zenpref), only one's own, once.
+    status, _, _ = page.request("/api/undo", {"who": "alice"}, {"Content-Type": "application/json"})
+    assert status == 403
+    headers = {"Content-Type": "application/json", "X-Zenpref": "1"}
+    assert page.request("/api/undo", {"who": "dave"}, headers)[0] == 409
+    status, body, _ = page.request("/api/undo", {"who": "alice"}, headers)
+    assert status == 200 and json.loads(body) == {"undone": alice}
+    assert page.get("/api/next?who=alice")["query"]["id"] == alice, "what was taken back comes next"
+    assert page.request("/api/undo", {"who": "alice"}, headers)[0] == 409, "one answer, one undo"
+    assert page.vote(alice, "alice", "left")[0] == 200
+    assert page.get("/api/progress")["answered"] == 1, "the query counted once"
+    assert page.request("/api/next?who=kappa")[0] == 400, "a name the progress figures use"
+
 
 def test_four_people_labelling_as_fast_as_they_can_never_get_or_answer_a_query_twice(tmp_path):
     page = Page(tmp_path, queries=20)

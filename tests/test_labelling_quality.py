@@ -232,7 +232,11 @@ def test_undo_agreement_gold_and_marked_votes_on_the_page(live):
         assert not gold_ids & {q for (q,) in labels_db(run_dir, "SELECT query_id FROM labels")}
 
         shot = run_dir.parent / "labelling-quality.png"
-        eve.page.driver.execute_script("window.scrollTo(0, 0)")
+        eve.page.driver.set_window_size(1400, 1100)  # the side panel down to the gold checks
+        eve.page.shown()
+        screen = eve.page.driver
+        wait_for(lambda: screen.find_element("id", "gold").text.count("\n") >= 2, 10, "the gold panel")
+        assert not screen.find_element("id", "intro").is_displayed(), "read once, then out of the way"
         eve.page.driver.save_screenshot(str(shot))
         if os.environ.get("ZENPREF_SCREENSHOT"):
             shutil.copy(shot, os.environ["ZENPREF_SCREENSHOT"])
