@@ -136,9 +136,13 @@ class ClipRenderer:
 
             render(env.physics_state())
         except Exception as err:  # noqa: BLE001 - any failure here means no clips at all
-            error = err if isinstance(err, RenderError) else RenderError(
-                f"offscreen rendering failed with MUJOCO_GL={os.environ.get('MUJOCO_GL')}: {err} "
-                "(install Debian's libegl1 and libgl1-mesa-dri, or libosmesa6 and set MUJOCO_GL=osmesa)"
+            error = (
+                err
+                if isinstance(err, RenderError)
+                else RenderError(
+                    f"offscreen rendering failed with MUJOCO_GL={os.environ.get('MUJOCO_GL')}: {err} "
+                    "(install Debian's libegl1 and libgl1-mesa-dri, or libosmesa6 and set MUJOCO_GL=osmesa)"
+                )
             )
             self._ready.set_exception(error)
             while (job := self._jobs.get()) is not None:

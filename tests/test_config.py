@@ -148,7 +148,7 @@ def test_a_negative_teacher_delay_is_refused():
 
 
 def test_precision_is_auto_unless_set_and_an_explicit_one_is_kept():
-    """"auto" is resolved where each role builds its core (common/precision.py), so the config
+    """ "auto" is resolved where each role builds its core (common/precision.py), so the config
     keeps what was asked for; every preset leaves it to the hardware."""
     for preset in PRESETS:
         cfg = resolve(preset, "ours")
