@@ -4,6 +4,12 @@ A checkpoint is a role's own state, written by the role and read back only by a 
 same run: it is pickled (torch.save), so a checkpoint directory must be as trusted as the
 code itself. Every checkpoint carries the run's config fingerprint and is refused by a run
 with another config, so that a stale directory never resumes the wrong experiment.
+
+The fingerprint is of the config's JSON as the run wrote it. A newer zenpref reads that JSON into
+a config with more fields (each at its default, which keeps the old behaviour), whose JSON then
+differs; so a role also accepts the fingerprint of the run directory's own `config.json` when
+that file means the same config as its own. A run therefore resumes across an upgrade that only
+added fields, and still refuses a config that differs in any value.
 """
 
 from __future__ import annotations
@@ -15,6 +21,8 @@ from pathlib import Path
 from typing import Any
 
 import torch
+
+from zenpref.common.config import ConfigError, ExperimentConfig
 
 FORMAT = 1
 
@@ -52,8 +60,9 @@ def save_atomic(path: Path, state: dict[str, Any], config_fp: str) -> float:
     return time.monotonic() - started
 
 
-def load(path: Path, config_fp: str) -> dict[str, Any] | None:
-    """The state saved at `path`, or None if there is none; refuses another run's checkpoint."""
+def load(path: Path, config_fp: str | frozenset[str]) -> dict[str, Any] | None:
+    """The state saved at `path`, or None if there is none; refuses another run's checkpoint
+    (`config_fp`: this run's fingerprint, or every fingerprint that names this run)."""
     if not path.exists():
         return None
     try:
@@ -63,7 +72,8 @@ def load(path: Path, config_fp: str) -> dict[str, Any] | None:
         raise CheckpointError(f"{path}: unreadable checkpoint ({type(err).__name__}: {err})") from err
     if not isinstance(blob, dict) or blob.get("format") != FORMAT:
         raise CheckpointError(f"{path}: not a zenpref checkpoint of format {FORMAT}")
-    if blob.get("config") != config_fp:
+    accepted = {config_fp} if isinstance(config_fp, str) else config_fp
+    if blob.get("config") not in accepted:
         raise CheckpointError(
             f"{path} belongs to a run with another config; resume with that run's config.json "
             "or start in a new run directory"
@@ -77,11 +87,12 @@ class Checkpointer:
     def __init__(self, run_dir: str | Path | None, instance: str, config_json: str) -> None:
         self.path = checkpoint_path(run_dir, instance) if run_dir is not None else None
         self.fp = fingerprint(config_json)
+        self.accepted = frozenset({self.fp, *_as_written(run_dir, config_json)})
         self.saves = 0
         self.last_save_s = 0.0
 
     def load(self) -> dict[str, Any] | None:
-        return load(self.path, self.fp) if self.path is not None else None
+        return load(self.path, self.accepted) if self.path is not None else None
 
     def save(self, state: dict[str, Any]) -> None:
         if self.path is not None:
@@ -90,3 +101,17 @@ class Checkpointer:
 
     def fields(self, role: str) -> dict[str, float]:
         return {f"{role}/checkpoints": self.saves, f"{role}/checkpoint_s": round(self.last_save_s, 3)}
+
+
+def _as_written(run_dir: str | Path | None, config_json: str) -> list[str]:
+    """The fingerprint of the run directory's `config.json` as an older zenpref wrote it, if it
+    reads as the same config as `config_json` (module docstring); else none."""
+    path = Path(run_dir) / "config.json" if run_dir is not None else None
+    if path is None or not path.exists():
+        return []
+    try:
+        text = path.read_text()
+        same = ExperimentConfig.from_json(text).to_json() == config_json
+    except (OSError, ConfigError):
+        return []
+    return [fingerprint(text)] if same else []

@@ -125,3 +125,23 @@ def test_a_restored_oracle_answers_a_repeated_query_as_before(tmp_path):
     first, _ = oracle.answer(queries)
     second, missing = twin.answer(queries)
     assert not missing and [a.label for a in first] == [a.label for a in second]
+
+
+def test_a_run_written_before_a_field_was_added_resumes_and_a_changed_value_is_still_refused(tmp_path):
+    """An older zenpref wrote config.json without a field added since (the field then takes its
+    default, the old behaviour): its checkpoints, fingerprinted with that text, still load."""
+    import json
+
+    from zenpref.common.checkpoint import fingerprint
+    from zenpref.common.presets import resolve
+
+    cfg = resolve("smoke", "ours")
+    older = json.loads(cfg.to_json())
+    del older["oracle"]["human_undo"]  # as written before undo existed
+    older_text = json.dumps(older, indent=2, sort_keys=True)
+    (tmp_path / "config.json").write_text(older_text)
+    save_atomic(tmp_path / "checkpoints" / "learner.ckpt", {"step": 7}, fingerprint(older_text))
+    assert Checkpointer(tmp_path, "learner", cfg.to_json()).load() == {"step": 7}
+    changed = resolve("smoke", "ours", ["seed=2"])
+    with pytest.raises(CheckpointError, match="another config"):
+        Checkpointer(tmp_path, "learner", changed.to_json()).load()

@@ -25,7 +25,8 @@ def prepare_run_dir(cfg: ExperimentConfig, run_dir: Path, resume: bool) -> None:
             raise FileNotFoundError(f"{run_dir} has no config.json: not a run directory to resume")
         if ExperimentConfig.from_json(saved.read_text()).to_json() != config_json:
             raise ValueError(f"the config differs from {saved}; resume with the run's own config")
-    elif run_dir.exists() and any(run_dir.iterdir()):
+        return  # kept as written: the checkpoints are fingerprinted with that text (checkpoint.py)
+    if run_dir.exists() and any(run_dir.iterdir()):
         raise FileExistsError(f"run directory {run_dir} is not empty; choose a new one (or --resume it)")
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "config.json").write_text(config_json)
