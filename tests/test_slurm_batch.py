@@ -111,8 +111,10 @@ def test_a_secure_batch_run_finishes_each_actor_as_itself_though_one_actors_step
 ):
     cfg = resolve("smoke", "pebble", ["schedule.total_env_steps=3000"], name="slurm-run")
     # Six tasks: the router, learner, reward service, oracle and actor-0 (the evaluator) on the
-    # head node, and actor-1 in a step of its own (the script's actor step).
-    batch = Batch(slurm_cluster, tmp_path, cfg.to_json(), tasks=6)
+    # head node, and actor-1 in a step of its own (the script's actor step). The job is asked for
+    # its state every second rather than waited for with `--wait` (20-30 s late in CI); the
+    # script is the same either way, and the failing-job test below does the same.
+    batch = Batch(slurm_cluster, tmp_path, cfg.to_json(), tasks=6, wait=False)
     actors = until(lambda: batch.steps().get("actors"), timeout_s=120)
 
     def actor_1_counted() -> dict | None:
