@@ -3,9 +3,11 @@ things of the same kind of run share it instead of each starting its own.
 
 The suite runs in two xdist workers (`-n 2 --dist loadgroup`, pyproject.toml). The tests that
 start role processes (marker `processes`) and those that read the shared runs go to one worker,
-one after another, so that two multi-process runs never contend for the two cores and each
-shared run is made once; the other worker takes the unit tests meanwhile, on the core such a run
-leaves idle.
+one after another, so that two long multi-process runs never contend for the two cores and each
+shared run is made once; the other worker takes the unit tests meanwhile. Those whose runs are
+short (marker `short_run` beside `processes`: a few thousand steps, a SLURM job, a bench) form a
+group of their own, so they may run beside a long one: the long ones leave about a quarter of
+the two cores idle (waits, a person's pace, polling), and their timeouts are minutes.
 """
 
 from collections.abc import Iterator
@@ -19,12 +21,16 @@ from zenpref.common.presets import resolve
 from zenpref.runtime.run.result import RunResult
 
 PROCESSES_GROUP = "processes"
+SHORT_RUNS_GROUP = "short-runs"
 SHARED_RUNS = {"smoke_serial_run", "smoke_distributed_run"}
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     for item in items:
-        if item.get_closest_marker("processes") or SHARED_RUNS & set(getattr(item, "fixturenames", ())):
+        shared = SHARED_RUNS & set(getattr(item, "fixturenames", ()))
+        if item.get_closest_marker("processes") and item.get_closest_marker("short_run") and not shared:
+            item.add_marker(pytest.mark.xdist_group(SHORT_RUNS_GROUP))
+        elif item.get_closest_marker("processes") or shared:
             item.add_marker(pytest.mark.xdist_group(PROCESSES_GROUP))
 
 

@@ -14,7 +14,7 @@ from zenpref.common.policy import SquashedGaussianActor
 from zenpref.common.presets import resolve
 from zenpref.common.weights import module_arrays
 
-pytestmark = [pytest.mark.slow, pytest.mark.processes]
+pytestmark = [pytest.mark.slow, pytest.mark.processes, pytest.mark.short_run]
 TINY = resolve("smoke", "ours")
 
 

@@ -148,6 +148,7 @@ def test_a_serial_run_leaves_its_evaluation_video_in_the_run_directory_and_tenso
 
 
 @pytest.mark.processes
+@pytest.mark.short_run
 @pytest.mark.slow  # whole-system: three role processes (about 20 s on an idle 2-core machine)
 def test_a_distributed_run_leaves_its_evaluation_video_too(tmp_path):
     result = launch(resolve("smoke", "sac-gt", SHORT_RUN, name="video-test"), tmp_path / "run", timeout_s=240)

@@ -269,6 +269,7 @@ def test_a_secure_actor_without_its_own_identity_is_refused_with_the_command_tha
 
 @pytest.mark.slow
 @pytest.mark.processes
+@pytest.mark.short_run
 def test_a_whole_run_with_two_actors_works_under_the_secure_profile_each_actor_as_itself(tmp_path):
     from zenpref.common.checkpoint import checkpoint_path, fingerprint, load
     from zenpref.common.presets import resolve

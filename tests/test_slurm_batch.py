@@ -19,7 +19,7 @@ from zenpref.common.checkpoint import checkpoint_path, fingerprint, load
 from zenpref.common.presets import resolve
 from zenpref.common.zenoh_config import free_port
 
-pytestmark = [pytest.mark.slow, pytest.mark.processes]
+pytestmark = [pytest.mark.slow, pytest.mark.processes, pytest.mark.short_run]
 
 ROOT = Path(__file__).resolve().parents[1]
 SBATCH = ROOT / "deploy" / "slurm" / "zenpref.sbatch"

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-pytestmark = [pytest.mark.slow, pytest.mark.processes]
+pytestmark = [pytest.mark.slow, pytest.mark.processes, pytest.mark.short_run]
 
 ZENPREF = str(Path(sys.executable).parent / "zenpref")
 SHORT = ["schedule.total_env_steps=1000", "schedule.eval_every=1000", "schedule.eval_episodes=1"]

@@ -63,6 +63,7 @@ def test_a_resumed_learner_goes_on_from_the_old_checkpoint(old_run):
 
 
 @pytest.mark.processes
+@pytest.mark.short_run
 def test_the_old_run_resumes_as_a_whole_and_exports(old_run, tmp_path):
     result = launch(fixture_config(), old_run, resume=True, timeout_s=120)
     assert result.finished and result.resumed

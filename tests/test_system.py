@@ -86,6 +86,7 @@ def test_an_actor_killed_mid_run_is_noticed_restarted_and_the_run_finishes(tmp_p
     assert all(code == 0 for code in result.exit_codes.values()), result.exit_codes
 
 
+@pytest.mark.short_run
 @pytest.mark.parametrize("method", ["rune", "qpa", "rime"])
 def test_the_field_methods_finish_as_distributed_runs(tmp_path, method):
     cfg = resolve("smoke", method, ["schedule.total_env_steps=3000"], name=f"{method}-test")

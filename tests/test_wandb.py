@@ -104,6 +104,7 @@ def test_a_serial_run_logs_every_record_to_an_offline_wandb_run_in_its_directory
 
 
 @pytest.mark.processes
+@pytest.mark.short_run
 def test_a_distributed_run_logs_every_record_the_launcher_records(tmp_path, monkeypatch):
     for name, value in wandb_env(tmp_path).items():
         monkeypatch.setenv(name, value)  # offline from WANDB_MODE: WandbSettings.mode is None
