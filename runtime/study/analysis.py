@@ -117,3 +117,8 @@ def bootstrap_difference(a: np.ndarray, b: np.ndarray, draws: int = 10_000, seed
         "p_greater": float(np.mean(diffs > 0)),
         "welch_p": float(welch.pvalue) if welch is not None else float("nan"),
     }
+
+
+def interval_text(d: dict, digits: int = 1) -> str:
+    """A `bootstrap_difference` as the pages print it: `+12.3 (-4.5, +29.0)`."""
+    return f"{d['difference']:+.{digits}f} ({d['ci_low']:+.{digits}f}, {d['ci_high']:+.{digits}f})"

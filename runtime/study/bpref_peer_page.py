@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from zenpref.runtime.study.analysis import bootstrap_difference
+from zenpref.runtime.study.analysis import bootstrap_difference, interval_text
 from zenpref.runtime.study.sweep import SEEDS
 
 ROWS = (
@@ -158,7 +158,7 @@ def probe_section(main: dict, probes: list[tuple[str, dict]]) -> list[str]:
                 d = difference(changed, before)
                 diff = "—"
                 if d is not None:
-                    diff = f"{d['difference']:+.1f} ({d['ci_low']:+.1f}, {d['ci_high']:+.1f})"
+                    diff = interval_text(d)
                 every = [r["final_return"] for r in row.values()]
                 lines.append(
                     f"| `{name}` | {change} | {key[1]}, {labels} | {_fmt(every)} (n={len(every)}) "

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from zenpref.runtime.study.analysis import Run, bootstrap_difference, mean_band
+from zenpref.runtime.study.analysis import Run, bootstrap_difference, interval_text, mean_band
 
 REFERENCE = "B-Pref PEBBLE (train_PEBBLE.py)"
 
@@ -38,7 +38,7 @@ def _cell(values: np.ndarray) -> str:
 
 def _diff(a: np.ndarray, b: np.ndarray) -> str:
     d = bootstrap_difference(a, b)
-    return f"{d['difference']:+.1f} ({d['ci_low']:+.1f}, {d['ci_high']:+.1f}); Welch p {d['welch_p']:.2f}"
+    return f"{interval_text(d)}; Welch p {d['welch_p']:.2f}"
 
 
 def section(path: Path, labels: int, groups: dict[str, list[Run]]) -> list[str]:

@@ -8,7 +8,14 @@ import math
 import numpy as np
 
 from zenpref.common.baselines import random_policy_return
-from zenpref.runtime.study.analysis import Run, bootstrap_difference, by_method, mean_band, normalized_auc
+from zenpref.runtime.study.analysis import (
+    Run,
+    bootstrap_difference,
+    by_method,
+    interval_text,
+    mean_band,
+    normalized_auc,
+)
 from zenpref.runtime.study.plots import ordered
 
 CLAIMS = (("ours", "pebble"), ("triplet", "pebble"), ("ad", "pebble"), ("ours", "triplet"), ("ours", "ad"))
@@ -96,7 +103,7 @@ def ordering(groups: dict[str, list[Run]], rand: float, sac: float | None) -> li
         verdict = "holds" if d["ci_low"] > 0 else ("reversed" if d["ci_high"] < 0 else "not resolved")
         verdicts.append((f"{better} > {worse}", verdict))
         lines.append(
-            f"| {better} > {worse} | {d['difference']:+.1f} ({d['ci_low']:+.1f}, {d['ci_high']:+.1f}) | "
+            f"| {better} > {worse} | {interval_text(d)} | "
             f"{d['p_greater']:.2f} | {d['welch_p']:.3f} | {verdict} |"
         )
     if sac is not None and "ours" in groups:

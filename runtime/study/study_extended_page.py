@@ -14,7 +14,7 @@ import numpy as np  # noqa: E402
 
 from zenpref.bench.common import machine  # noqa: E402
 from zenpref.common.metrics import read_metrics  # noqa: E402
-from zenpref.runtime.study.analysis import bootstrap_difference, load_run  # noqa: E402
+from zenpref.runtime.study.analysis import bootstrap_difference, interval_text, load_run  # noqa: E402
 from zenpref.runtime.study.study import CARTPOLE  # noqa: E402
 from zenpref.runtime.study.study_extended import CLEAN, LABELS, MISTAKES, ExtendedStudy, jobs, teacher_of  # noqa: E402
 from zenpref.runtime.study.study_page import record, wall_s  # noqa: E402
@@ -81,7 +81,7 @@ def difference(better: list[dict], worse: list[dict]) -> tuple[str, str, str]:
         return "—", "—", "too few seeds yet"
     d = bootstrap_difference(finals(better), finals(worse))
     return (
-        f"{d['difference']:+.1f} ({d['ci_low']:+.1f}, {d['ci_high']:+.1f})",
+        interval_text(d),
         f"{d['welch_p']:.2f}",
         judge(">", d["ci_low"], d["ci_high"]),
     )

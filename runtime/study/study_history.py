@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from zenpref.runtime.study.analysis import Run, bootstrap_difference
+from zenpref.runtime.study.analysis import Run, bootstrap_difference, interval_text
 
 
 def earlier_runs(path: Path) -> dict[tuple[int, str], dict[int, float]]:
@@ -46,7 +46,7 @@ def _difference(better: dict[int, float], worse: dict[int, float], seeds: set[in
     if len(a) < 2 or len(b) < 2:
         return "—"
     d = bootstrap_difference(a, b)
-    return f"{d['difference']:+.1f} ({d['ci_low']:+.1f}, {d['ci_high']:+.1f})"
+    return interval_text(d)
 
 
 def section(path: Path, page: str, at: dict[int, dict[str, list[Run]]], what_changed: str) -> list[str]:

@@ -17,7 +17,14 @@ import numpy as np  # noqa: E402
 from zenpref.bench.common import machine  # noqa: E402
 from zenpref.common.baselines import random_policy_return  # noqa: E402
 from zenpref.runtime.study import bpref_row, study_history  # noqa: E402
-from zenpref.runtime.study.analysis import Run, bootstrap_difference, load_run, mean_band, normalized_auc  # noqa: E402
+from zenpref.runtime.study.analysis import (  # noqa: E402
+    Run,
+    bootstrap_difference,
+    interval_text,
+    load_run,
+    mean_band,
+    normalized_auc,
+)
 from zenpref.runtime.study.feedback_efficiency import efficiency_lines  # noqa: E402
 from zenpref.runtime.study.plots import COLORS, METHOD_ORDER, figure  # noqa: E402
 from zenpref.runtime.study.study import CPU_STUDY, Study, StudyTask, jobs, labels_of, middle  # noqa: E402
@@ -210,7 +217,7 @@ def bottleneck_table(at: Grouped, random_return: float) -> list[str]:
         wall = f"{min(walls):.0f}–{max(walls):.0f}" if walls else "—"
         lines.append(
             f"| {labels} | {b.mean():.1f} (n={len(b)}) | {a.mean():.1f} (n={len(a)}) "
-            f"| {d['difference']:+.1f} ({d['ci_low']:+.1f}, {d['ci_high']:+.1f}) "
+            f"| {interval_text(d)} "
             f"| {_yes(d['ci_low'] > 0)} | {_yes(b.mean() > random_return)} | {wall} |"
         )
     return lines

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from zenpref.runtime.study.analysis import Run, bootstrap_difference, normalized_auc
+from zenpref.runtime.study.analysis import Run, bootstrap_difference, interval_text, normalized_auc
 
 # (better, worse, relation). ">" is the paper's "outperforms"; ">=" is "matches or beats",
 # which a bootstrap over five seeds can refute but not establish without a margin.
@@ -101,9 +101,9 @@ def table(found: list[Verdict]) -> list[str]:
     for v, p_final, p_auc in zip(found, final_adj, auc_adj, strict=True):
         d, a = v.difference, v.auc_difference
         lines.append(
-            f"| {v.labels} | {v.claim} | {d['difference']:+.1f} ({d['ci_low']:+.1f}, {d['ci_high']:+.1f}) "
+            f"| {v.labels} | {v.claim} | {interval_text(d)} "
             f"| {d['p_greater']:.2f} | {d['welch_p']:.3f} | {p_final:.2f} "
-            f"| {a['difference']:+.1f} ({a['ci_low']:+.1f}, {a['ci_high']:+.1f}) | {a['welch_p']:.3f} "
+            f"| {interval_text(a)} | {a['welch_p']:.3f} "
             f"| {p_auc:.2f} | **{v.verdict}** |"
         )
     return lines
@@ -162,7 +162,7 @@ def recovery_table(found: list[Verdict], at: dict[int, dict[str, list[Run]]]) ->
             d = bootstrap_difference(a, b)
             cells += [
                 f"{a.mean():.3f}, {b.mean():.3f}",
-                f"{d['difference']:+.3f} ({d['ci_low']:+.3f}, {d['ci_high']:+.3f})",
+                f"{interval_text(d, 3)}",
             ]
         lines.append("| " + " | ".join(cells) + " |")
     return lines
