@@ -50,6 +50,11 @@ def wall_s(run: Run) -> float | None:
         result = json.loads((run.path / "result.json").read_text())
     except (OSError, json.JSONDecodeError):
         return None
+    return core_seconds(result)
+
+
+def core_seconds(result: dict) -> float | None:
+    """A cell's `result.json`: its share of its process's wall time (a pack's wall over its seeds)."""
     wall = result.get("wall_s")
     return None if wall is None else wall / max(int(result.get("pack", 1)), 1)
 
@@ -232,10 +237,11 @@ def coverage(study: Study, grid: Path, full: bool) -> tuple[int, int, float, lis
     planned = jobs(study, grid, full)
     walls, codes = [], set()
     for job in planned:
-        with contextlib.suppress(OSError, json.JSONDecodeError, KeyError):
+        with contextlib.suppress(OSError, json.JSONDecodeError):
             result = json.loads((job.run_dir / "result.json").read_text())
-            walls.append(result["wall_s"] / max(int(result.get("pack", 1)), 1))  # a pack's share
-            codes.add(result.get("code", "not recorded"))
+            if (share := core_seconds(result)) is not None:
+                walls.append(share)
+                codes.add(result.get("code", "not recorded"))
     return len(walls), len(planned), float(sum(walls)), sorted(codes)
 
 
