@@ -52,6 +52,15 @@ def _final_returns(run_dir: Path) -> list[float]:
     return out
 
 
+def _learner_precision(run_dir: Path) -> str:
+    """What the learner computed in, as its heartbeats say ("auto" resolves per run)."""
+    first = sorted(run_dir.glob("seed-*"))[:1] or [run_dir]
+    for line in (first[0] / "metrics.jsonl").read_text().splitlines():
+        if (bf16 := json.loads(line).get("learner/precision_bf16")) is not None:
+            return "bf16" if bf16 else "fp32"
+    return "unknown"
+
+
 def measure(
     base_args: list[str],
     sizes: tuple[int, ...],
@@ -61,12 +70,13 @@ def measure(
 ) -> dict:
     """`base_args`: the `zenpref run` arguments of the cell (preset, method, overrides)."""
     common = [*base_args, "--serial", "--set", "threads=1"]
-    rows, singles = [], []
+    rows, singles, single_precision = [], [], set()
     with tempfile.TemporaryDirectory(prefix="zenpref-pack-bench-") as tmp:
 
         def single(tag: str) -> float:
             run_dir = Path(tmp) / f"single-{tag}"
             wall = _run(["run", *common, "--seed", str(first_seed), "--run-dir", str(run_dir)], core)
+            single_precision.add(_learner_precision(run_dir))
             say(f"one seed alone ({tag}): {wall:.1f} s")
             return wall
 
@@ -75,7 +85,10 @@ def measure(
             seeds = ",".join(str(first_seed + i) for i in range(n))
             run_dir = Path(tmp) / f"pack-{n}"
             wall = _run(["run", *common, "--seeds", seeds, "--run-dir", str(run_dir)], core)
-            rows.append({"seeds": n, "wall_s": round(wall, 1), "final_returns": _final_returns(run_dir)})
+            rows.append({
+                "seeds": n, "wall_s": round(wall, 1), "final_returns": _final_returns(run_dir),
+                "learner_precision": _learner_precision(run_dir),
+            })  # fmt: skip
             say(f"pack of {n}: {wall:.1f} s")
         singles.append(single("after"))
     alone = statistics.mean(singles)
@@ -86,6 +99,7 @@ def measure(
         "machine": machine() | {"pinned_core": core},
         "args": common,
         "single_run_s": [round(s, 1) for s in singles],
+        "single_learner_precision": sorted(single_precision),
         "single_runs_per_core_hour": round(3600 / alone, 2),
         "packs": rows,
     }

@@ -12,6 +12,8 @@ networks' size, from measurements rather than a guessed threshold.
   AVX512-BF16, which nothing here was measured on — is measured on the spot: a ~1 s probe
   times an MLP of the role's shape in both precisions and takes the faster, and the answer is
   cached per CPU model and shape (`ProbeCache`), so a restarted role does not probe again.
+  A pack's stacked networks (`NetShape.members`) are a bigger product than any size measured
+  slower, so on a CPU with native bf16 they are probed too, as the stack they are.
 
 The measured sizes are those of docs/performance.md, taken on the AMX machine ("Figures
 against the targets"). Everything that reads the machine (CPU flags, the CPU's name, the
@@ -36,7 +38,7 @@ from pathlib import Path
 import torch
 
 from zenpref.common.config import CORE_PRECISIONS, PRECISIONS, CorePrecision
-from zenpref.common.nets import mlp
+from zenpref.common.nets import EnsembleMLP, mlp
 
 log = logging.getLogger("zenpref.precision")
 
@@ -57,15 +59,20 @@ PROBE_MAX_ROUNDS = 200
 class NetShape:
     """What a role's precision is chosen for: its main network's hidden width and depth, the
     rows of one pass, and whether the pass trains (forward and backward under bf16 autocast,
-    as the learner and the reward service do) or only infers (bf16 weights, as an actor acts)."""
+    as the learner and the reward service do) or only infers (bf16 weights, as an actor acts).
+    `members`: networks of this shape computed together, one batched product a layer (a pack's
+    seeds times the critic's two heads); 1 for a single network, as every measured size was."""
 
     width: int
     depth: int
     batch: int
     train: bool
+    members: int = 1
 
     def describe(self) -> str:
-        return f"{self.width}x{self.depth}, batch {self.batch}, {'training' if self.train else 'inference'}"
+        stacked = f", {self.members} stacked" if self.members > 1 else ""
+        kind = "training" if self.train else "inference"
+        return f"{self.width}x{self.depth}, batch {self.batch}{stacked}, {kind}"
 
 
 @dataclass(frozen=True)
@@ -143,6 +150,11 @@ def from_measurements(shape: NetShape, amx: bool) -> tuple[CorePrecision, str] |
     for point in MEASURED:
         if point.train != shape.train:
             continue
+        # A stack of networks is a bigger product than the single one measured slower in bf16,
+        # so that measurement settles nothing for it (on the study's cell bf16 overtakes fp32
+        # between 4 and 8 seeds stacked: docs/performance.md); the side measured faster holds.
+        if shape.members > 1 and point.faster == "fp32":
+            continue
         if point.faster == "fp32" and shape.width <= point.width and shape.batch <= point.batch:
             return "fp32", f"{size}: no larger than where bf16 was measured slower with AMX ({point.what})"
         if amx and point.faster == "bf16" and shape.width >= point.width and shape.batch >= point.batch:
@@ -206,9 +218,10 @@ def _probed(
 def probe_key(cpu: str, shape: NetShape, in_dim: int) -> str:
     """What a probe's answer depends on: the CPU, the shape, the threads the role computes with
     (more threads cut each product smaller) and torch (its kernels)."""
+    stacked = f"|m{shape.members}" if shape.members > 1 else ""  # a single network's keys as before
     return (
         f"{cpu}|{'train' if shape.train else 'infer'}|in{in_dim}|w{shape.width}|d{shape.depth}"
-        f"|b{shape.batch}|threads{torch.get_num_threads()}|torch{torch.__version__}"
+        f"|b{shape.batch}{stacked}|threads{torch.get_num_threads()}|torch{torch.__version__}"
     )
 
 
@@ -249,9 +262,13 @@ def _timed(passes: tuple[Callable[[], None], ...], budget_s: float) -> list[list
 
 
 def _passes(shape: NetShape, in_dim: int) -> tuple[Callable[[], None], Callable[[], None]]:
-    """One fp32 and one bf16 pass as the role computes them."""
-    net = mlp(in_dim, shape.width, shape.depth, 1)
-    x = torch.randn(shape.batch, in_dim)
+    """One fp32 and one bf16 pass as the role computes them: a stack as one `EnsembleMLP`."""
+    if shape.members > 1:
+        net: torch.nn.Module = EnsembleMLP(shape.members, in_dim, shape.width, shape.depth, 1, batched=True)
+        x = torch.randn(shape.members, shape.batch, in_dim)
+    else:
+        net = mlp(in_dim, shape.width, shape.depth, 1)
+        x = torch.randn(shape.batch, in_dim)
     if not shape.train:  # an actor converts its policy's weights and inputs to bf16
         net.requires_grad_(False)
         half, x_half = copy.deepcopy(net).to(torch.bfloat16), x.to(torch.bfloat16)

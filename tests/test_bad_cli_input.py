@@ -55,6 +55,8 @@ def bad_files(tmp: Path) -> dict[str, Path]:
         ["run", "--http", "no-port"],
         ["oracle", "--backend", "human", "--config", "SCRIPTED"],
         ["oracle", "--backend", "crowd", "--config", "SCRIPTED"],
+        ["bench", "pack", "--precision", "fp16"],
+        ["bench", "sac-stack", "--precisions", "fp32,fp16"],
     ],
 )
 def test_a_bad_cli_value_is_one_clear_error(args, tmp_path):

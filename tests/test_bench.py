@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from tests.helpers import SHORT_RUN
-from zenpref.bench import actor, clips, default_job, learner, profile, reward, transport
+from zenpref.bench import actor, clips, default_job, learner, profile, reward, sac_stack, transport
 from zenpref.common.policy import SquashedGaussianActor
 from zenpref.common.presets import resolve
 from zenpref.common.weights import module_arrays
@@ -25,6 +25,15 @@ def test_learner_bench_measures_ours_and_stable_baselines3():
     # The ratio is reported to 2 decimals: a small ratio (bf16 set-up at these sizes) is off by up
     # to 0.005 from the unrounded one, far more than 2 % of it.
     assert out["speedup_vs_peer"] == pytest.approx(ratio, rel=0.02, abs=0.006)
+
+
+def test_sac_stack_bench_times_each_size_in_each_precision():
+    out = sac_stack.measure((1, 2), ("fp32", "bf16"), seconds=0.01, repeats=1, hidden=8, batch=8)
+    rows = out["rows"]
+    assert [(r["seeds"], r["precision"]) for r in rows] == [(n, p) for n in (1, 2) for p in ("fp32", "bf16")]
+    for r in rows:
+        assert r["ms_per_update"] > 0
+        assert r["ms_per_seed"] == pytest.approx(r["ms_per_update"] / r["seeds"], abs=1e-3)
 
 
 def test_profile_bench_splits_an_update_into_operators_and_the_rest():

@@ -85,6 +85,39 @@ def test_avx512_bf16_without_amx_keeps_the_fp32_side_and_probes_the_rest(tmp_pat
     assert choose(AVX512_BF16, QUADRUPED_SAC, tmp_path, probe)[0] == "fp32" and probe.calls == 1
 
 
+def test_a_packs_stacked_critics_are_probed_as_the_stack_they_are(tmp_path):
+    """Smoke sizes alone are fp32 by the measurement; the same networks stacked for a pack of 8
+    (16 members) are a bigger product, so the probe decides, and its answer is the stack's own."""
+    stacked = NetShape(64, 2, 128, train=True, members=16)
+    assert choose(AVX512_BF16, SMOKE_SAC, tmp_path, in_dim=never)[0] == "fp32"
+    probe = FakeProbe(2e-3, 1e-3)
+    choice, reason = choose(AVX512_BF16, stacked, tmp_path, probe)
+    assert (choice, probe.calls) == ("bf16", 1) and "16 stacked" in reason
+    key = next(iter(json.loads((tmp_path / "probe.json").read_text())["probes"]))
+    assert "|b128|m16|" in key
+    assert choose(AVX512_BF16, SMOKE_SAC, tmp_path, in_dim=never)[0] == "fp32", "the single one unchanged"
+    assert choose(NO_BF16, stacked, tmp_path, in_dim=never)[0] == "fp32"  # no native bf16: never
+    assert choose(AMX, NetShape(1024, 2, 1024, train=True, members=16), tmp_path, in_dim=never)[0] == "bf16"
+
+
+def test_the_learner_of_a_pack_asks_for_its_stacks_size(monkeypatch):
+    from zenpref.common.envs import EnvSpec
+    from zenpref.common.presets import resolve
+    from zenpref.learner import build
+
+    asked: list[NetShape] = []
+
+    def record(role, requested, device, shape, in_dim):
+        asked.append(shape)
+        return "fp32"
+
+    monkeypatch.setattr(build, "resolve_for_role", record)
+    cfg, spec = resolve("smoke", "pebble"), EnvSpec("dmc:cartpole-swingup", 5, 1, 1000, False)
+    build.learner_precision(cfg, spec)
+    build.learner_precision(cfg, spec, seeds=8)
+    assert [s.members for s in asked] == [1, 16] and asked[0].width == asked[1].width == 64
+
+
 def test_cuda_is_bf16_where_the_gpu_has_it(tmp_path):
     for device in ("cuda", "cuda:1"):
         choice, reason = resolve_precision(
@@ -157,11 +190,11 @@ def test_the_flags_are_read_from_cpuinfo(tmp_path, monkeypatch):
     assert precision.read_cpu_flags() == frozenset()
 
 
-@pytest.mark.parametrize("train", [True, False])
-def test_the_real_probe_times_both_precisions_and_leaves_the_seeded_state_alone(train):
+@pytest.mark.parametrize(("train", "members"), [(True, 1), (False, 1), (True, 4)])
+def test_the_real_probe_times_both_precisions_and_leaves_the_seeded_state_alone(train, members):
     torch.manual_seed(7)
     state = torch.get_rng_state()
-    timing = precision.probe_speed(NetShape(8, 2, 4, train=train), in_dim=3, budget_s=0.01)
+    timing = precision.probe_speed(NetShape(8, 2, 4, train=train, members=members), in_dim=3, budget_s=0.01)
     assert timing.fp32_s > 0 and timing.bf16_s > 0 and timing.faster in ("fp32", "bf16")
     assert torch.equal(torch.get_rng_state(), state)
 

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import typer
 
+from zenpref.common.config import PRECISIONS
 from zenpref.common.presets import PRESETS
 from zenpref.runtime.study.sweep import BPREF_SEEDS
 
@@ -301,28 +302,60 @@ def pack(
     sizes: str = typer.Option("1,2,4,8,16", help="Pack sizes N (comma-separated)."),
     steps: int = typer.Option(None, help="Env steps a run (default: the cell's 40 000)."),
     core: int = typer.Option(0, help="The core every run is pinned to (-1: not pinned)."),
+    precision: str = typer.Option(
+        "cell", help="cell: the study's fp32; or auto, fp32, bf16 for the learner, reward service and actor."
+    ),
     out: Path = typer.Option(None, help="Also write the result as JSON here."),
     json_out: bool = JsonOpt,
 ) -> None:
     """Runs per core-hour of the CPU study's cell as packs of N seeds (`run --serial --seeds`)
     against N separate serial runs, whole processes pinned to one core, start-up included."""
     from zenpref.bench.pack import measure
-    from zenpref.runtime.study.study import CARTPOLE, budget_overrides
 
-    args = ["--preset", CARTPOLE.preset, "--method", method]
-    for override in budget_overrides(CARTPOLE, labels):
-        args += ["--set", override]
-    if steps is not None:
-        args += ["--steps", str(steps)]
+    if precision not in ("cell", *PRECISIONS):
+        choices = ", ".join(("cell", *PRECISIONS))
+        raise typer.BadParameter(f"{precision!r} is not one of {choices}", param_hint="--precision")
+    args = _cell_args(method, labels, steps)
+    if precision != "cell":  # after the cell's fp32, so this one holds
+        for role in ("learner", "reward", "actor"):
+            args += ["--set", f"{role}.precision={precision}"]
     result = measure(
         args, tuple(int(n) for n in sizes.split(",")), core=None if core < 0 else core, say=typer.echo
     )
+    result["precision"] = precision
     if out is not None:
         out.write_text(json.dumps(result, indent=2) + "\n")
     if json_out:
         typer.echo(json.dumps(result, indent=2))
         return
     print_rows(result["packs"], False)
+
+
+@bench_app.command("sac-stack")
+def sac_stack(
+    sizes: str = typer.Option("1,2,4,8,16", help="Seeds stacked N (comma-separated)."),
+    precisions: str = typer.Option("fp32,bf16", help="Precisions to time at each N (comma-separated)."),
+    seconds: float = typer.Option(3.0, min=0.01, help="Timed seconds of each measurement."),
+    out: Path = typer.Option(None, help="Also write the result as JSON here."),
+    json_out: bool = JsonOpt,
+) -> None:
+    """The stacked SAC update alone at the study cell's sizes: ms per call and per seed at N seeds,
+    fp32 against bf16 (what `precision=auto` probes for a pack), one thread."""
+    from zenpref.bench.sac_stack import measure
+    from zenpref.common.config import CORE_PRECISIONS
+
+    chosen = tuple(p.strip() for p in precisions.split(","))
+    if bad := [p for p in chosen if p not in CORE_PRECISIONS]:
+        raise typer.BadParameter(
+            f"{bad[0]!r} is not one of {', '.join(CORE_PRECISIONS)}", param_hint="--precisions"
+        )
+    result = measure(tuple(int(n) for n in sizes.split(",")), chosen, seconds)  # type: ignore[arg-type]
+    if out is not None:
+        out.write_text(json.dumps(result, indent=2) + "\n")
+    if json_out:
+        typer.echo(json.dumps(result, indent=2))
+        return
+    print_rows(result["rows"], False)
 
 
 @bench_app.command("pack-equivalence")
