@@ -4,6 +4,9 @@ on metrics recorded from a real tiny grid (tests/data/grid)."""
 import json
 from dataclasses import replace
 
+import numpy as np
+import pytest
+
 from tests.test_results import GRID, clone_with_returns
 from zenpref.common.presets import resolve
 from zenpref.runtime.study import study_extended_page
@@ -63,3 +66,19 @@ def test_the_page_judges_rime_against_pebble_per_teacher_and_falls_back_on_the_s
     assert "(n=3)" in rational  # the study's pebble on this grid's 3 seeds only
     noisy = [line for line in text.splitlines() if line.startswith("| mistake, ε = 0.3 | -876.7")]
     assert any("| -296.7 (" in line for line in noisy)  # pebble at ε = 0.3 against the rational teacher's
+    # ...and seed by seed: each seed at ε = 0.3 against itself with the rational teacher.
+    paired = next(line for line in text.splitlines() if line.startswith("| mistake, ε = 0.3 | 3 | -296.7 ("))
+    assert "| 34512: -880.0 against -520.0 |" in paired  # the largest of the three gaps
+    assert paired.split(" | ").count("—") == 2  # the study's rows here carry no mean return or Spearman
+
+
+def test_a_paired_difference_resamples_pairs_and_keeps_a_shared_luck_out():
+    from zenpref.runtime.study.analysis import bootstrap_difference, paired_difference
+
+    luck = np.array([0.0, 300.0, -200.0, 100.0, 50.0])  # each seed's own, in both of its runs
+    a, b = luck + 10.0 + np.array([1.0, -1.0, 2.0, -2.0, 0.0]), luck
+    paired, unpaired = paired_difference(a, b), bootstrap_difference(a, b)
+    assert paired["difference"] == pytest.approx(10.0) == unpaired["difference"]
+    assert 0 < paired["ci_low"] < 10 < paired["ci_high"] < 20, paired  # holds, paired...
+    assert unpaired["ci_low"] < 0 < unpaired["ci_high"]  # ...and is lost in the luck unpaired
+    assert paired["paired_p"] < 0.01

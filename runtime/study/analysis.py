@@ -119,6 +119,22 @@ def bootstrap_difference(a: np.ndarray, b: np.ndarray, draws: int = 10_000, seed
     }
 
 
+def paired_difference(a: np.ndarray, b: np.ndarray, draws: int = 10_000, seed: int = 0) -> dict:
+    """mean(a - b) over pairs (the same seed under two conditions), its 95 % bootstrap interval
+    (pairs resampled together) and the paired t-test's p: tighter than `bootstrap_difference`
+    where a seed's luck is shared by both of its runs."""
+    diffs = np.asarray(a, float) - np.asarray(b, float)
+    rng = np.random.default_rng(seed)
+    means = rng.choice(diffs, (draws, len(diffs))).mean(1)
+    paired = stats.ttest_rel(a, b) if len(diffs) > 1 and diffs.std() > 0 else None
+    return {
+        "difference": float(diffs.mean()),
+        "ci_low": float(np.percentile(means, 2.5)),
+        "ci_high": float(np.percentile(means, 97.5)),
+        "paired_p": float(paired.pvalue) if paired is not None else float("nan"),
+    }
+
+
 def interval_text(d: dict, digits: int = 1) -> str:
     """A `bootstrap_difference` as the pages print it: `+12.3 (-4.5, +29.0)`."""
     return f"{d['difference']:+.{digits}f} ({d['ci_low']:+.{digits}f}, {d['ci_high']:+.{digits}f})"

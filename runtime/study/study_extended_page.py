@@ -14,7 +14,7 @@ import numpy as np  # noqa: E402
 
 from zenpref.bench.common import machine  # noqa: E402
 from zenpref.common.metrics import read_metrics  # noqa: E402
-from zenpref.runtime.study.analysis import bootstrap_difference, interval_text, load_run  # noqa: E402
+from zenpref.runtime.study.analysis import bootstrap_difference, interval_text, load_run, paired_difference  # noqa: E402
 from zenpref.runtime.study.study import CARTPOLE  # noqa: E402
 from zenpref.runtime.study.study_extended import CLEAN, LABELS, MISTAKES, ExtendedStudy, jobs, teacher_of  # noqa: E402
 from zenpref.runtime.study.study_page import record, wall_s  # noqa: E402
@@ -137,6 +137,47 @@ def teacher_table(found: Records, reference: dict[str, list[dict]], method: str 
     return lines
 
 
+PAIRED_KEYS = (("final_return", "final return", 1), ("mean_return", "mean return over training", 1),
+               ("spearman", "Spearman", 2))  # fmt: skip
+
+
+def paired_lines(found: Records, reference: dict[str, list[dict]], method: str = "pebble") -> list[str]:
+    """The teacher table's question on the seeds run under both teachers, each seed against
+    itself: a seed's luck (its environments, its first policy) is then shared by both of its
+    runs. Answers the earlier grid's oddity (pebble at ε = 0.3 above the rational teacher):
+    noise shows as a final-return gap whose interval spans 0, carried by a seed or two, beside a
+    mean return over training that does not move while the recovery of the true reward drops."""
+    clean = {r["seed"]: r for r in found.get(CLEAN.name, {}).get(method) or reference.get(method, [])}
+    lines = [
+        "| teacher | seeds | "
+        + " | ".join(f"{name} − rational, paired (95 % CI)" for _k, name, _d in PAIRED_KEYS)
+        + " | paired p (final) | the seed that moves the final most |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for teacher in MISTAKES:
+        noisy = {r["seed"]: r for r in found.get(teacher.name, {}).get(method, [])}
+        seeds = sorted(set(noisy) & set(clean))
+        if len(seeds) < 2:
+            continue
+        cells, final = [str(len(seeds))], None
+        for key, _name, digits in PAIRED_KEYS:
+            both = [s for s in seeds if noisy[s].get(key) is not None and clean[s].get(key) is not None]
+            if len(both) < 2:
+                cells.append("—")
+                continue
+            d = paired_difference(
+                np.array([noisy[s][key] for s in both]), np.array([clean[s][key] for s in both])
+            )
+            cells.append(interval_text(d, digits))
+            final = d if key == "final_return" else final
+        gaps = {s: noisy[s]["final_return"] - clean[s]["final_return"] for s in seeds}
+        top = max(gaps, key=lambda s: abs(gaps[s]))
+        cells.append(f"{final['paired_p']:.2f}" if final else "—")
+        cells.append(f"{top}: {noisy[top]['final_return']:.1f} against {clean[top]['final_return']:.1f}")
+        lines.append(f"| {teacher.label} | " + " | ".join(cells) + " |")
+    return lines if len(lines) > 2 else []
+
+
 def clean_table(found: Records, reference: dict[str, list[dict]]) -> list[str]:
     groups = found.get(CLEAN.name, {})
     pebble = groups.get("pebble") or reference.get("pebble", [])
@@ -252,6 +293,20 @@ def write(study: ExtendedStudy, grid: Path, command: str, out: Path, parallel: i
         "",
         *teacher_table(found, reference),
         "",
+        *(
+            [
+                "The same question seed by seed (each seed under a mistake teacher against itself "
+                "under the rational one), which the earlier grid's oddity needs: there pebble at "
+                "ε = 0.3 scored above the rational teacher. A gap in final return whose interval "
+                "spans 0 and that one seed carries, beside an unmoved mean return over training and "
+                "a falling Spearman, is noise, not a task that rewards a noisier reward.",
+                "",
+                *paired,
+                "",
+            ]
+            if (paired := paired_lines(found, reference))
+            else []
+        ),
         "## RUNE, QPA and RIME with the study's rational teacher",
         "",
         "Rows beside pebble (run again here when those cells have finished, else the study's own runs) "
