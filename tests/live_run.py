@@ -54,6 +54,11 @@ def progress(port: int) -> dict | None:
     return http_json(f"http://127.0.0.1:{port}/api/progress")
 
 
+def _as_a_background_job() -> None:
+    """SIGINT ignored, as a shell script's `zenpref run ... &` starts: `stop` must work all the same."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 class LiveRun:
     """`zenpref run ARGS` in its own process group, its output in `log_path`."""
 
@@ -61,8 +66,9 @@ class LiveRun:
         self.log_path = log_path
         self._log = open(log_path, "w")  # noqa: SIM115 - closed in stop()
         self.proc = subprocess.Popen(
-            [ZENPREF, "run", *args], stdout=self._log, stderr=subprocess.STDOUT, start_new_session=True
-        )
+            [ZENPREF, "run", *args], stdout=self._log, stderr=subprocess.STDOUT, start_new_session=True,
+            preexec_fn=_as_a_background_job,
+        )  # fmt: skip
 
     def stop(self, timeout: float = 60) -> int:
         """Ctrl-C (the launcher stops its roles), SIGKILL of the group if that takes too long."""

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import signal
 import sys
 import time
 from collections.abc import Callable
@@ -294,6 +295,10 @@ cli_labels.register(app)
 
 
 def main() -> None:
+    # A background job of a non-interactive shell (`zenpref run ... &` in a script, under nohup,
+    # a CI runner's step) starts with SIGINT ignored, so Python raises no KeyboardInterrupt and
+    # `kill -INT` (or a test's stop) would not stop the run. Ctrl-C stops it wherever it started.
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         app()
     except KeyboardInterrupt:
