@@ -323,12 +323,7 @@ def pack(
         args, tuple(int(n) for n in sizes.split(",")), core=None if core < 0 else core, say=typer.echo
     )
     result["precision"] = precision
-    if out is not None:
-        out.write_text(json.dumps(result, indent=2) + "\n")
-    if json_out:
-        typer.echo(json.dumps(result, indent=2))
-        return
-    print_rows(result["packs"], False)
+    _report(result, "packs", out, json_out)
 
 
 @bench_app.command("sac-stack")
@@ -350,12 +345,7 @@ def sac_stack(
             f"{bad[0]!r} is not one of {', '.join(CORE_PRECISIONS)}", param_hint="--precisions"
         )
     result = measure(tuple(int(n) for n in sizes.split(",")), chosen, seconds)  # type: ignore[arg-type]
-    if out is not None:
-        out.write_text(json.dumps(result, indent=2) + "\n")
-    if json_out:
-        typer.echo(json.dumps(result, indent=2))
-        return
-    print_rows(result["rows"], False)
+    _report(result, "rows", out, json_out)
 
 
 @bench_app.command("pack-equivalence")
@@ -375,9 +365,22 @@ def pack_equivalence(
     pack_core, alone_core = (int(c) for c in cores.split(","))
     chosen = [int(s) for s in seeds.split(",")]
     result = equivalence(_cell_args(method, labels, None), chosen, (pack_core, alone_core), say=typer.echo)
+    _write_json(result, out)
+    typer.echo(json.dumps(result["packed_minus_alone"]))
+
+
+def _write_json(result: dict, out: Path | None) -> None:
     if out is not None:
         out.write_text(json.dumps(result, indent=2) + "\n")
-    typer.echo(json.dumps(result["packed_minus_alone"]))
+
+
+def _report(result: dict, rows_key: str, out: Path | None, json_out: bool) -> None:
+    """A bench's result: into `out` if asked, then printed whole as JSON or as its table of rows."""
+    _write_json(result, out)
+    if json_out:
+        typer.echo(json.dumps(result, indent=2))
+        return
+    print_rows(result[rows_key], False)
 
 
 def _cell_args(method: str, labels: int, steps: int | None) -> list[str]:
