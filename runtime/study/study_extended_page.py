@@ -116,11 +116,16 @@ def noisy_table(found: Records, reference: dict[str, list[dict]]) -> list[str]:
     return lines
 
 
+def rational_runs(found: Records, reference: dict[str, list[dict]], method: str) -> list[dict]:
+    """`method` with the rational teacher: this grid's runs, else the study's on the same seeds."""
+    return found.get(CLEAN.name, {}).get(method) or reference.get(method, [])
+
+
 def teacher_table(found: Records, reference: dict[str, list[dict]], method: str = "pebble") -> list[str]:
     """`method` under each mistake teacher against the rational one: does mislabelling cost it
     return, and does the reward it learns recover the true one less well? (The earlier grid had
     pebble at ε = 0.3 above pebble with the rational teacher.)"""
-    clean = found.get(CLEAN.name, {}).get(method) or reference.get(method, [])
+    clean = rational_runs(found, reference, method)
     lines = [
         f"| teacher | {method} final return | − rational (95 % CI) | Welch p | mean return over training "
         "| held-out accuracy | Spearman |",
@@ -147,7 +152,7 @@ def paired_lines(found: Records, reference: dict[str, list[dict]], method: str =
     runs. Answers the earlier grid's oddity (pebble at ε = 0.3 above the rational teacher):
     noise shows as a final-return gap whose interval spans 0, carried by a seed or two, beside a
     mean return over training that does not move while the recovery of the true reward drops."""
-    clean = {r["seed"]: r for r in found.get(CLEAN.name, {}).get(method) or reference.get(method, [])}
+    clean = {r["seed"]: r for r in rational_runs(found, reference, method)}
     lines = [
         "| teacher | seeds | "
         + " | ".join(f"{name} − rational, paired (95 % CI)" for _k, name, _d in PAIRED_KEYS)
