@@ -87,7 +87,9 @@ def _flat(tree: dict, prefix: str = "") -> dict[str, object]:
 
 def config_changes(job: Job) -> list[str]:
     """What the finished run in `job.run_dir` ran with that its cell would not run with today
-    (`field: then -> now`; empty if they agree). The run's name is per invocation, not config."""
+    (`field: then -> now`; empty if they agree). The run's name is per invocation, not config; a
+    field added since the run that would not have changed it is no change (common/config_history.py)."""
+    from zenpref.common.config_history import absent_is_same
     from zenpref.common.presets import resolve
 
     path = job.run_dir / "config.json"
@@ -96,7 +98,8 @@ def config_changes(job: Job) -> list[str]:
     cell = job.cell
     now = _flat(json.loads(resolve(cell.preset, cell.method, list(job.overrides), seed=cell.seed).to_json()))
     then = _flat(json.loads(path.read_text()))
-    keys = sorted((set(now) | set(then)) - {"name"})
+    inert = {k for k in set(now) - set(then) if absent_is_same(k, now)}  # added since, changing nothing
+    keys = sorted((set(now) | set(then)) - {"name"} - inert)
     absent = "(absent)"
     return [f"{k}: {then.get(k, absent)} -> {now.get(k, absent)}" for k in keys if then.get(k) != now.get(k)]
 
@@ -109,7 +112,10 @@ def finished_as_planned(job: Job, say: Callable[[str], None] = print) -> bool:
     changes = config_changes(job)
     if changes:
         more = f" (+{len(changes) - 3} more)" if len(changes) > 3 else ""
-        say(f"  rerun {job.run_dir.name}: it ran with another config: {'; '.join(changes[:3])}{more}")
+        say(
+            f"  rerun {job.run_dir.name}: it ran with another config: {'; '.join(changes[:3])}{more}"
+            f" (the finished run will be kept under {SUPERSEDED}/)"
+        )
     return not changes
 
 
@@ -239,6 +245,8 @@ def start_unit(unit: list[Job], how: Unit) -> subprocess.Popen:
     from zenpref.runtime.study import packing
 
     for job in unit:
+        if done(job.run_dir):  # finished under another config: kept, not part of this grid
+            set_aside(job.run_dir)
         shutil.rmtree(job.run_dir, ignore_errors=True)  # a half-done cell starts over
         job.run_dir.parent.mkdir(parents=True, exist_ok=True)
     if len(unit) == 1:
@@ -249,6 +257,26 @@ def start_unit(unit: list[Job], how: Unit) -> subprocess.Popen:
         cmd = packing.pack_command(unit, how.tag)
     log = log_path(unit).open("w")
     return subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
+
+
+SUPERSEDED = "superseded"
+
+
+def set_aside(run_dir: Path) -> Path:
+    """Move a finished run that its cell no longer matches to `superseded/<name>-<code>[-k]/`
+    beside it: a grid resumed after an upgrade reruns the cell, and the hours the old run took
+    stay on disk for whoever wants to compare them."""
+    try:
+        code = json.loads((run_dir / "result.json").read_text()).get("code", "unknown")
+    except (OSError, ValueError):
+        code = "unknown"
+    base = run_dir.parent / SUPERSEDED / f"{run_dir.name}-{code}"
+    target, k = base, 1
+    while target.exists():
+        target, k = base.with_name(f"{base.name}-{k}"), k + 1
+    target.parent.mkdir(parents=True, exist_ok=True)
+    run_dir.rename(target)
+    return target
 
 
 def file_unit(unit: list[Job], code: int) -> list[Job]:
