@@ -73,6 +73,15 @@ def eval_steps(schedule: ScheduleConfig) -> list[int]:
     return list(range(every, total + 1, every))
 
 
+def eval_episodes_at(schedule: ScheduleConfig, step_mark: int) -> int:
+    """Episodes of the evaluation at `step_mark`: the last one takes `final_eval_episodes` when
+    set (the run's final return), every other `eval_episodes`."""
+    steps = eval_steps(schedule)
+    if schedule.final_eval_episodes > 0 and steps and step_mark == steps[-1]:
+        return schedule.final_eval_episodes
+    return schedule.eval_episodes
+
+
 def video_due(schedule: ScheduleConfig, step_mark: int) -> bool:
     """Whether the evaluation at `step_mark` records a video: the first evaluation at or after each
     multiple of `video_every`, i.e. one passed a multiple since the evaluation before it. Unlike
@@ -153,7 +162,8 @@ class ActorDriver:
         if self._eval_due(flow):
             step_mark = self.pending_evals.pop(0)
             video = video_due(self.schedule, step_mark)
-            return Evaluate(step_mark, self.schedule.eval_episodes, flow.labels, flow.reward_version, video)
+            episodes = eval_episodes_at(self.schedule, step_mark)
+            return Evaluate(step_mark, episodes, flow.labels, flow.reward_version, video)
         if self._held_back(flow, policy_version):
             self._held_at = now
             return Wait(PACE_WAIT_S, until_input=True)

@@ -72,6 +72,10 @@ class ScheduleConfig:
     eval_every: int = 10_000
     """Evaluate the deterministic policy every this many env steps."""
     eval_episodes: int = 10
+    final_eval_episodes: int = 0
+    """Episodes of the last evaluation, whose mean is the run's final return (0: eval_episodes).
+    More than the others where episodes differ a lot by their start (Pendulum's hanging or
+    upright pole): the final return then measures the policy, not the draw of a few starts."""
     video_every: int = 0
     """Record the first episode of the first evaluation at or after every multiple of this many
     env steps as RUN_DIR/videos/eval-<env_steps>.mp4 and in TensorBoard (0: no videos)."""
@@ -557,6 +561,11 @@ def _range_problems(cfg: ExperimentConfig) -> list[str]:
     problems += [f"{k} must be positive, got {v}" for k, v in positive.items() if v <= 0]
     if cfg.schedule.seed_steps < 0 or cfg.schedule.unsup_steps < 0:
         problems.append("schedule.seed_steps and schedule.unsup_steps must be >= 0")
+    if cfg.schedule.final_eval_episodes < 0:
+        problems.append(
+            "schedule.final_eval_episodes must be >= 0 (0: eval_episodes), "
+            f"got {cfg.schedule.final_eval_episodes}"
+        )
     if cfg.schedule.video_every < 0:
         problems.append(f"schedule.video_every must be >= 0 (0: no videos), got {cfg.schedule.video_every}")
     if not cfg.reward.ad_max_gap > 0:

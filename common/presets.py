@@ -207,6 +207,12 @@ PRESETS: dict[str, dict[str, Any]] = {
         },
     },
 }
+# What `zenpref run` runs with no arguments (runtime/cli/app.py): the smoke preset, its last
+# evaluation 50 episodes long. A good Pendulum policy scores −1 to −400 an episode by where the
+# pole starts, so smoke's 5-episode mean is a draw of starts as much as a measure: the default
+# seed's run ended at −213.5 where 50 episodes of the same policy give −171.5 (docs/performance.md,
+# "The default job"). The extra 45 episodes cost about a second.
+PRESETS["quickstart"] = merge(PRESETS["smoke"], {"base": {"schedule": {"final_eval_episodes": 50}}})
 
 
 def resolve(

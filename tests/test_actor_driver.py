@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import pytest
@@ -17,6 +18,7 @@ from zenpref.actors.driver import (
     Step,
     Stop,
     Wait,
+    eval_episodes_at,
     eval_steps,
 )
 from zenpref.common.config import ActorConfig, ScheduleConfig
@@ -124,6 +126,17 @@ def test_the_evaluator_evaluates_at_each_eval_step_once():
     d.evaluated(3000)
     assert d.evals_done == [1000, 2000, 3000] and d.pending_evals == []
     assert d.tick(0.6, None, 0) == HELD  # done: nothing left but to wait for the stop
+
+
+def test_the_last_evaluation_takes_final_eval_episodes_when_set():
+    longer = dataclasses.replace(SCHEDULE, final_eval_episodes=7)
+    assert [eval_episodes_at(longer, s) for s in eval_steps(longer)] == [2, 2, 7]
+    assert [eval_episodes_at(SCHEDULE, s) for s in eval_steps(SCHEDULE)] == [2, 2, 2]  # 0: as every other
+    d = ActorDriver(ME, longer, ActorConfig(), True, 0.0)
+    for mark in (1000, 2000):
+        assert d.tick(mark / 1e4, flow(received=mark), 0) == Evaluate(mark, 2, 0, 0)
+        d.evaluated(mark)
+    assert d.tick(0.5, flow(received=3000, done=True), 0) == Evaluate(3000, 7, 0, 0)
 
 
 def test_only_the_evaluator_evaluates():

@@ -157,3 +157,13 @@ def test_precision_is_auto_unless_set_and_an_explicit_one_is_kept():
     cfg = resolve("smoke", "ours", sets)
     assert (cfg.learner.precision, cfg.reward.precision, cfg.actor.precision) == ("bf16", "fp32", "auto")
     assert ExperimentConfig.from_json(cfg.to_json()) == cfg
+
+
+def test_the_default_job_is_the_smoke_preset_with_a_longer_final_evaluation():
+    from zenpref.runtime.cli.app import DEFAULT_PRESET
+
+    default, smoke = resolve(DEFAULT_PRESET, "ours"), resolve("smoke", "ours")
+    assert default.schedule.final_eval_episodes == 50 and smoke.schedule.final_eval_episodes == 0
+    assert dataclasses.replace(default, preset="smoke", schedule=smoke.schedule) == smoke
+    with pytest.raises(ConfigError, match="final_eval_episodes must be >= 0"):
+        resolve("smoke", "ours", ["schedule.final_eval_episodes=-1"])

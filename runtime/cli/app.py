@@ -39,7 +39,7 @@ app = typer.Typer(
     help="zenpref: preference-based RL (PEBBLE + unlabeled-data losses) over Eclipse Zenoh.",
 )
 # What `zenpref run` runs with no arguments: the method learning on Pendulum in minutes.
-DEFAULT_PRESET = "smoke"  # about a minute on two cores (docs/performance.md, "The default job")
+DEFAULT_PRESET = "quickstart"  # about a minute on two cores (docs/performance.md, "The default job")
 PRESET_HELP = f"Preset: {', '.join(PRESETS)}."
 METHOD_HELP = f"Method: {', '.join(METHODS)}."
 # `zenpref run`'s longer options, named here so that its signature reads as a list.
