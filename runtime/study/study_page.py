@@ -35,8 +35,9 @@ Grouped = dict[int, dict[str, list[Run]]]  # labels -> method -> runs
 FIELD_METHODS = (
     "## The field's methods on the same task\n\n"
     "RIME against PEBBLE with a mislabelling teacher (ε = 0.1, 0.3), and RUNE, QPA and RIME at 40 "
-    "labels: `cpu-extended.md`, made by `zenpref reproduce cpu --extended` (until its rerun on this "
-    "cell has runs, the 5-seed grid on the old cell: [cpu-extended-v1.md](cpu-extended-v1.md))."
+    "labels, on this cell's first 10 seeds: [cpu-extended.md](cpu-extended.md), made by "
+    "`zenpref reproduce cpu --extended` (the 5-seed grid on the old cell: "
+    "[cpu-extended-v1.md](cpu-extended-v1.md))."
 )
 
 
