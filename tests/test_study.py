@@ -216,3 +216,8 @@ def test_the_second_tasks_pilot_runs_sac_gt_and_pebble_alone_and_its_cells_are_t
     with pytest.raises(ValueError, match="candidates"):
         second_task("humanoid-run")
     assert second_study("walker-walk").json_name == "cpu-study-2.json"
+    # A later candidate's page names the ones before it, which must have failed their pilots.
+    assert "failed their pilots" not in second_study("walker-walk").why
+    assert "[walker-walk](pilot-walker-walk.md), [cheetah-run](pilot-cheetah-run.md)." in (
+        second_study("reacher-hard").why
+    )

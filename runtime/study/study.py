@@ -169,6 +169,16 @@ sac-gt, pebble and ours on 10 seeds (B-Pref's), pebble and ours at 40 and 80 lab
 packs of 10, two at a time; sac-gt's runs serve both budgets."""
 
 
+def earlier_candidates(name: str) -> str:
+    """The candidates before `name` in the rule's order: this grid runs only if each failed its
+    pilot, whose page says how."""
+    before = SECOND_CANDIDATES[: SECOND_CANDIDATES.index(name)]
+    if not before:
+        return ""
+    pages = ", ".join(f"[{task}](pilot-{task}.md)" for task in before)
+    return f" Candidates before it, which failed their pilots: {pages}."
+
+
 def second_study(name: str) -> Study:
     """The second task's grid: the pilot's cells are its sac-gt and pebble cells on 5 seeds."""
     return Study(
@@ -179,7 +189,7 @@ def second_study(name: str) -> Study:
         sanity_methods=(),
         seeds=10,
         pack=10,
-        why=SECOND_WHY.replace("TASK", name),
+        why=SECOND_WHY.replace("TASK", name) + earlier_candidates(name),
         sizing=SECOND_SIZING,
         json_name="cpu-study-2.json",
     )
