@@ -144,6 +144,11 @@ CPU_STUDY = Study(
 # The cell is the study's (smoke sizes, B-Pref's PEBBLE budget, 10 equal rounds at steps
 # 1 000 ... 10 000) at 30 000 env steps, so that the task's whole grid (sac-gt, pebble and ours
 # on 10 seeds, pebble and ours at 2 budgets: 50 runs) fits the hour of two cores it may take.
+# Amended 2026-12-20, after walker-walk and cheetah-run failed their 5-seed pilots and before
+# reacher-hard's had finished, still before any run of ours on any candidate: 5 seeds cannot tell
+# a gap of ~90 from 0 where pebble's seed-to-seed spread is ~130 (walker-walk at 80 labels). If
+# reacher-hard fails too, the pilots take seeds 6-10 as well (runs the grid's sac-gt and pebble
+# cells make anyway) and the same rule, in the same order, is applied again at 10 seeds.
 SECOND_STEPS = 30_000
 SECOND_BUDGETS = (40, 80)
 SECOND_CANDIDATES = ("walker-walk", "cheetah-run", "reacher-hard")
