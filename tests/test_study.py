@@ -216,6 +216,12 @@ def test_the_second_tasks_pilot_runs_sac_gt_and_pebble_alone_and_its_cells_are_t
     with pytest.raises(ValueError, match="candidates"):
         second_task("humanoid-run")
     assert second_study("walker-walk").json_name == "cpu-study-2.json"
+    # Taken on to 10 seeds (the amended rule): the 5-seed pilot's runs are its first, on a page of its own.
+    longer = pilot_study("walker-walk", 10)
+    assert longer.json_name == "pilot-walker-walk-10seeds.json" and longer.pack == 5
+    longer_jobs = jobs(longer, tmp_path, False)
+    assert {j.run_dir for j in pilot} < {j.run_dir for j in longer_jobs} <= {j.run_dir for j in whole}
+    assert {j.cell.seed for j in longer_jobs} == set(SEEDS[:10])
     # A later candidate's page names the ones before it, which must have failed their pilots.
     assert "failed their pilots" not in second_study("walker-walk").why
     assert "[walker-walk](pilot-walker-walk.md), [cheetah-run](pilot-cheetah-run.md)." in (

@@ -159,7 +159,10 @@ def reproduce_cpu(
         "cpu-study-2.json beside cpu.md; grid runs/cpu-TASK.",
     ),
     pilot: bool = typer.Option(
-        False, "--pilot", help="With --task: only its pilot (sac-gt and pebble) -> pilot-TASK.md."
+        False,
+        "--pilot",
+        help="With --task: only its pilot (sac-gt and pebble, 5 seeds) -> pilot-TASK.md; with --seeds N "
+        "another count -> pilot-TASK-Nseeds.md.",
     ),
     slurm: bool = SlurmOpt,
     slurm_args: str = SlurmArgsOpt,
@@ -175,7 +178,7 @@ def reproduce_cpu(
         from zenpref.runtime.study.reproduce import cpu_second
 
         root = grid.parent if grid != Path("runs/cpu-study") else Path("runs")
-        written = cpu_second(task, pilot, out.parent, root, parallel, typer.echo, not page_only, array)
+        written = cpu_second(task, pilot, out.parent, root, parallel, typer.echo, not page_only, array, seeds)
         typer.echo(f"wrote {written}")
         return
     if extended:

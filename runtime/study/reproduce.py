@@ -79,14 +79,20 @@ def cpu_second(
     say: Callable[[str], None] = print,
     run: bool = True,
     slurm: SlurmArray | None = None,
+    seeds: int | None = None,
 ) -> Path:
     """The second task (runtime/study/study.py, `second_study`): its pilot (sac-gt and pebble
-    alone) -> results/pilot-TASK.md, or its whole grid -> results/cpu-2.md and cpu-study-2.json.
-    Both use one grid directory, so the pilot's runs are the grid's first cells."""
-    from zenpref.runtime.study.study import pilot_study, second_study
+    alone) -> results/pilot-TASK.md (`seeds`, default 5; another count -> pilot-TASK-Nseeds.md),
+    or its whole grid -> results/cpu-2.md and cpu-study-2.json. Both use one grid directory, so
+    the pilot's runs are the grid's first cells."""
+    from zenpref.runtime.study.study import PILOT_SEEDS, pilot_name, pilot_study, second_study
 
-    study = pilot_study(task) if pilot else second_study(task)
-    out = results / (f"pilot-{task}.md" if pilot else "cpu-2.md")
+    if pilot:
+        study = pilot_study(task, seeds or PILOT_SEEDS)
+        out = results / f"{pilot_name(task, study.seeds)}.md"
+    else:
+        study = second_study(task) if seeds is None else replace(second_study(task), seeds=seeds)
+        out = results / "cpu-2.md"
     return run_and_write(study, out, grid_root / f"cpu-{task}", parallel, False, say, run, slurm)
 
 

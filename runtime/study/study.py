@@ -200,10 +200,24 @@ def second_study(name: str) -> Study:
     )
 
 
-def pilot_study(name: str) -> Study:
-    """The pilot: sac-gt and pebble alone, B-Pref's first 5 seeds, both budgets."""
+PILOT_SEEDS = 5
+
+
+def pilot_name(task: str, seeds: int = PILOT_SEEDS) -> str:
+    """The pilot's page and JSON stem: `pilot-TASK`, or `pilot-TASK-10seeds` for a pilot taken on
+    to more seeds (the amended rule), so the 5-seed pilot's page stays as it was."""
+    return f"pilot-{task}" if seeds == PILOT_SEEDS else f"pilot-{task}-{seeds}seeds"
+
+
+def pilot_study(name: str, seeds: int = PILOT_SEEDS) -> Study:
+    """The pilot: sac-gt and pebble alone, B-Pref's first `seeds` seeds (5), both budgets; packs of
+    5, so a pilot taken on to 10 seeds keeps its first 5 runs and packs the next 5."""
     return replace(
-        second_study(name), core_methods=("pebble",), seeds=5, pack=5, json_name=f"pilot-{name}.json"
+        second_study(name),
+        core_methods=("pebble",),
+        seeds=seeds,
+        pack=PILOT_SEEDS,
+        json_name=f"{pilot_name(name, seeds)}.json",
     )
 
 
