@@ -178,7 +178,9 @@ def reproduce_cpu(
         from zenpref.runtime.study.reproduce import cpu_second
 
         root = grid.parent if grid != Path("runs/cpu-study") else Path("runs")
-        written = cpu_second(task, pilot, out.parent, root, parallel, typer.echo, not page_only, array, seeds)
+        written = cpu_second(
+            task, pilot, out.parent, root, parallel, typer.echo, not page_only, array, seeds, pack
+        )
         typer.echo(f"wrote {written}")
         return
     if extended:

@@ -80,6 +80,7 @@ def cpu_second(
     run: bool = True,
     slurm: SlurmArray | None = None,
     seeds: int | None = None,
+    pack: int | None = None,
 ) -> Path:
     """The second task (runtime/study/study.py, `second_study`): its pilot (sac-gt and pebble
     alone) -> results/pilot-TASK.md (`seeds`, default 5; another count -> pilot-TASK-Nseeds.md),
@@ -93,6 +94,8 @@ def cpu_second(
     else:
         study = second_study(task) if seeds is None else replace(second_study(task), seeds=seeds)
         out = results / "cpu-2.md"
+    if pack is not None:
+        study = replace(study, pack=pack)
     return run_and_write(study, out, grid_root / f"cpu-{task}", parallel, False, say, run, slurm)
 
 
