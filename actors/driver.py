@@ -73,11 +73,16 @@ def eval_steps(schedule: ScheduleConfig) -> list[int]:
     return list(range(every, total + 1, every))
 
 
+def final_eval_step(schedule: ScheduleConfig) -> int | None:
+    """The last of `eval_steps` (the run's final return), None when the run has none."""
+    every, total = schedule.eval_every, schedule.total_env_steps
+    return (total // every) * every if total >= every else None
+
+
 def eval_episodes_at(schedule: ScheduleConfig, step_mark: int) -> int:
     """Episodes of the evaluation at `step_mark`: the last one takes `final_eval_episodes` when
     set (the run's final return), every other `eval_episodes`."""
-    steps = eval_steps(schedule)
-    if schedule.final_eval_episodes > 0 and steps and step_mark == steps[-1]:
+    if schedule.final_eval_episodes > 0 and step_mark == final_eval_step(schedule):
         return schedule.final_eval_episodes
     return schedule.eval_episodes
 

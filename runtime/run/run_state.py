@@ -6,14 +6,10 @@ from __future__ import annotations
 from collections.abc import Collection
 from pathlib import Path
 
+from zenpref.actors.driver import final_eval_step
 from zenpref.common.config import ExperimentConfig
 from zenpref.runtime.run.recorder import Recorder
 from zenpref.runtime.run.result import RunResult
-
-
-def final_eval_step(cfg: ExperimentConfig) -> int | None:
-    every, total = cfg.schedule.eval_every, cfg.schedule.total_env_steps
-    return (total // every) * every if total >= every else None
 
 
 def prepare_run_dir(cfg: ExperimentConfig, run_dir: Path, resume: bool) -> None:
@@ -34,7 +30,7 @@ def prepare_run_dir(cfg: ExperimentConfig, run_dir: Path, resume: bool) -> None:
 
 def run_is_over(cfg: ExperimentConfig, result: RunResult, recorder: Recorder, procs: Collection[str]) -> bool:
     """The learner is done and the final evaluation is in (or no evaluator is left to run it)."""
-    final_step = final_eval_step(cfg)
+    final_step = final_eval_step(cfg.schedule)
     evaluator_alive = "actor-0" in procs and "actor-0" not in result.gave_up
     final_in = final_step is None or any(e["env_steps"] >= final_step for e in recorder.evals)
     return bool(recorder.value("learner", "learner/done")) and (final_in or not evaluator_alive)

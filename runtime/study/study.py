@@ -180,7 +180,7 @@ def earlier_candidates(name: str) -> str:
     before = SECOND_CANDIDATES[: SECOND_CANDIDATES.index(name)]
     if not before:
         return ""
-    pages = ", ".join(f"[{task}](pilot-{task}.md)" for task in before)
+    pages = ", ".join(f"[{task}]({pilot_name(task)}.md)" for task in before)
     return f" Candidates before it, which failed their pilots: {pages}."
 
 
