@@ -10,7 +10,8 @@ import pytest
 from tests.test_results import GRID, clone_with_returns
 from zenpref.common.presets import resolve
 from zenpref.runtime.study import study_extended_page
-from zenpref.runtime.study.study_extended import EXTENDED, jobs
+from zenpref.runtime.study.committed import committed_records, still_to_run
+from zenpref.runtime.study.study_extended import EXTENDED, job_key, jobs, record_key
 from zenpref.runtime.study.sweep import SEEDS
 
 
@@ -82,3 +83,49 @@ def test_a_paired_difference_resamples_pairs_and_keeps_a_shared_luck_out():
     assert 0 < paired["ci_low"] < 10 < paired["ci_high"] < 20, paired  # holds, paired...
     assert unpaired["ci_low"] < 0 < unpaired["ci_high"]  # ...and is lost in the luck unpaired
     assert paired["paired_p"] < 0.01
+
+
+def test_a_grid_resumed_without_its_run_directories_takes_the_committed_records_as_finished(tmp_path):
+    """runs/ is not in git: on a new machine the committed JSON is what the grid has finished."""
+    grid, out = tmp_path / "grid", tmp_path / "docs" / "cpu-extended.md"
+    out.parent.mkdir()
+    study = replace(EXTENDED, seeds=2)
+    planned = jobs(study, grid)
+    here = next(j for j in planned if j.run_dir.parent.name == "oracle" and j.cell.method == "rune")
+    clone_with_returns(GRID / "smoke-ours-s12345", here.run_dir, "rune", here.cell.seed, -100.0)
+    (here.run_dir / "result.json").write_text(json.dumps({"wall_s": 10.0, "code": "new1234"}))
+    recorded = [j for j in planned if j.run_dir.parent.name.startswith("mistake")] + [here]
+    records = [
+        {"teacher": j.run_dir.parent.name, "method": j.cell.method, "labels": 40, "seed": j.cell.seed,
+         "final_return": -500.0 - j.cell.seed % 7, "mean_return": -600.0, "wall_s": 100.0, "code": "old1234"}
+        for j in recorded
+    ]  # fmt: skip
+    out.with_suffix(".json").write_text(json.dumps({"runs": records}))
+    committed = committed_records(out.with_suffix(".json"), record_key)
+
+    todo = still_to_run(planned, committed, job_key)
+    assert here in todo  # a run directory that is present wins over its record (run_jobs checks it)
+    assert {(j.run_dir.parent.name, j.cell.method) for j in todo} == {
+        ("oracle", m) for m in ("rune", "qpa", "rime")
+    }
+
+    study_extended_page.write(study, grid, "zenpref reproduce cpu --extended", out, 2, committed)
+    data = json.loads(out.with_suffix(".json").read_text())
+    assert len(data["runs"]) == len(recorded)
+    rune = next(r for r in data["runs"] if r["method"] == "rune")
+    assert rune["code"] == "new1234" and rune["final_return"] != -500.0 - here.cell.seed % 7
+    assert sum(r["code"] == "old1234" for r in data["runs"]) == len(recorded) - 1
+    text = out.read_text()
+    assert f"{len(recorded) - 1} of them are the committed `cpu-extended.json`'s records" in text
+    assert "`old1234`, `new1234`" in text or "`new1234`, `old1234`" in text
+    # Written again from its own output (the next rewrite, or the next machine): nothing changes.
+    again = committed_records(out.with_suffix(".json"), record_key)
+    study_extended_page.write(study, grid, "zenpref reproduce cpu --extended", out, 2, again)
+    assert json.loads(out.with_suffix(".json").read_text()) == data
+
+
+def test_a_committed_json_with_two_records_of_one_run_is_refused(tmp_path):
+    rec = {"teacher": "oracle", "method": "rune", "seed": 12345}
+    (tmp_path / "x.json").write_text(json.dumps({"runs": [rec, rec]}))
+    with pytest.raises(ValueError, match="two records"):
+        committed_records(tmp_path / "x.json", record_key)

@@ -111,19 +111,22 @@ def cpu_extended(
 ) -> Path:
     """Issue 17's grid beside the study (runtime/study/study_extended.py) -> cpu-extended.md."""
     from zenpref.runtime.study import study_extended_page
-    from zenpref.runtime.study.study_extended import EXTENDED, run_extended
+    from zenpref.runtime.study.committed import committed_records
+    from zenpref.runtime.study.study_extended import EXTENDED, record_key, run_extended
 
     study = replace(EXTENDED, seeds=seeds or EXTENDED.seeds, pack=pack or EXTENDED.pack)
     command = "zenpref " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    # Read once, before the first rewrite replaces the file: the runs it records count as finished.
+    committed = committed_records(out.with_suffix(".json"), record_key)
 
     def rewrite(_job) -> None:  # noqa: ANN001
         try:
-            study_extended_page.write(study, grid_dir, command, out, parallel)
+            study_extended_page.write(study, grid_dir, command, out, parallel, committed)
         except Exception as exc:  # noqa: BLE001 -- a page that fails to render must not stop the grid
             say(f"  could not rewrite {out}: {exc!r}")
 
     if run:
-        run_extended(study, grid_dir, parallel, on_done=rewrite, say=say, slurm=slurm)
+        run_extended(study, grid_dir, parallel, on_done=rewrite, say=say, slurm=slurm, committed=committed)
     rewrite(None)
     return out
 

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from zenpref.runtime.study.committed import still_to_run
 from zenpref.runtime.study.study import CARTPOLE, budget_overrides, middle
 from zenpref.runtime.study.sweep import PACK, SEEDS, Cell, Job, run_jobs
 
@@ -82,6 +83,17 @@ def teacher_of(job_dir: Path) -> Teacher:
     return next(t for t in (CLEAN, *MISTAKES) if t.name == job_dir.parent.name)
 
 
+RunKey = tuple[str, str, int]  # teacher's cell, method, seed: one run of this grid
+
+
+def job_key(job: Job) -> RunKey:
+    return (teacher_of(job.run_dir).name, job.cell.method, job.cell.seed)
+
+
+def record_key(rec: dict) -> RunKey:
+    return (rec["teacher"], rec["method"], rec["seed"])
+
+
 def run_extended(
     study: ExtendedStudy,
     grid: Path,
@@ -89,7 +101,12 @@ def run_extended(
     on_done: Callable[[Job], None],
     say: Callable[[str], None] = print,
     slurm: SlurmArray | None = None,
+    committed: dict[RunKey, dict] | None = None,
 ) -> list[Job]:
-    todo = jobs(study, grid)
+    """Runs the cells not finished yet; a run that `committed` records (the page's JSON, on a
+    machine without the grid's directories) is finished (runtime/study/committed.py)."""
+    todo = still_to_run(jobs(study, grid), committed or {}, job_key)
+    if committed:
+        say(f"  {len(jobs(study, grid)) - len(todo)} runs stand in from the committed records")
     run_jobs(todo, parallel, say=say, serial=True, on_done=on_done, pack=study.pack, slurm=slurm)
     return todo

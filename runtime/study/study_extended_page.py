@@ -15,9 +15,19 @@ import numpy as np  # noqa: E402
 from zenpref.bench.common import machine  # noqa: E402
 from zenpref.common.metrics import read_metrics  # noqa: E402
 from zenpref.runtime.study.analysis import bootstrap_difference, interval_text, load_run, paired_difference  # noqa: E402
+from zenpref.runtime.study.committed import stands_in  # noqa: E402
 from zenpref.runtime.study.study import CARTPOLE  # noqa: E402
-from zenpref.runtime.study.study_extended import CLEAN, LABELS, MISTAKES, ExtendedStudy, jobs, teacher_of  # noqa: E402
-from zenpref.runtime.study.study_page import record, wall_s  # noqa: E402
+from zenpref.runtime.study.study_extended import (  # noqa: E402
+    CLEAN,
+    LABELS,
+    MISTAKES,
+    ExtendedStudy,
+    RunKey,
+    job_key,
+    jobs,
+    teacher_of,
+)
+from zenpref.runtime.study.study_page import record  # noqa: E402
 from zenpref.runtime.study.study_verdicts import judge  # noqa: E402
 from zenpref.runtime.study.sweep import SEEDS, code_version  # noqa: E402
 
@@ -33,23 +43,30 @@ def rime_counts(run_dir: Path) -> dict:
     return {k.split("/")[-1]: v for k, v in last.items() if k.endswith(("rime_trusted", "rime_flipped"))}
 
 
-def finished(study: ExtendedStudy, grid: Path) -> tuple[Records, list[str], float]:
-    """The finished runs by teacher and method, the commits they ran, and their run time."""
+def finished(
+    study: ExtendedStudy, grid: Path, committed: dict[RunKey, dict] | None = None
+) -> tuple[Records, list[str], float, int]:
+    """The finished runs by teacher and method, the commits they ran, their run time, and how many
+    of them are committed records standing in for run directories this machine lacks."""
     out: Records = {}
     codes: list[str] = []
     seconds = 0.0
+    from_records = 0
     for job in jobs(study, grid):
-        if not (job.run_dir / "result.json").exists() or (run := load_run(job.run_dir)) is None:
+        if (rec := stands_in(job, committed or {}, job_key)) is not None:
+            from_records += 1
+        elif not (job.run_dir / "result.json").exists() or (run := load_run(job.run_dir)) is None:
             continue
-        rec = record(run, LABELS) | {"teacher": teacher_of(job.run_dir).name}
-        if run.method == "rime":
-            rec |= rime_counts(job.run_dir)
-        out.setdefault(rec["teacher"], {}).setdefault(run.method, []).append(rec)
-        seconds += wall_s(run) or 0.0
-        code = json.loads((job.run_dir / "result.json").read_text()).get("code")
-        if code and code not in codes:
+        else:
+            code = json.loads((job.run_dir / "result.json").read_text()).get("code")
+            rec = record(run, LABELS) | {"teacher": teacher_of(job.run_dir).name, "code": code}
+            if run.method == "rime":
+                rec |= rime_counts(job.run_dir)
+        out.setdefault(rec["teacher"], {}).setdefault(rec["method"], []).append(rec)
+        seconds += rec.get("wall_s") or 0.0
+        if (code := rec.get("code")) and code not in codes:
             codes.append(code)
-    return out, codes, seconds
+    return out, codes, seconds, from_records
 
 
 def study_rows(study_json: Path, seeds: tuple[int, ...] | None = None) -> dict[str, list[dict]]:
@@ -250,8 +267,17 @@ def figure(found: Records, reference: dict[str, list[dict]], path: Path) -> Path
     return path
 
 
-def write(study: ExtendedStudy, grid: Path, command: str, out: Path, parallel: int) -> None:
-    found, codes, seconds = finished(study, grid)
+def write(
+    study: ExtendedStudy,
+    grid: Path,
+    command: str,
+    out: Path,
+    parallel: int,
+    committed: dict[RunKey, dict] | None = None,
+) -> None:
+    """Rewrites the page and its JSON from the grid's finished runs, and from `committed` (the
+    JSON as committed, read before the grid started) where a run's directory is absent."""
+    found, codes, seconds, from_records = finished(study, grid, committed)
     reference = study_rows(out.with_name("cpu-study.json"), SEEDS[: study.seeds])
     records = [r for groups in found.values() for recs in groups.values() for r in recs]
     data = {"task": CARTPOLE.overrides[0].split("=")[1], "labels": LABELS, "runs": records}
@@ -268,7 +294,14 @@ def write(study: ExtendedStudy, grid: Path, command: str, out: Path, parallel: i
         f"Made by `{command}` on {m['cpu']}, {m['cpus']} cores, torch {m['torch']}; the runs' code at "
         f"commit(s) {', '.join(f'`{c}`' for c in codes)}, this page rendered at `{code_version()}`. "
         f"{len(records)} of {planned} planned runs finished ({seconds / 3600:.1f} core-hours, "
-        f"{parallel} processes at a time); this page and `{out.stem}.json` are rewritten as they finish.",
+        f"{parallel} processes at a time); this page and `{out.stem}.json` are rewritten as they finish."
+        + (
+            f" {from_records} of them are the committed `{out.stem}.json`'s records, read where this "
+            "machine lacks their run directories (the grid resumed on another machine; "
+            "runtime/study/committed.py)."
+            if from_records
+            else ""
+        ),
         "",
         f"The CPU study's task and settings (cpu.md): smoke sizes, 40 000 env steps, {LABELS} labels in "
         f"{CARTPOLE.rounds} equal rounds, the first {study.seeds} seeds (B-Pref's), each run through "
