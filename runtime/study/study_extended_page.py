@@ -294,7 +294,8 @@ def write(
         f"Made by `{command}` on {m['cpu']}, {m['cpus']} cores, torch {m['torch']}; the runs' code at "
         f"commit(s) {', '.join(f'`{c}`' for c in codes)}, this page rendered at `{code_version()}`. "
         f"{len(records)} of {planned} planned runs finished ({seconds / 3600:.1f} core-hours, "
-        f"{parallel} processes at a time); this page and `{out.stem}.json` are rewritten as they finish."
+        f"{parallel} process{'es' if parallel != 1 else ''} at a time); this page and "
+        f"`{out.stem}.json` are rewritten as they finish."
         + (
             f" {from_records} of them are the committed `{out.stem}.json`'s records, read where this "
             "machine lacks their run directories (the grid resumed on another machine; "

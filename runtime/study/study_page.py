@@ -275,8 +275,8 @@ def write(study: Study, grid: Path, full: bool, command: str, out: Path, paralle
         f"Made by `{command}` on {m['cpu']}, {m['cpus']} cores, torch {m['torch']}; the runs' code at "
         f"commit(s) {', '.join(f'`{c}`' for c in codes)}, this page rendered at `{code_version()}`. "
         f"{done_count} of {planned} planned runs finished ({run_seconds / 3600:.1f} core-hours, "
-        f"{parallel} processes at a time); this page and `{json_path.name}` are rewritten as "
-        "they finish.",
+        f"{parallel} process{'es' if parallel != 1 else ''} at a time); this page and "
+        f"`{json_path.name}` are rewritten as they finish.",
         "",
         study.why,
         "",
