@@ -16,11 +16,14 @@ from zenpref.runtime.study.analysis import load_runs
 from zenpref.runtime.study.feedback_efficiency import crossing, labels_to_match
 from zenpref.runtime.study.study import (
     CPU_STUDY,
+    FIRST_BUDGETS,
+    SECOND_BUDGETS,
     SECOND_CANDIDATES,
     Study,
     StudyTask,
     budget_overrides,
     jobs,
+    labels_of,
     pilot_study,
     second_study,
     second_task,
@@ -218,12 +221,23 @@ def test_the_second_tasks_pilot_runs_sac_gt_and_pebble_alone_and_its_cells_are_t
     assert second_study("walker-walk").json_name == "cpu-study-2.json"
     # Taken on to 10 seeds (the amended rule): the 5-seed pilot's runs are its first, on a page of its own.
     longer = pilot_study("walker-walk", 10)
-    assert longer.json_name == "pilot-walker-walk-10seeds.json" and longer.pack == 5
+    assert longer.json_name == "pilot-walker-walk-10seeds-labels-20-40.json" and longer.pack == 5
     longer_jobs = jobs(longer, tmp_path, False)
     assert {j.run_dir for j in pilot} < {j.run_dir for j in longer_jobs} <= {j.run_dir for j in whole}
     assert {j.cell.seed for j in longer_jobs} == set(SEEDS[:10])
-    # A later candidate's page names the ones before it, which must have failed their pilots.
+    # The second amendment's budgets (20 and 40); the earlier pages at 40 and 80 keep their names.
+    assert SECOND_BUDGETS == (20, 40) and {
+        labels_of(j.run_dir) for j in whole if j.cell.method == "ours"
+    } == {20, 40}
+    assert pilot_study("walker-walk", 10, FIRST_BUDGETS).json_name == "pilot-walker-walk-10seeds.json"
+    assert pilot_study("walker-walk", budgets=FIRST_BUDGETS).json_name == "pilot-walker-walk.json"
+    earlier = jobs(pilot_study("walker-walk", 10, FIRST_BUDGETS), tmp_path, False)
+    assert {labels_of(j.run_dir) for j in earlier} == {40, 80}
+    # A later candidate's page names the ones before it, with every pilot they failed.
     assert "failed their pilots" not in second_study("walker-walk").why
-    assert "[walker-walk](pilot-walker-walk.md), [cheetah-run](pilot-cheetah-run.md)." in (
-        second_study("reacher-hard").why
-    )
+    why = second_study("cheetah-run").why
+    assert "[PILOT.md]" not in why and "(pilot-cheetah-run-10seeds-labels-20-40.md)" in why
+    for page in ("pilot-walker-walk", "pilot-walker-walk-10seeds", "pilot-walker-walk-10seeds-labels-20-40"):
+        assert f"labels]({page}.md)" in why
+    assert "[walker-walk, 5 seeds, 40 and 80 labels](pilot-walker-walk.md)" in why
+    assert "pilot-cheetah-run.md" in second_study("reacher-hard").why

@@ -164,6 +164,11 @@ def reproduce_cpu(
         help="With --task: only its pilot (sac-gt and pebble, 5 seeds) -> pilot-TASK.md; with --seeds N "
         "another count -> pilot-TASK-Nseeds.md.",
     ),
+    budgets: str = typer.Option(
+        None,
+        help="With --task: label budgets, e.g. 40,80 (the rule's before its second amendment; "
+        "default: its current ones, 20,40).",
+    ),
     slurm: bool = SlurmOpt,
     slurm_args: str = SlurmArgsOpt,
 ) -> None:
@@ -179,8 +184,9 @@ def reproduce_cpu(
 
         root = grid.parent if grid != Path("runs/cpu-study") else Path("runs")
         written = cpu_second(
-            task, pilot, out.parent, root, parallel, typer.echo, not page_only, array, seeds, pack
-        )
+            task, pilot, out.parent, root, parallel, typer.echo, not page_only, array, seeds, pack,
+            _budgets(budgets),
+        )  # fmt: skip
         typer.echo(f"wrote {written}")
         return
     if extended:
@@ -193,6 +199,18 @@ def reproduce_cpu(
         return
     written = cpu(out, grid, seeds, parallel, full, typer.echo, not page_only, pack, core_seeds, array)
     typer.echo(f"wrote {written}")
+
+
+def _budgets(text: str | None) -> tuple[int, ...] | None:
+    if text is None:
+        return None
+    try:
+        budgets = tuple(int(b) for b in text.split(","))
+    except ValueError:
+        fail(f"--budgets takes label counts separated by commas, e.g. 20,40; got {text!r}")
+    if len(budgets) < 2 or any(b <= 0 for b in budgets) or list(budgets) != sorted(set(budgets)):
+        fail(f"--budgets needs two or more positive label counts in increasing order; got {text!r}")
+    return budgets
 
 
 @reproduce_app.command("gpu")

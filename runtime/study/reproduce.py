@@ -81,18 +81,22 @@ def cpu_second(
     slurm: SlurmArray | None = None,
     seeds: int | None = None,
     pack: int | None = None,
+    budgets: tuple[int, ...] | None = None,
 ) -> Path:
     """The second task (runtime/study/study.py, `second_study`): its pilot (sac-gt and pebble
-    alone) -> results/pilot-TASK.md (`seeds`, default 5; another count -> pilot-TASK-Nseeds.md),
-    or its whole grid -> results/cpu-2.md and cpu-study-2.json. Both use one grid directory, so
-    the pilot's runs are the grid's first cells."""
-    from zenpref.runtime.study.study import PILOT_SEEDS, pilot_name, pilot_study, second_study
+    alone) -> results/pilot-TASK.md (`seeds`, default 5; another count -> pilot-TASK-Nseeds.md;
+    `budgets` other than the first rule's 40 and 80 add -labels-A-B), or its whole grid ->
+    results/cpu-2.md and cpu-study-2.json. Both use one grid directory, so the pilot's runs are
+    the grid's first cells. `budgets` default to the rule's current ones (SECOND_BUDGETS)."""
+    from zenpref.runtime.study.study import PILOT_SEEDS, SECOND_BUDGETS, pilot_name, pilot_study, second_study
 
+    budgets = budgets or SECOND_BUDGETS
     if pilot:
-        study = pilot_study(task, seeds or PILOT_SEEDS)
-        out = results / f"{pilot_name(task, study.seeds)}.md"
+        study = pilot_study(task, seeds or PILOT_SEEDS, budgets)
+        out = results / f"{pilot_name(task, study.seeds, budgets)}.md"
     else:
-        study = second_study(task) if seeds is None else replace(second_study(task), seeds=seeds)
+        study = second_study(task, budgets)
+        study = study if seeds is None else replace(study, seeds=seeds)
         out = results / "cpu-2.md"
     if pack is not None:
         study = replace(study, pack=pack)

@@ -149,75 +149,93 @@ CPU_STUDY = Study(
 # a gap of ~90 from 0 where pebble's seed-to-seed spread is ~130 (walker-walk at 80 labels). If
 # reacher-hard fails too, the pilots take seeds 6-10 as well (runs the grid's sac-gt and pebble
 # cells make anyway) and the same rule, in the same order, is applied again at 10 seeds.
+# Amended again 2026-12-21, after all three failed at 10 seeds and still before any run of ours on
+# any candidate: walker-walk and cheetah-run failed at 80 labels only (there pebble comes within
+# the noise of sac-gt: 80 labels are no longer the bottleneck at smoke sizes and 30 000 steps),
+# reacher-hard already at 40 (pebble's mean 1.0, below the random policy's 8.3). The budgets
+# become 20 and 40, the study's lower two; the rest of the rule is unchanged (10 seeds, the same
+# order, both budgets).
+# The earlier pages, at 40 and 80 labels, keep their names (`pilot_name`).
 SECOND_STEPS = 30_000
-SECOND_BUDGETS = (40, 80)
+FIRST_BUDGETS = (40, 80)  # the rule's budgets before its second amendment
+SECOND_BUDGETS = (20, 40)
 SECOND_CANDIDATES = ("walker-walk", "cheetah-run", "reacher-hard")
+PILOT_SEEDS = 5
 
 
-def second_task(name: str) -> StudyTask:
+def second_task(name: str, budgets: tuple[int, ...] = SECOND_BUDGETS) -> StudyTask:
     if name not in SECOND_CANDIDATES:
         raise ValueError(f"second-task candidates: {', '.join(SECOND_CANDIDATES)}; got {name!r}")
     overrides = (f"env.task=dmc:{name}", f"schedule.total_env_steps={SECOND_STEPS}", *BPREF_PEBBLE, *FP32)
-    return StudyTask(name=name, preset="smoke", overrides=overrides, budgets=SECOND_BUDGETS, rounds=10)
+    return StudyTask(name=name, preset="smoke", overrides=overrides, budgets=budgets, rounds=10)
 
 
 SECOND_WHY = """\
 **Why this task.** The second task where the labels are the bottleneck (issue 26), chosen by a
-rule fixed before any run, on sac-gt and pebble alone: candidates in the order walker-walk,
-cheetah-run, reacher-hard (dm_control, smoke sizes, 30 000 env steps, the study's B-Pref PEBBLE
-cell); a pilot of sac-gt and pebble on B-Pref's first 5 seeds at 40 and 80 labels; the first
-candidate passes where, at both budgets, the 95 % bootstrap interval of sac-gt − pebble lies
-above 0 and pebble's mean final return is above the random policy's. The pilot's page:
-[pilot-TASK.md](pilot-TASK.md)."""
+rule fixed before any run of ours, on sac-gt and pebble alone: candidates in the order
+walker-walk, cheetah-run, reacher-hard (dm_control, smoke sizes, 30 000 env steps, the study's
+B-Pref PEBBLE cell); a pilot of sac-gt and pebble on B-Pref's seeds at two label budgets; the
+first candidate passes where, at both budgets, the 95 % bootstrap interval of sac-gt − pebble
+lies above 0 and pebble's mean final return is above the random policy's. At 5 seeds and then 10
+(first amendment), at 40 and 80 labels, all three failed; the second amendment, still before any
+run of ours, took the budgets to 20 and 40 (runtime/study/study.py says why). The pilot's page:
+[PILOT.md](PILOT.md)."""
 SECOND_SIZING = """\
-sac-gt, pebble and ours on 10 seeds (B-Pref's), pebble and ours at 40 and 80 labels: 50 runs,
-packs of 10, two at a time; sac-gt's runs serve both budgets."""
+sac-gt, pebble and ours on 10 seeds (B-Pref's), pebble and ours at LABELS labels: 50 runs,
+packs of 5, two at a time; sac-gt's runs serve both budgets."""
 
 
-def earlier_candidates(name: str) -> str:
+def earlier_candidates(name: str, budgets: tuple[int, ...] = SECOND_BUDGETS) -> str:
     """The candidates before `name` in the rule's order: this grid runs only if each failed its
-    pilot, whose page says how."""
+    pilots, whose pages say how."""
     before = SECOND_CANDIDATES[: SECOND_CANDIDATES.index(name)]
     if not before:
         return ""
-    pages = ", ".join(f"[{task}]({pilot_name(task)}.md)" for task in before)
+    stages = [(PILOT_SEEDS, FIRST_BUDGETS), (10, FIRST_BUDGETS)]
+    if budgets != FIRST_BUDGETS:
+        stages.append((10, budgets))
+    pages = ", ".join(
+        f"[{task}, {seeds} seeds, {' and '.join(map(str, at))} labels]({pilot_name(task, seeds, at)}.md)"
+        for task in before
+        for seeds, at in stages
+    )
     return f" Candidates before it, which failed their pilots: {pages}."
 
 
-def second_study(name: str) -> Study:
-    """The second task's grid: the pilot's cells are its sac-gt and pebble cells on 5 seeds."""
+def second_study(name: str, budgets: tuple[int, ...] = SECOND_BUDGETS) -> Study:
+    """The second task's grid: the pilot's cells are its sac-gt and pebble cells."""
+    labels = " and ".join(str(b) for b in budgets)
     return Study(
-        main=second_task(name),
+        main=second_task(name, budgets),
         sanity=None,
         core_methods=("pebble", "ours"),
         middle_methods=(),
         sanity_methods=(),
         seeds=10,
-        pack=10,
-        why=SECOND_WHY.replace("TASK", name) + earlier_candidates(name),
-        sizing=SECOND_SIZING,
+        pack=PILOT_SEEDS,
+        why=SECOND_WHY.replace("PILOT", pilot_name(name, 10, budgets)) + earlier_candidates(name, budgets),
+        sizing=SECOND_SIZING.replace("LABELS", labels),
         json_name="cpu-study-2.json",
     )
 
 
-PILOT_SEEDS = 5
+def pilot_name(task: str, seeds: int = PILOT_SEEDS, budgets: tuple[int, ...] = SECOND_BUDGETS) -> str:
+    """The pilot's page and JSON stem: `pilot-TASK`, `pilot-TASK-10seeds` for a pilot taken on to
+    more seeds (the first amendment), `...-labels-20-40` at budgets other than the first rule's
+    (the second), so that each earlier page stays as it was."""
+    stem = f"pilot-{task}" if seeds == PILOT_SEEDS else f"pilot-{task}-{seeds}seeds"
+    return stem if budgets == FIRST_BUDGETS else stem + "-labels-" + "-".join(str(b) for b in budgets)
 
 
-def pilot_name(task: str, seeds: int = PILOT_SEEDS) -> str:
-    """The pilot's page and JSON stem: `pilot-TASK`, or `pilot-TASK-10seeds` for a pilot taken on
-    to more seeds (the amended rule), so the 5-seed pilot's page stays as it was."""
-    return f"pilot-{task}" if seeds == PILOT_SEEDS else f"pilot-{task}-{seeds}seeds"
-
-
-def pilot_study(name: str, seeds: int = PILOT_SEEDS) -> Study:
+def pilot_study(name: str, seeds: int = PILOT_SEEDS, budgets: tuple[int, ...] = SECOND_BUDGETS) -> Study:
     """The pilot: sac-gt and pebble alone, B-Pref's first `seeds` seeds (5), both budgets; packs of
     5, so a pilot taken on to 10 seeds keeps its first 5 runs and packs the next 5."""
     return replace(
-        second_study(name),
+        second_study(name, budgets),
         core_methods=("pebble",),
         seeds=seeds,
         pack=PILOT_SEEDS,
-        json_name=f"{pilot_name(name, seeds)}.json",
+        json_name=f"{pilot_name(name, seeds, budgets)}.json",
     )
 
 
