@@ -161,8 +161,8 @@ def reproduce_cpu(
     pilot: bool = typer.Option(
         False,
         "--pilot",
-        help="With --task: only its pilot (sac-gt and pebble, 5 seeds) -> pilot-TASK.md; with --seeds N "
-        "another count -> pilot-TASK-Nseeds.md.",
+        help="With --task: only its pilot (sac-gt and pebble, 5 seeds) -> pilot-TASK[-Nseeds][-labels-A-B].md"
+        " (--seeds N another count; budgets other than 40,80 name the page too).",
     ),
     budgets: str = typer.Option(
         None,
