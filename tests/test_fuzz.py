@@ -90,8 +90,13 @@ def test_a_live_run_rejects_and_counts_every_malformed_message_and_stays_up(tmp_
         rec = session.declare_subscriber(
             keys.traj("actor-0"), lambda s: recorded.append(s.payload.to_bytes())
         )
-        time.sleep(2.0)
+        # Until some have come: an actor paced behind the learner (a reward round on a slow
+        # machine) can publish nothing for seconds, and a fixed 2 s once recorded none at all.
+        deadline = time.monotonic() + 30.0
+        while len(recorded) < 20 and time.monotonic() < deadline:
+            time.sleep(0.1)
         rec.undeclare()
+        state["recorded"] = len(recorded)
         pubs = {n: session.declare_publisher(k, congestion_control=zenoh.CongestionControl.BLOCK)
                 for n, k in key_of.items()}  # fmt: skip
         for name, pub in pubs.items():
@@ -155,8 +160,9 @@ def test_a_live_run_rejects_and_counts_every_malformed_message_and_stays_up(tmp_
         rejected, superseded = rec["wire/rejected"], rec["wire/superseded"]
         assert floor <= rejected <= floor + latest[role], (role, rec)
         assert rejected + superseded >= floor + latest[role], (role, rec)
+    assert replays["sent"] > 0, f"no chunk of actor-0 was recorded to replay ({state['recorded']} in 30 s)"
     for role in ("learner", "reward", "oracle"):
-        assert last[role]["wire/rejected_replay"] == replays["sent"]
+        assert last[role].get("wire/rejected_replay", 0) == replays["sent"], (role, last[role])
     assert result.rejected["wire/rejected"] == sent["metrics"] + sent["control"]  # the launcher's
     counts = {r: (last[r]["wire/rejected"], last[r]["wire/superseded"]) for r in exact}
     print(
