@@ -39,6 +39,13 @@ FIELD_METHODS = (
     "`zenpref reproduce cpu --extended` (the 5-seed grid on the old cell: "
     "[cpu-extended-v1.md](cpu-extended-v1.md))."
 )
+SECOND_TASK = (
+    "## A second task\n\n"
+    "pebble and ours on `dmc:walker-walk` at 20 and 40 labels, 10 seeds a cell, beside SAC on the "
+    "true reward: [cpu-2.md](cpu-2.md), made by `zenpref reproduce cpu --task walker-walk`; the "
+    "task was chosen by the pilots' rule on sac-gt and pebble alone, before any run of ours "
+    "([pilot-walker-walk-10seeds-labels-20-40.md](pilot-walker-walk-10seeds-labels-20-40.md))."
+)
 
 
 def _clean(value: float) -> float | None:
@@ -335,7 +342,7 @@ def write(study: Study, grid: Path, full: bool, command: str, out: Path, paralle
             "",
         ]
     if study.main == CPU_STUDY.main:  # the extended grid runs on this task
-        lines += [FIELD_METHODS, ""]
+        lines += [FIELD_METHODS, "", SECOND_TASK, ""]
     out.write_text("\n".join(lines))
 
 
