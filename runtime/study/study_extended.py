@@ -105,8 +105,9 @@ def run_extended(
 ) -> list[Job]:
     """Runs the cells not finished yet; a run that `committed` records (the page's JSON, on a
     machine without the grid's directories) is finished (runtime/study/committed.py)."""
-    todo = still_to_run(jobs(study, grid), committed or {}, job_key)
+    planned = jobs(study, grid)
+    todo = still_to_run(planned, committed or {}, job_key)
     if committed:
-        say(f"  {len(jobs(study, grid)) - len(todo)} runs stand in from the committed records")
+        say(f"  {len(planned) - len(todo)} runs stand in from the committed records")
     run_jobs(todo, parallel, say=say, serial=True, on_done=on_done, pack=study.pack, slurm=slurm)
     return todo
