@@ -169,6 +169,14 @@ def reproduce_cpu(
         help="With --task: label budgets, e.g. 40,80 (the rule's before its second amendment; "
         "default: its current ones, 20,40).",
     ),
+    paper_cell: bool = typer.Option(
+        False,
+        "--paper-cell",
+        help="Instead: the study's cell with the paper's reward side (50-step segments, 3 x 256 members), "
+        "pebble and ours at 20 and 40 labels -> cpu-paper-cell.md (with --pilot: sac-gt and pebble, "
+        "pilot-paper-cell.md; with --task walker-walk: the second task's cell, -2); "
+        "grid runs/cpu-paper-cell[-2].",
+    ),
     slurm: bool = SlurmOpt,
     slurm_args: str = SlurmArgsOpt,
 ) -> None:
@@ -177,8 +185,17 @@ def reproduce_cpu(
 
     array = slurm_array(slurm, slurm_args, parallel)
     out.parent.mkdir(parents=True, exist_ok=True)
+    if paper_cell:
+        from zenpref.runtime.study.reproduce import cpu_paper_cell
+
+        root = grid.parent if grid != Path("runs/cpu-study") else Path("runs")
+        written = cpu_paper_cell(
+            task or "cartpole-swingup", pilot, out.parent, root, parallel, typer.echo, not page_only, array
+        )
+        typer.echo(f"wrote {written}")
+        return
     if pilot and task is None:
-        fail("--pilot needs --task")
+        fail("--pilot needs --task (or --paper-cell)")
     if task is not None:
         from zenpref.runtime.study.reproduce import cpu_second
 

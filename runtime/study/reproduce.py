@@ -103,6 +103,28 @@ def cpu_second(
     return run_and_write(study, out, grid_root / f"cpu-{task}", parallel, False, say, run, slurm)
 
 
+def cpu_paper_cell(
+    base: str,
+    pilot: bool,
+    results: Path,
+    grid_root: Path,
+    parallel: int,
+    say: Callable[[str], None] = print,
+    run: bool = True,
+    slurm: SlurmArray | None = None,
+) -> Path:
+    """The study's cell of `base` with the paper's reward side (runtime/study/study.py,
+    `paper_cell_study`): its pilot -> results/pilot-paper-cell[-2].md, or its grid ->
+    results/cpu-paper-cell[-2].md and cpu-study-paper-cell[-2].json, in one grid directory
+    (runs/cpu-paper-cell[-2]), so the pilot's runs are the grid's first cells."""
+    from zenpref.runtime.study.study import paper_cell_name, paper_cell_study
+
+    study = paper_cell_study(base, pilot)
+    out = results / f"{paper_cell_name(base, pilot)}.md"
+    grid = grid_root / paper_cell_name(base)
+    return run_and_write(study, out, grid, parallel, False, say, run, slurm)
+
+
 def cpu_extended(
     out: Path,
     grid_dir: Path,

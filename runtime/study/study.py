@@ -344,3 +344,78 @@ def run_study(
     say(f"study {grid}: {len(todo)} cells, {sum(done(j.run_dir) for j in todo)} done, {where}")
     run_jobs(todo, parallel, say=say, serial=serial, on_done=on_done, pack=study.pack, slurm=slurm)
     return todo
+
+
+# The paper's reward side on the study's cell (issue 37): the cell departs from the paper exactly
+# where its losses act -- 25-step segments and members of 3 x 64 -- so the same cartpole-swingup
+# cell (B-Pref's PEBBLE budget, smoke SAC, 40 000 steps, 10 equal rounds at steps 1 000 ... 10 000)
+# is run again with only the reward side changed to the paper's: 50-step segments and PEBBLE's
+# members of 3 x 256 with a tanh output (the ensemble's own; the action-distance embedding is
+# their penultimate layer, 256 wide). Fixed before any run of it:
+# - its pilot runs sac-gt and pebble on B-Pref's 10 seeds at 20 and 40 labels;
+# - it passes by the second task's rule as amended: at both budgets the 95 % bootstrap interval of
+#   sac-gt - pebble final return lies above 0 and pebble's mean final return is above the random
+#   policy's;
+# - if it passes, pebble and ours run 20 seeds a cell (the study's `sweep.SEEDS`) at both budgets,
+#   the pilot's pebble runs being the grid's first ten; if it passes, walker-walk (the second
+#   task's cell) gets the same reward side at 20 and 40 labels on 10 seeds;
+# - if it fails, its page says so and the next candidate is the same reward side at 80 labels.
+PAPER_REWARD = ("reward.segment=50", "reward.hidden=256")
+PAPER_CELL_BUDGETS = (20, 40)
+PAPER_CELL_SEEDS = 10  # the pilot's, and sac-gt's in the grid
+PAPER_CELL_TASKS = ("cartpole-swingup", "walker-walk")
+
+
+def paper_cell_task(base: str = "cartpole-swingup") -> StudyTask:
+    """The study's cell of `base` (cartpole-swingup, or the second task's walker-walk) with the
+    paper's reward side; its cells go under `<base>-paper-reward`."""
+    if base not in PAPER_CELL_TASKS:
+        raise ValueError(f"paper-cell tasks: {', '.join(PAPER_CELL_TASKS)}; got {base!r}")
+    cell = CARTPOLE if base == "cartpole-swingup" else second_task(base)
+    overrides = (*cell.overrides, *PAPER_REWARD)
+    return StudyTask(f"{base}-paper-reward", cell.preset, overrides, PAPER_CELL_BUDGETS, cell.rounds)
+
+
+PAPER_CELL_WHY = """\
+**Why this cell.** The study's cell departs from the paper exactly where its losses act: 25-step
+segments and reward members of 3 × 64, where the paper has 50-step segments and PEBBLE's 3 × 256
+with a tanh output, whose penultimate layer is the action-distance embedding. This cell is the
+study's BASE cell (smoke SAC, B-Pref's PEBBLE budget, 10 equal rounds at steps 1 000 … 10 000)
+with only the reward side changed to the paper's (`reward.segment=50`, `reward.hidden=256`). Its
+pilot of sac-gt and pebble on B-Pref's 10 seeds had to show the labels to be the bottleneck at 20
+and 40 labels by the second task's rule (the 95 % bootstrap interval of sac-gt − pebble above 0
+and pebble above the random policy, at both budgets), fixed in `runtime/study/study.py` before
+any run of it. The pilot's page: [PILOT.md](PILOT.md)."""
+PAPER_CELL_SIZING = """\
+pebble and ours on SEEDS seeds a cell at 20 and 40 labels, sac-gt on 10; packs of 10, two at a time;
+the pilot's pebble runs are the grid's first ten seeds."""
+
+
+def _paper_cell_suffix(base: str) -> str:
+    return "" if base == "cartpole-swingup" else "-2"
+
+
+def paper_cell_name(base: str = "cartpole-swingup", pilot: bool = False) -> str:
+    """The page's stem: `cpu-paper-cell` (`-2` on walker-walk), `pilot-paper-cell[-2]`."""
+    return f"{'pilot' if pilot else 'cpu'}-paper-cell{_paper_cell_suffix(base)}"
+
+
+def paper_cell_study(base: str = "cartpole-swingup", pilot: bool = False) -> Study:
+    """The paper-reward cell's grid (pebble and ours, 20 seeds on cartpole-swingup, 10 on
+    walker-walk), or its pilot (pebble alone, 10 seeds); sac-gt on 10 in both."""
+    core_seeds = 10 if pilot or base != "cartpole-swingup" else 20
+    suffix = _paper_cell_suffix(base)
+    json_name = f"pilot-paper-cell{suffix}.json" if pilot else f"cpu-study-paper-cell{suffix}.json"
+    return Study(
+        main=paper_cell_task(base),
+        sanity=None,
+        core_methods=("pebble",) if pilot else ("pebble", "ours"),
+        middle_methods=(),
+        sanity_methods=(),
+        seeds=PAPER_CELL_SEEDS,
+        core_seeds=core_seeds,
+        pack=10,
+        why=PAPER_CELL_WHY.replace("BASE", base).replace("PILOT", paper_cell_name(base, pilot=True)),
+        sizing=PAPER_CELL_SIZING.replace("SEEDS", str(core_seeds)),
+        json_name=json_name,
+    )
