@@ -137,6 +137,10 @@ class LearnerConfig:
     """Hold the actors at a due feedback round until its reward model is out, as B-Pref's loop
     does; False lets them run on under the old reward while the round trains."""
     relabel_chunk: int = 16384
+    reward_standardize: bool = False
+    """Train SAC on each reward version standardised over the replay buffer it relabels, (r - mean)
+    / std of the ensemble's mean there, instead of on its raw scale (issue 37's remedy: a version's
+    scale, not its ranking, sets how much the return counts against SAC's entropy bonus)."""
     reward_source: RewardSource = "model"
     """model: the learned reward; env: the environment's reward (the sac-gt baseline only)."""
     rune_beta0: float = 0.0
@@ -193,6 +197,8 @@ class RewardConfig:
     triplet_margin: float = 1.0
     triplet_squared_negative: bool = False
     """False: eq. 3 as printed (squared to the positive, plain to the negative)."""
+    triplet_anchor_recent_episodes: int = 0
+    """Triplet anchors come only from this many most recent episodes of the bank (0: all of it)."""
     ad_recent_episodes: int = 10
     """Action-distance pairs come only from this many most recent episodes (the paper's k)."""
     ad_variant: AdVariant = "paper"

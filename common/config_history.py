@@ -48,6 +48,9 @@ ADDED: tuple[Added, ...] = (
     Added("oracle.human_instructions", "", "999b6c5, issue 28", _human_oracle),
     # 0: the last evaluation has eval_episodes episodes, as every evaluation had (issue 25).
     Added("schedule.final_eval_episodes", 0, "issue 25"),
+    # Issue 37's sensitivity sweep: off, each reproduces what ran before it existed.
+    Added("learner.reward_standardize", False, "issue 37"),
+    Added("reward.triplet_anchor_recent_episodes", 0, "issue 37"),
 )
 BY_KEY = {entry.key: entry for entry in ADDED}
 
