@@ -11,8 +11,9 @@ import pytest
 
 from tests.test_results import GRID, clone_with_returns
 from zenpref.common.presets import resolve
+from zenpref.runtime.study import study as study_module
 from zenpref.runtime.study import study_page
-from zenpref.runtime.study.analysis import load_runs
+from zenpref.runtime.study.analysis import Run, load_runs
 from zenpref.runtime.study.feedback_efficiency import crossing, labels_to_match
 from zenpref.runtime.study.study import (
     CPU_STUDY,
@@ -25,10 +26,19 @@ from zenpref.runtime.study.study import (
     jobs,
     labels_of,
     pilot_study,
+    run_study,
     second_study,
     second_task,
 )
-from zenpref.runtime.study.study_verdicts import judge, plain_words, verdicts
+from zenpref.runtime.study.study_verdicts import (
+    holm,
+    judge,
+    plain_words,
+    recovery_plain_words,
+    recovery_verdict_table,
+    recovery_verdicts,
+    verdicts,
+)
 from zenpref.runtime.study.sweep import BPREF_SEEDS, SEEDS, Job, run_jobs
 
 SMALL = Study(
@@ -241,3 +251,143 @@ def test_the_second_tasks_pilot_runs_sac_gt_and_pebble_alone_and_its_cells_are_t
         assert f"labels]({page}.md)" in why
     assert "[walker-walk, 5 seeds, 40 and 80 labels](pilot-walker-walk.md)" in why
     assert "pilot-cheetah-run.md" in second_study("reacher-hard").why
+
+
+def _recovery_runs(method: str, heldout: float, spearman: float, n: int = 8) -> list[Run]:
+    """Hand-made runs whose final reward model has these recovery figures, a small spread apart."""
+    return [
+        Run(path=Path(f"{method}-{i}"), method=method, preset="smoke", seed=i, task="gym:Pendulum-v1",
+            metaworld_mode="bpref", steps=np.array([1000.0, 2000.0]), labels=np.array([20.0, 20.0]),
+            returns=np.array([-900.0, -800.0]), success=np.zeros(2),
+            heldout_accuracy=heldout + 0.01 * (i % 4), spearman=spearman + 0.01 * (i % 4))
+        for i in range(n)
+    ]  # fmt: skip
+
+
+def test_reward_recovery_is_judged_ours_against_pebble_with_holm_over_its_own_family():
+    at = {
+        20: {"pebble": _recovery_runs("pebble", 0.60, 0.40), "ours": _recovery_runs("ours", 0.80, 0.70)},
+        40: {"pebble": _recovery_runs("pebble", 0.70, 0.80), "ours": _recovery_runs("ours", 0.50, 0.30)},
+        80: {"pebble": _recovery_runs("pebble", 0.70, 0.80)},  # ours did not run: nothing to judge
+    }
+    found = recovery_verdicts(at)
+    assert [(v.labels, v.measure, v.verdict) for v in found] == [
+        (20, "held-out accuracy", "holds"),  # ours clearly better
+        (20, "Spearman", "holds"),
+        (40, "held-out accuracy", "reversed"),  # ours clearly worse
+        (40, "Spearman", "reversed"),
+    ]
+    assert found[0].difference["difference"] == pytest.approx(0.20) and found[0].seeds == (8, 8)
+    assert found[3].difference["ci_high"] < 0
+    # Holm over the recovery family (4 comparisons), not over the return claims.
+    adjusted = holm([v.difference["welch_p"] for v in found])
+    rows = recovery_verdict_table(found)
+    assert "Holm p (family of 4)" in rows[0]
+    for v, p, row in zip(found, adjusted, rows[2:], strict=True):
+        assert row.startswith(f"| {v.labels} | {v.measure} |") and row.endswith(
+            f"| {p:.2f} | **{v.verdict}** |"
+        )
+    words = recovery_plain_words(found)[0]
+    assert "holds for held-out accuracy at 20; Spearman at 20" in words
+    assert "reversed for held-out accuracy at 40; Spearman at 40" in words
+    assert "of 4 comparisons 2 hold" in words
+    assert recovery_plain_words([])[0].startswith("- Not judged yet")
+
+
+def _write_runs(study: Study, grid: Path, finals: dict[str, float], keep=lambda j: True) -> list[Job]:  # noqa: ANN001
+    made = []
+    for j in jobs(study, grid, full=False):
+        if j.cell.method in finals and "sanity" not in str(j.run_dir) and keep(j):
+            clone_with_returns(
+                GRID / "smoke-ours-s12345", j.run_dir, j.cell.method, j.cell.seed, finals[j.cell.method]
+            )
+            (j.run_dir / "result.json").write_text(json.dumps({"wall_s": 12.5, "code": "new1234"}))
+            made.append(j)
+    return made
+
+
+def test_a_study_resumed_without_its_run_directories_takes_the_committed_records_as_finished(
+    tmp_path, monkeypatch
+):
+    """runs/ is not in git: on a new machine the page's committed JSON is what the grid has finished."""
+    grid, out = tmp_path / "grid", tmp_path / "docs" / "cpu.md"
+    out.parent.mkdir()
+    finals = {"sac-gt": -150.0, "pebble": -900.0, "ours": -300.0}
+    planned = jobs(SMALL, grid, full=False)
+    main = [j for j in planned if j.cell.method in finals and "sanity" not in str(j.run_dir)]
+    here = next(j for j in main if j.cell.method == "ours" and labels_of(j.run_dir) == 40)
+    _write_runs(SMALL, grid, finals, keep=lambda j: j == here)
+    (here.run_dir / "result.json").write_text(json.dumps({"wall_s": 10.0, "code": "new1234"}))
+
+    def rec(j: Job, final: float) -> dict:
+        labels = 0 if j.cell.method == "sac-gt" else labels_of(j.run_dir)
+        return {"method": j.cell.method, "labels": labels, "seed": j.cell.seed, "final_return": final,
+                "mean_return": final - 50.0, "heldout_accuracy": 0.7 + j.cell.seed % 3 / 100, "pearson": 0.5,
+                "spearman": 0.6 + j.cell.seed % 5 / 100, "labels_used": labels, "wall_s": 100.0}  # fmt: skip
+
+    records = [rec(j, finals[j.cell.method] - j.cell.seed % 7) for j in main]
+    sanity_job = next(j for j in planned if "sanity" in str(j.run_dir) and j.cell.method == "pebble")
+    sanity = [rec(sanity_job, -170.0)]
+    (out.parent / "cpu-study.json").write_text(json.dumps(
+        {"task": "gym:Pendulum-v1", "runs": records, "sanity": {"task": "gym:Pendulum-v1", "runs": sanity}}
+    ))  # fmt: skip
+    out.write_text("Made by `x` on y; the runs' code at commit(s) `old1234`, this page rendered at `z`.")
+    figures_dir = out.parent / "cpu-figures"
+    figures_dir.mkdir()
+    kept_curve = figures_dir / "returns_vs_steps_labels-20.png"
+    kept_curve.write_bytes(b"the committed figure")  # all of labels-20's runs are records
+    committed = study_page.committed_study(SMALL, out)
+    assert len(committed.records) == len(records) + 1 and committed.codes == ("old1234",)
+
+    ran: list[list[Job]] = []
+    monkeypatch.setattr(study_module, "run_jobs", lambda todo, *a, **k: ran.append(todo))
+    run_study(SMALL, grid, 2, False, on_done=lambda _: None, say=lambda _: None,
+              committed=committed.records, key=study_page.job_key)  # fmt: skip
+    recorded = {study_page.job_key(j) for j in main} | {study_page.job_key(sanity_job)}
+    assert here in ran[0]  # a finished run directory wins over its record (run_jobs skips it as done)
+    assert not any(study_page.job_key(j) in recorded for j in ran[0] if j != here)
+    assert len(ran[0]) == len(planned) - len(recorded) + 1
+
+    study_page.write(SMALL, grid, False, "zenpref reproduce cpu", out, 2, committed)
+    data = json.loads((out.parent / "cpu-study.json").read_text())
+    assert len(data["runs"]) == len(records)
+
+    def run_of(r: dict) -> tuple[str, int, int]:
+        return (r["method"], r["labels"], r["seed"])
+
+    mine = next(r for r in data["runs"] if run_of(r) == ("ours", 40, here.cell.seed))
+    assert mine["final_return"] == -300.0 and mine["wall_s"] == 10.0  # the run directory's, not the record's
+    assert sorted((r for r in data["runs"] if r is not mine), key=run_of) == sorted(
+        (r for r in records if run_of(r) != run_of(mine)), key=run_of
+    )  # every other run as its record has it
+    assert data["sanity"]["runs"] == sanity
+    text = out.read_text()
+    from_records = len(records) - 1 + len(sanity)  # all but the run directory that is present
+    assert f"{from_records} of them are the committed `cpu-study.json`'s records" in text
+    assert "the runs' code at commit(s) `new1234`" in text
+    assert "the page last rendered from their run directories named `old1234`." in text
+    assert "### Reward recovery judged: does ours recover the true reward better than pebble?" in text
+    assert "| 20 | held-out accuracy |" in text and "| 80 | Spearman |" in text
+    assert kept_curve.read_bytes() == b"the committed figure"  # not redrawn without a curve
+    assert "(cpu-figures/returns_vs_steps_labels-20.png)" in text
+    assert "`returns_vs_steps_labels-20.png`: 6 of its 6 runs are committed records" in text
+    assert "`returns_vs_steps_labels-40.png`: 5 of its 6 runs are committed records" in text  # drawn from 1
+    assert "| 40 | pebble | 2 | -90" in text  # the records' figures in the tables
+    # Written again from its own output (the next rewrite, or the next machine): nothing changes.
+    again = study_page.committed_study(SMALL, out)
+    assert again.codes == ("old1234",)
+    study_page.write(SMALL, grid, False, "zenpref reproduce cpu", out, 2, again)
+    assert json.loads((out.parent / "cpu-study.json").read_text()) == data
+
+
+def test_a_study_whose_run_directories_are_all_present_writes_the_json_it_wrote_without_records(tmp_path):
+    grid, out = tmp_path / "grid", tmp_path / "docs" / "cpu.md"
+    out.parent.mkdir()
+    _write_runs(SMALL, grid, {"sac-gt": -150.0, "pebble": -900.0, "ours": -300.0})
+    study_page.write(SMALL, grid, False, "zenpref reproduce cpu", out, 2)
+    before = (out.parent / "cpu-study.json").read_bytes()
+    committed = study_page.committed_study(SMALL, out)
+    assert committed.records and committed.codes == ("new1234",)
+    study_page.write(SMALL, grid, False, "zenpref reproduce cpu", out, 2, committed)
+    assert (out.parent / "cpu-study.json").read_bytes() == before
+    assert "committed `cpu-study.json`'s records" not in out.read_text()

@@ -29,6 +29,10 @@ class Run:
     pearson: float = float("nan")
     spearman: float = float("nan")
     extra: dict = field(default_factory=dict)
+    # The committed JSON record this run stands in from, where its directory is absent (a grid
+    # resumed on another machine): its figures are the record's, and it has no curve, only the
+    # final evaluation (runtime/study/committed.py).
+    record: dict | None = None
 
 
 def load_run(path: Path) -> Run | None:
@@ -99,7 +103,11 @@ def on_grid(runs: list[Run], x: str, y: str, grid: np.ndarray) -> np.ndarray:
 
 
 def normalized_auc(run: Run) -> float:
-    """Mean return over training: trapezoid area under the eval curve / the steps it spans."""
+    """Mean return over training: trapezoid area under the eval curve / the steps it spans (a
+    committed record's own figure, which was computed so, where the curve is not at hand)."""
+    if run.record is not None:
+        value = run.record.get("mean_return")
+        return float("nan") if value is None else float(value)
     if len(run.steps) < 2:
         return float(run.returns[0])
     return float(np.trapezoid(run.returns, run.steps) / (run.steps[-1] - run.steps[0]))

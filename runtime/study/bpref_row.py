@@ -62,21 +62,38 @@ def section(path: Path, labels: int, groups: dict[str, list[Run]]) -> list[str]:
         "|---|---|---|---|",
         f"| {REFERENCE} | {len(reference)} | {_cell(ref_final)} | {_cell(ref_mean)} |",
     ]
-    compared = []
+    compared: list[tuple[str, np.ndarray, np.ndarray | None]] = []
+    from_records = 0
     for method in ("pebble", "ours"):
         runs = groups.get(method, [])
         if len(runs) < 2:
             continue
         final = np.array([r.returns[-1] for r in runs], float)
-        mean = np.array([mean_over(r, steps) for r in runs], float)
-        lines.append(f"| zenpref {method} | {len(runs)} | {_cell(final)} | {_cell(mean)} |")
+        # A committed record keeps the mean over training (a trapezoid over the curve), not the plain
+        # mean at B-Pref's steps, and no curve to take it from: that column needs every run's curve.
+        records = sum(r.record is not None for r in runs)
+        from_records = max(from_records, records)
+        mean = None if records else np.array([mean_over(r, steps) for r in runs], float)
+        shown = (
+            _cell(mean) if mean is not None else f"— ({records} of {len(runs)} runs are committed records)"
+        )
+        lines.append(f"| zenpref {method} | {len(runs)} | {_cell(final)} | {shown} |")
         compared.append((method, final, mean))
     if len(ref_final) < 2:
         return lines
     lines.append("")
     for method, final, mean in compared:
+        over = (
+            f"mean over evaluations {_diff(mean, ref_mean)}"
+            if mean is not None
+            else "mean over evaluations —"
+        )
+        lines.append(f"- zenpref {method} − {REFERENCE}: final return {_diff(final, ref_final)}; {over}.")
+    if from_records:
         lines.append(
-            f"- zenpref {method} − {REFERENCE}: final return {_diff(final, ref_final)}; "
-            f"mean over evaluations {_diff(mean, ref_mean)}."
+            "- The mean over evaluations cannot be taken from committed records: a record keeps the "
+            "final return and the mean return over training (a trapezoid over the whole curve), not "
+            "the evaluations at B-Pref's steps; it needs the run directories (the page as last rendered "
+            "from them, in git's history, has it)."
         )
     return lines

@@ -27,11 +27,16 @@ def committed_records(json_path: Path, key: Callable[[dict], Key]) -> dict[Key, 
     of one key mean the JSON is not one grid's: refuse it rather than pick one."""
     if not json_path.exists():
         return {}
-    out: dict[Key, dict] = {}
-    for rec in json.loads(json_path.read_text()).get("runs", []):
+    return by_key(json.loads(json_path.read_text()).get("runs", []), key, str(json_path))
+
+
+def by_key(records: list[dict], key: Callable[[dict], Key], where: str, into: dict | None = None) -> dict:
+    """`records` by `key`, added to `into` (a fresh dict where None); two of one key refused."""
+    out: dict[Key, dict] = {} if into is None else into
+    for rec in records:
         k = key(rec)
         if k in out:
-            raise ValueError(f"{json_path}: two records for {k!r}")
+            raise ValueError(f"{where}: two records for {k!r}")
         out[k] = rec
     return out
 

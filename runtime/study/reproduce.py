@@ -192,17 +192,24 @@ def run_and_write(
     from zenpref.runtime.study.study import run_study
 
     command = "zenpref " + " ".join(shlex.quote(a) for a in sys.argv[1:])
-    if not run:
-        command += "` from the runs of `zenpref reproduce cpu"
+    if not run:  # the grid that made the runs: this command without --page-only
+        grid_command = " ".join(shlex.quote(a) for a in sys.argv[1:] if a != "--page-only")
+        command += f"` from the runs of `zenpref {grid_command}"
+    # Read once, before the first rewrite replaces the JSON: the runs it records count as finished
+    # where their directories are absent (a new machine has no runs/).
+    committed = study_page.committed_study(study, out)
 
     def rewrite(_job) -> None:  # noqa: ANN001
         try:
-            study_page.write(study, grid_dir, full, command, out, parallel)
+            study_page.write(study, grid_dir, full, command, out, parallel, committed)
         except Exception as exc:  # noqa: BLE001 -- a page that fails to render must not stop the grid
             say(f"  could not rewrite {out}: {exc!r}")
 
     if run:
-        run_study(study, grid_dir, parallel, full, on_done=rewrite, say=say, slurm=slurm)
+        run_study(
+            study, grid_dir, parallel, full, on_done=rewrite, say=say, slurm=slurm,
+            committed=committed.records, key=study_page.job_key,
+        )  # fmt: skip
     rewrite(None)
     return out
 

@@ -9,12 +9,13 @@ show it.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Hashable
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 from zenpref.common.config import METHODS
+from zenpref.runtime.study.committed import still_to_run
 from zenpref.runtime.study.sweep import PACK, SEEDS, Cell, Job, done, run_jobs
 
 if TYPE_CHECKING:
@@ -338,10 +339,18 @@ def run_study(
     say: Callable[[str], None] = print,
     serial: bool = True,
     slurm: SlurmArray | None = None,
+    committed: dict | None = None,
+    key: Callable[[Job], Hashable] | None = None,
 ) -> list[Job]:
-    todo = jobs(study, grid, full)
+    """Runs the cells not finished yet; a run that `committed` records by `key` (the page's JSON, on
+    a machine without the grid's directories: study_page.committed_study) is finished
+    (runtime/study/committed.py)."""
+    planned = jobs(study, grid, full)
+    todo = still_to_run(planned, committed, key) if committed and key is not None else planned
     where = "as a SLURM job array" if slurm is not None else f"{parallel} at a time"
-    say(f"study {grid}: {len(todo)} cells, {sum(done(j.run_dir) for j in todo)} done, {where}")
+    say(f"study {grid}: {len(planned)} cells, {sum(done(j.run_dir) for j in planned)} done, {where}")
+    if len(todo) < len(planned):
+        say(f"  {len(planned) - len(todo)} runs stand in from the committed records")
     run_jobs(todo, parallel, say=say, serial=serial, on_done=on_done, pack=study.pack, slurm=slurm)
     return todo
 

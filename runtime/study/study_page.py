@@ -6,6 +6,8 @@ from __future__ import annotations
 import contextlib
 import json
 import math
+import re
+from dataclasses import dataclass
 from pathlib import Path
 
 import matplotlib
@@ -25,11 +27,21 @@ from zenpref.runtime.study.analysis import (  # noqa: E402
     mean_band,
     normalized_auc,
 )
+from zenpref.runtime.study.committed import by_key, stands_in  # noqa: E402
 from zenpref.runtime.study.feedback_efficiency import efficiency_lines  # noqa: E402
 from zenpref.runtime.study.plots import COLORS, METHOD_ORDER, figure  # noqa: E402
 from zenpref.runtime.study.study import CPU_STUDY, Study, StudyTask, jobs, labels_of, middle  # noqa: E402
-from zenpref.runtime.study.study_verdicts import plain_words, recovery_table, table, verdicts  # noqa: E402
-from zenpref.runtime.study.sweep import code_version  # noqa: E402
+from zenpref.runtime.study.study_verdicts import (  # noqa: E402
+    RecoveryVerdict,
+    plain_words,
+    recovery_plain_words,
+    recovery_table,
+    recovery_verdict_table,
+    recovery_verdicts,
+    table,
+    verdicts,
+)
+from zenpref.runtime.study.sweep import Job, code_version  # noqa: E402
 
 Grouped = dict[int, dict[str, list[Run]]]  # labels -> method -> runs
 FIELD_METHODS = (
@@ -54,7 +66,9 @@ def _clean(value: float) -> float | None:
 
 def wall_s(run: Run) -> float | None:
     """The run's share of its process's wall time: a pack of N seeds' wall over N (what a run
-    costs a core), a single run's wall."""
+    costs a core), a single run's wall; a committed record's own."""
+    if run.record is not None:
+        return run.record.get("wall_s")
     try:
         result = json.loads((run.path / "result.json").read_text())
     except (OSError, json.JSONDecodeError):
@@ -69,6 +83,8 @@ def core_seconds(result: dict) -> float | None:
 
 
 def record(run: Run, labels: int) -> dict:
+    if run.record is not None:  # written back as committed, so a resumed grid's JSON keeps it as it was
+        return dict(run.record)
     return {
         "method": run.method,
         "labels": 0 if run.method == "sac-gt" else labels,
@@ -83,14 +99,107 @@ def record(run: Run, labels: int) -> dict:
     }
 
 
-def finished(study: Study, grid: Path, task: StudyTask, full: bool) -> Grouped:
-    """The finished runs of one task, by budget and method; sac-gt is filed under every budget."""
+StudyKey = tuple[str, str, int, int]  # the task's cells (StudyTask.name), method, labels (0: sac-gt), seed
+
+
+@dataclass(frozen=True)
+class Committed:
+    """A study page's JSON as committed, read once before the grid's first rewrite replaces it: on
+    a machine without the grid's run directories (runs/ is not in git) its records stand in for
+    the runs they record (runtime/study/committed.py)."""
+
+    records: dict[StudyKey, dict]
+    tasks: dict[str, str]  # StudyTask.name -> the task as the JSON names it (`dmc:...`)
+    codes: tuple[str, ...] = ()  # the records' code commits, as the page rendered from their runs named them
+
+
+NOTHING_COMMITTED = Committed({}, {})
+
+
+def json_path(study: Study, out: Path) -> Path:
+    return out.with_name(study.json_name or f"{out.stem}-study.json")
+
+
+def job_key(job: Job) -> StudyKey:
+    """A job's run in the JSON's terms: its cells sit at `grid/TASK/labels-N/CELL` (study.cell_dir)."""
+    labels = 0 if job.cell.method == "sac-gt" else labels_of(job.run_dir)
+    return (job.run_dir.parent.parent.name, job.cell.method, labels, job.cell.seed)
+
+
+def committed_study(study: Study, out: Path) -> Committed:
+    """The records of the page's committed JSON (its main task's and its sanity row's), and the code
+    commits that the committed page names for them; nothing where the JSON is absent."""
+    path = json_path(study, out)
+    if not path.exists():
+        return NOTHING_COMMITTED
+    data = json.loads(path.read_text())
+    records: dict[StudyKey, dict] = {}
+    tasks: dict[str, str] = {}
+    for task, section in ((study.main, data), (study.sanity, data.get("sanity"))):
+        if task is None or not section:
+            continue
+        tasks[task.name] = section.get("task", task.name)
+
+        def key(rec: dict, name: str = task.name) -> StudyKey:
+            return (name, rec["method"], int(rec["labels"]), int(rec["seed"]))
+
+        by_key(section.get("runs", []), key, str(path), records)
+    codes = page_codes(out.read_text()) if records and out.exists() else ()
+    return Committed(records, tasks, codes)
+
+
+# The records do not name their runs' code; the page rendered from those runs did, in its header.
+# A page rendered from records says so in its own words, and is read back the same way next time.
+_RECORD_CODES = re.compile(r"the page last rendered from their run directories named ((?:`[^`]+`(?:, )?)+)")
+_RUN_CODES = re.compile(r"the runs' code at commit\(s\) ((?:`[^`]+`(?:, )?)+)")
+
+
+def page_codes(text: str) -> tuple[str, ...]:
+    match = _RECORD_CODES.search(text) or _RUN_CODES.search(text)
+    return tuple(re.findall(r"`([^`]+)`", match.group(1))) if match else ()
+
+
+def record_run(rec: dict, task: str, job: Job) -> Run:
+    """A committed record as a run: its final figures, no curve (one evaluation, at no known step)."""
+
+    def value(key: str) -> float:
+        v = rec.get(key)
+        return float("nan") if v is None else float(v)
+
+    return Run(
+        path=job.run_dir,
+        method=rec["method"],
+        preset=job.cell.preset,
+        seed=int(rec["seed"]),
+        task=task,
+        metaworld_mode="bpref",
+        steps=np.array([np.nan]),
+        labels=np.array([rec.get("labels_used", rec["labels"])], float),
+        returns=np.array([value("final_return")]),
+        success=np.array([np.nan]),
+        heldout_accuracy=value("heldout_accuracy"),
+        pearson=value("pearson"),
+        spearman=value("spearman"),
+        record=rec,
+    )
+
+
+def finished(
+    study: Study, grid: Path, task: StudyTask, full: bool, committed: Committed = NOTHING_COMMITTED
+) -> Grouped:
+    """The finished runs of one task, by budget and method; sac-gt is filed under every budget. A
+    committed record stands in for a run whose directory has no finished run; a finished run
+    always wins over its record."""
     out: Grouped = {labels: {} for labels in task.budgets}
     for job in jobs(study, grid, full):
-        mine = str(job.run_dir).startswith(str(grid / task.name))
-        if not mine or not (job.run_dir / "result.json").exists():
+        if job.run_dir.parent.parent != grid / task.name:
             continue
-        run = load_run(job.run_dir)
+        if (rec := stands_in(job, committed.records, job_key)) is not None:
+            run = record_run(rec, committed.tasks.get(task.name, task.name), job)
+        elif not (job.run_dir / "result.json").exists():
+            continue
+        else:
+            run = load_run(job.run_dir)
         if run is None:
             continue
         targets = task.budgets if run.method == "sac-gt" else (labels_of(job.run_dir),)
@@ -166,8 +275,12 @@ def _value(run: Run, attr: str) -> float:
     return float(run.returns[-1]) if attr == "final_return" else float(getattr(run, attr))
 
 
-def figures(task: StudyTask, at: Grouped, out: Path) -> list[Path]:
+def figures(task: StudyTask, at: Grouped, out: Path) -> tuple[list[Path], list[str]]:
+    """The figures, and what the page must say of those that committed records could not draw:
+    a record keeps no curve, so a budget's return-vs-steps figure is drawn from the runs whose
+    directories are present, and where none is, the committed figure (if any) is left as it was."""
     out.mkdir(parents=True, exist_ok=True)
+    notes: list[str] = []
     paths = [
         budget_figure(at, "final_return", "final return (mean, 95 % band)",
                       f"{task.name}: final return vs labels", out / "final_return_vs_labels.png"),
@@ -177,15 +290,25 @@ def figures(task: StudyTask, at: Grouped, out: Path) -> list[Path]:
                       f"{task.name}: reward recovery vs labels", out / "spearman_vs_labels.png"),
     ]  # fmt: skip
     for labels, groups in sorted(at.items()):
-        runs = [r for group in groups.values() for r in group]
+        every = [r for group in groups.values() for r in group]
+        runs = [r for r in every if r.record is None]
+        path = out / f"returns_vs_steps_labels-{labels}.png"
+        if every and len(runs) < len(every):
+            kept = "left as committed" if path.exists() else "not drawn"
+            notes.append(
+                f"`{path.name}`: {len(every) - len(runs)} of its {len(every)} runs are committed records, "
+                "which keep no curve; "
+                + (f"drawn from the other {len(runs)}." if runs else f"{kept}, from the run directories.")
+            )
+            if not runs and path.exists():
+                paths.append(path)
         if runs:
             fig = figure(runs, "returns", "steps", "true return (eval, mean and 95 % band)",
                          f"{task.name}, {labels} labels: return vs env steps")  # fmt: skip
-            path = out / f"returns_vs_steps_labels-{labels}.png"
             fig.savefig(path, dpi=120)
             plt.close(fig)
             paths.append(path)
-    return paths
+    return paths, notes
 
 
 def results_table(at: Grouped) -> list[str]:
@@ -241,34 +364,52 @@ def _yes(flag: bool) -> str:
     return "yes" if flag else "no"
 
 
-def coverage(study: Study, grid: Path, full: bool) -> tuple[int, int, float, list[str]]:
-    """Runs finished, runs planned, their run time, and the code versions they ran."""
+def coverage(
+    study: Study, grid: Path, full: bool, committed: Committed = NOTHING_COMMITTED
+) -> tuple[int, int, float, list[str], int]:
+    """Runs finished, runs planned, their run time, the code versions they ran, and how many of the
+    finished are committed records standing in for absent run directories."""
     planned = jobs(study, grid, full)
-    walls, codes = [], set()
+    walls, codes, from_records = [], set(), 0
     for job in planned:
+        if (rec := stands_in(job, committed.records, job_key)) is not None:
+            from_records += 1
+            walls.append(rec.get("wall_s") or 0.0)
+            continue
         with contextlib.suppress(OSError, json.JSONDecodeError):
             result = json.loads((job.run_dir / "result.json").read_text())
             if (share := core_seconds(result)) is not None:
                 walls.append(share)
                 codes.add(result.get("code", "not recorded"))
-    return len(walls), len(planned), float(sum(walls)), sorted(codes)
+    return len(walls), len(planned), float(sum(walls)), sorted(codes), from_records
 
 
-def write(study: Study, grid: Path, full: bool, command: str, out: Path, parallel: int) -> None:
-    main = finished(study, grid, study.main, full)
-    sanity = finished(study, grid, study.sanity, full) if study.sanity is not None else None
+def write(
+    study: Study,
+    grid: Path,
+    full: bool,
+    command: str,
+    out: Path,
+    parallel: int,
+    committed: Committed = NOTHING_COMMITTED,
+) -> None:
+    """Rewrites the page and its JSON from the grid's finished runs, and from `committed` (the JSON
+    as committed, read before the grid started: `committed_study`) where a run's directory is absent."""
+    main = finished(study, grid, study.main, full, committed)
+    sanity = finished(study, grid, study.sanity, full, committed) if study.sanity is not None else None
     data = task_json(study.main, main)
     if sanity is not None:
         data["sanity"] = task_json(study.sanity, sanity)
     data["grid"] = "full" if full else "reduced"
-    json_path = out.with_name(study.json_name or f"{out.stem}-study.json")
-    json_path.write_text(json.dumps(data, indent=1) + "\n")
+    written = json_path(study, out)
+    written.write_text(json.dumps(data, indent=1) + "\n")
     if not any(main.values()):
         return
     figures_dir = out.parent / (out.stem + "-figures")
-    paths = figures(study.main, main, figures_dir)
+    paths, figure_notes = figures(study.main, main, figures_dir)
     found = verdicts(main)
-    done_count, planned, run_seconds, codes = coverage(study, grid, full)
+    recovered = recovery_verdicts(main)
+    done_count, planned, run_seconds, codes, from_records = coverage(study, grid, full, committed)
     first = next(r for groups in main.values() for group in groups.values() for r in group)
     rand = random_policy_return(first.task, episodes=10, seed=0, metaworld_mode=first.metaworld_mode)
     m = machine()
@@ -279,11 +420,12 @@ def write(study: Study, grid: Path, full: bool, command: str, out: Path, paralle
     lines = [
         f"# zenpref on two CPU cores: where unlabeled data pays, on `{data['task']}`",
         "",
-        f"Made by `{command}` on {m['cpu']}, {m['cpus']} cores, torch {m['torch']}; the runs' code at "
-        f"commit(s) {', '.join(f'`{c}`' for c in codes)}, this page rendered at `{code_version()}`. "
+        f"Made by `{command}` on {m['cpu']}, {m['cpus']} cores, torch {m['torch']}; "
+        + (f"the runs' code at commit(s) {', '.join(f'`{c}`' for c in codes)}, " if codes else "")
+        + f"this page rendered at `{code_version()}`. "
         f"{done_count} of {planned} planned runs finished ({run_seconds / 3600:.1f} core-hours, "
         f"{parallel} process{'es' if parallel != 1 else ''} at a time); this page and "
-        f"`{json_path.name}` are rewritten as they finish.",
+        f"`{written.name}` are rewritten as they finish." + _from_records(from_records, written, committed),
         "",
         study.why,
         "",
@@ -301,6 +443,7 @@ def write(study: Study, grid: Path, full: bool, command: str, out: Path, paralle
         "",
         *[f"![{p.stem}]({figures_dir.name}/{p.name})" for p in paths],
         "",
+        *([*(f"- {n}" for n in figure_notes), ""] if figure_notes else []),
         "## The paper's claims at each budget",
         "",
         "Final return at the last evaluation, difference of means over seeds, 95 % bootstrap interval "
@@ -316,6 +459,7 @@ def write(study: Study, grid: Path, full: bool, command: str, out: Path, paralle
         *plain_words(found),
         *efficiency_lines(main),
         "",
+        *(_recovery_section(recovered) if {"ours", "pebble"} <= _methods_of(study) else []),
         "### Reward recovery beside each claim (the final reward model of each run)",
         "",
         "Held-out accuracy on the reward service's held-out pairs (perfectly rational labels of the "
@@ -344,6 +488,44 @@ def write(study: Study, grid: Path, full: bool, command: str, out: Path, paralle
     if study.main == CPU_STUDY.main:  # the extended grid runs on this task
         lines += [FIELD_METHODS, "", SECOND_TASK, ""]
     out.write_text("\n".join(lines))
+
+
+def _from_records(count: int, written: Path, committed: Committed) -> str:
+    """The header's sentence on the rows that came from committed records, if any did."""
+    if not count:
+        return ""
+    codes = ", ".join(f"`{c}`" for c in committed.codes) or "no commit"
+    return (
+        f" {count} of them are the committed `{written.name}`'s records, read where this machine lacks "
+        "their run directories (runtime/study/committed.py): every table and verdict takes the "
+        "records' figures (final return, mean return over training, held-out accuracy, Pearson, "
+        "Spearman, wall time), and a record keeps no learning curve. The records do not name their "
+        f"runs' code; the page last rendered from their run directories named {codes}."
+    )
+
+
+def _methods_of(study: Study) -> set[str]:
+    return set(study.core_methods + study.middle_methods)
+
+
+def _recovery_section(recovered: list[RecoveryVerdict]) -> list[str]:
+    """Reward recovery judged as a claim of its own (study_verdicts.recovery_verdicts)."""
+    return [
+        "### Reward recovery judged: does ours recover the true reward better than pebble?",
+        "",
+        "The paper claims much better reward recovery as a result in itself, so it is judged here "
+        "as a claim of its own: ours − pebble at each budget on the final reward model's held-out "
+        "accuracy and on its Spearman correlation with the true segment returns, the difference of "
+        "means over seeds with its 95 % bootstrap interval (10 000 draws), Welch's p, and Holm's "
+        f"correction over this family alone ({len(recovered)} comparisons: both measures × the "
+        "budgets), kept apart from the return family above. The same rule: **holds** when the "
+        "interval lies above 0, **reversed** when it lies below, else **not resolved**.",
+        "",
+        *(recovery_verdict_table(recovered) if recovered else []),
+        *([""] if recovered else []),
+        *recovery_plain_words(recovered),
+        "",
+    ]
 
 
 def _seed_counts(study: Study) -> str:

@@ -176,3 +176,92 @@ def _sides(v: Verdict, at: dict[int, dict[str, list[Run]]]) -> tuple[list[Run], 
 def _measured(runs: list[Run], attr: str) -> np.ndarray:
     values = np.array([getattr(r, attr) for r in runs], float)
     return values[~np.isnan(values)]
+
+
+# Reward recovery as a claim of its own (issue 37): the paper's abstract claims "much better reward
+# recovery" as a result in itself, so "ours recovers the true reward better than pebble" is judged
+# by the same rule as the return claims, on each measure of the final reward model, with Holm's
+# correction over its own family (both measures x budgets), apart from the return family.
+RECOVERY_MEASURES = (("heldout_accuracy", "held-out accuracy"), ("spearman", "Spearman"))
+
+
+@dataclass(frozen=True)
+class RecoveryVerdict:
+    labels: int
+    measure: str  # how the page names it
+    means: tuple[float, float]  # ours, pebble
+    seeds: tuple[int, int]  # runs with the measure, each side
+    difference: dict  # bootstrap_difference of the measure, ours - pebble
+    verdict: str
+
+
+def recovery_verdicts(
+    at: dict[int, dict[str, list[Run]]], better: str = "ours", worse: str = "pebble"
+) -> list[RecoveryVerdict]:
+    """`better` > `worse` on each recovery measure at every budget where both have it from two runs
+    or more (a record without the measure, or a run whose reward never trained, is left out)."""
+    out = []
+    for labels in sorted(at):
+        groups = at[labels]
+        for attr, name in RECOVERY_MEASURES:
+            a, b = _measured(groups.get(better, []), attr), _measured(groups.get(worse, []), attr)
+            if len(a) < 2 or len(b) < 2:
+                continue
+            d = bootstrap_difference(a, b)
+            verdict = judge(">", d["ci_low"], d["ci_high"])
+            out.append(
+                RecoveryVerdict(
+                    labels, name, (float(a.mean()), float(b.mean())), (len(a), len(b)), d, verdict
+                )
+            )
+    return out
+
+
+def _p_or_one(p: float) -> float:
+    """Welch's p where it exists; 1 where it cannot be computed (no spread on either side), so that
+    Holm's step-down over the family stays defined."""
+    return 1.0 if np.isnan(p) else p
+
+
+def recovery_holm(found: list[RecoveryVerdict]) -> list[float]:
+    return holm([_p_or_one(v.difference["welch_p"]) for v in found])
+
+
+def recovery_verdict_table(found: list[RecoveryVerdict]) -> list[str]:
+    lines = [
+        "| labels | measure | ours, pebble (runs) | ours − pebble (95 % CI) | P(better) | Welch p "
+        f"| Holm p (family of {len(found)}) | ours > pebble |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for v, p in zip(found, recovery_holm(found), strict=True):
+        d = v.difference
+        lines.append(
+            f"| {v.labels} | {v.measure} | {v.means[0]:.3f}, {v.means[1]:.3f} ({v.seeds[0]}, {v.seeds[1]}) "
+            f"| {interval_text(d, 3)} | {d['p_greater']:.2f} | {d['welch_p']:.3f} | {p:.2f} "
+            f"| **{v.verdict}** |"
+        )
+    return lines
+
+
+def recovery_plain_words(found: list[RecoveryVerdict]) -> list[str]:
+    """One line: where the recovery claim holds, goes the other way, or is not resolved, and what
+    survives Holm's correction over its family."""
+    if not found:
+        return [
+            "- Not judged yet: no budget has a recovery measure from two or more runs of both ours "
+            "and pebble."
+        ]
+    parts = []
+    for word in ("holds", "reversed", "not resolved"):
+        where = [f"{v.measure} at {v.labels}" for v in found if v.verdict == word]
+        if where:
+            parts.append(f"{word} for {'; '.join(where)}")
+    survive = [
+        f"{v.measure} at {v.labels}" for v, p in zip(found, recovery_holm(found), strict=True) if p < 0.05
+    ]
+    held = sum(v.verdict == "holds" for v in found)
+    return [
+        f"- **ours recovers the true reward better than pebble** — {' — '.join(parts)}: of {len(found)} "
+        f"comparisons {held} hold; after Holm's correction over the {len(found)}, "
+        + (f"these remain below 0.05: {'; '.join(survive)}." if survive else "none remains below 0.05.")
+    ]
