@@ -104,11 +104,16 @@ class TrajectoryBank:
             out[row] = ep.sa[start : start + length]
         return refs, out
 
-    def sample_unqueried_segments(self, count: int, length: int, rng: np.random.Generator) -> np.ndarray:
+    def sample_unqueried_segments(
+        self, count: int, length: int, rng: np.random.Generator, recent: int = 0
+    ) -> np.ndarray:
         """`count` segments that overlap no queried window (the triplet loss's anchors): a
-        uniform episode among those with such a window, then a uniform such start. Empty
-        `[0, length, D]` when every window of every episode has been queried."""
-        choices = [(ep, self._unqueried_starts(ep, length)) for ep in self.eligible(length)]
+        uniform episode among those with such a window (with `recent` > 0, among the `recent`
+        newest episodes only), then a uniform such start. Empty `[0, length, D]` when every
+        window of every such episode has been queried."""
+        # `recent` = 0 must leave the draws as they were before it existed: the whole bank, in
+        # FIFO order, so a finished run with the default resumes and repeats exactly.
+        choices = [(ep, self._unqueried_starts(ep, length)) for ep in self.eligible(length, recent=recent)]
         choices = [(ep, starts) for ep, starts in choices if len(starts)]
         out = np.empty((count if choices else 0, length, self.obs_dim + self.act_dim), np.float32)
         if not choices:

@@ -147,8 +147,10 @@ class RewardTrainer:
         if cfg.triplet_weight > 0:
             # Anchors: unlabeled segments from the bank, windows no query has asked about
             # (Assumption 1: what has not been queried counts as preferred); one per
-            # labelled pair, the same for all members.
-            anchors = bank.sample_unqueried_segments(batch, length, self.rng)
+            # labelled pair, the same for all members. With triplet_anchor_recent_episodes the
+            # anchors are the newest episodes' only: closer to the policy the reward now serves.
+            recent = cfg.triplet_anchor_recent_episodes
+            anchors = bank.sample_unqueried_segments(batch, length, self.rng, recent)
             if len(anchors):
                 inputs.append(self._tensor(anchors).reshape(1, -1, dim).expand(members, -1, -1))
             else:

@@ -107,6 +107,53 @@ def test_with_every_window_queried_there_is_no_anchor():
     assert bank.sample_unqueried_segments(5, 10, np.random.default_rng(0)).shape == (0, 10, 5)
 
 
+def anchors_as_before(bank: TrajectoryBank, count: int, length: int, rng: np.random.Generator) -> np.ndarray:
+    """The anchor draw as it was before `recent` existed (issue 37), kept to pin the default."""
+    choices = [(ep, bank._unqueried_starts(ep, length)) for ep in bank.eligible(length)]
+    choices = [(ep, starts) for ep, starts in choices if len(starts)]
+    out = np.empty((count if choices else 0, length, 5), np.float32)
+    for row, index in enumerate(rng.integers(len(choices), size=count) if choices else ()):
+        ep, starts = choices[index]
+        start = int(starts[rng.integers(len(starts))])
+        out[row] = ep.sa[start : start + length]
+    return out
+
+
+def test_triplet_anchors_from_the_whole_bank_draw_as_before():
+    bank = indexed_bank(episodes=6)
+    refs, _ = bank.sample_segments(8, 10, np.random.default_rng(0))
+    for ref in refs:
+        bank.mark_queried(ref)
+    before = anchors_as_before(bank, 500, 10, np.random.default_rng(7))
+    rng = np.random.default_rng(7)
+    assert np.array_equal(bank.sample_unqueried_segments(500, 10, rng), before)
+    assert np.array_equal(bank.sample_unqueried_segments(500, 10, np.random.default_rng(7), recent=0), before)
+    # The default leaves the generator where it left it, so every later draw of a run is unchanged.
+    old = np.random.default_rng(7)
+    anchors_as_before(bank, 500, 10, old)
+    assert rng.integers(1 << 30) == old.integers(1 << 30)
+
+
+def test_triplet_anchors_come_from_the_newest_episodes_only():
+    bank = indexed_bank(episodes=6)
+    bank.mark_queried(SegmentRef("a/0/5", 20, 10))
+    anchors = bank.sample_unqueried_segments(3000, 10, np.random.default_rng(1), recent=2)
+    drawn = {(int(a[0, 1]), int(a[0, 0])) for a in anchors}
+    free = {(e, s) for e in (4, 5) for s in range(51) if e == 4 or not 10 < s < 30}
+    assert drawn == free  # episodes 4 and 5 alone, and only their unqueried windows
+    # More episodes asked for than the bank holds: the whole bank.
+    wide = bank.sample_unqueried_segments(3000, 10, np.random.default_rng(1), recent=50)
+    assert {int(a[0, 1]) for a in wide} == set(range(6))
+
+
+def test_with_the_newest_episodes_all_queried_there_is_no_anchor_though_older_ones_are_free():
+    bank = indexed_bank(episodes=3, length=20)
+    for start in (0, 10):
+        bank.mark_queried(SegmentRef("a/0/2", start, 10))
+    assert bank.sample_unqueried_segments(5, 10, np.random.default_rng(0), recent=1).shape == (0, 10, 5)
+    assert len(bank.sample_unqueried_segments(5, 10, np.random.default_rng(0), recent=2)) == 5
+
+
 def test_the_paper_reading_of_action_distance_draws_pairs_anywhere_in_the_trajectory():
     bank = indexed_bank(episodes=3, length=100)
     rng = np.random.default_rng(0)

@@ -7,6 +7,7 @@ import torch
 from tests.helpers import experience
 from zenpref.common.config import RewardConfig
 from zenpref.common.reward_model import RewardEnsemble
+from zenpref.common.types import SegmentRef
 from zenpref.reward_service.bank import TrajectoryBank
 from zenpref.reward_service.pairs import PairSet
 from zenpref.reward_service.surf import crop_masks, pseudo_labels
@@ -170,3 +171,21 @@ def test_the_capped_action_distance_keeps_todays_targets():
     trainer = RewardTrainer(RewardEnsemble.from_config(OBS, ACT, cfg), cfg, rng)
     _, _, target = trainer._action_distance_pairs(pairs, bank)
     assert target.min() >= 1 / 7 - 1e-6 and target.max() == pytest.approx(1.0)
+
+
+def test_anchors_from_the_newest_episodes_only_leave_no_triplet_term_once_those_are_all_queried():
+    torch.manual_seed(0)
+    rng = np.random.default_rng(5)
+    bank, pairs = bank_and_pairs(64, rng)
+    newest = bank.finished[-1]
+    for start in range(0, newest.sa.shape[0], H):  # every window of the newest episode was asked about
+        bank.mark_queried(SegmentRef(newest.episode_id, start, H))
+    cfg = dataclasses.replace(CFG, ad_weight=0.0, max_epochs=1, batch_pairs=64)
+    only_newest = dataclasses.replace(cfg, triplet_anchor_recent_episodes=1)
+    trainer = RewardTrainer(RewardEnsemble(OBS, ACT, 3, 32, 2), only_newest, rng)
+    stats = trainer.train(pairs, bank)
+    assert trainer.no_anchor_steps == stats.steps == 1 and "triplet_loss" not in stats.losses
+    two_newest = dataclasses.replace(cfg, triplet_anchor_recent_episodes=2)
+    trainer = RewardTrainer(RewardEnsemble(OBS, ACT, 3, 32, 2), two_newest, rng)
+    stats = trainer.train(pairs, bank)
+    assert trainer.no_anchor_steps == 0 and "triplet_loss" in stats.losses
