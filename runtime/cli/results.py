@@ -263,3 +263,43 @@ def reproduce_gpu_10min(
 
     out.parent.mkdir(parents=True, exist_ok=True)
     typer.echo(f"wrote {gpu_10min(out, grid, seeds, parallel, say=typer.echo)}")
+
+
+@reproduce_app.command("sensitivity")
+def reproduce_sensitivity(
+    confirm: bool = typer.Option(
+        False,
+        "--confirm",
+        help="The confirmation instead of the tuning: pebble, the winner and both with the reward "
+        "standardised, 20 fresh seeds (80 runs); needs the tuning complete.",
+    ),
+    parallel: int = typer.Option(2, min=1, help="Packs at a time."),
+    page_only: bool = typer.Option(False, "--page-only", help="Write the page of the runs finished so far."),
+    plan: bool = typer.Option(
+        False,
+        "--plan",
+        help="Only write the registered plan (sensitivity-plan.md), to commit before any run.",
+    ),
+    results: Path = typer.Option(Path("docs/results"), help="Where the plan, page and JSON go."),
+    grid: Path = typer.Option(Path("runs/sensitivity"), help="Where the runs go (resumable)."),
+    slurm: bool = SlurmOpt,
+    slurm_args: str = SlurmArgsOpt,
+) -> None:
+    """Issue 37's sensitivity sweep of the paper's losses at 20 labels -> sensitivity.md, .json."""
+    from zenpref.runtime.study import sensitivity
+
+    results.mkdir(parents=True, exist_ok=True)
+    if plan:
+        path = results / sensitivity.PLAN_NAME
+        path.write_text(sensitivity.plan_markdown())
+        typer.echo(f"wrote {path}; commit it before the sweep's first run")
+        return
+    command = "zenpref " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    array = slurm_array(slurm, slurm_args, parallel)
+    try:
+        written = sensitivity.reproduce(
+            results, grid, parallel, confirm, command, typer.echo, not page_only, array
+        )
+    except sensitivity.PlanError as err:
+        fail(str(err))
+    typer.echo(f"wrote {written}")
