@@ -3,6 +3,7 @@ every run, on metrics recorded from a real tiny grid (tests/data/grid)."""
 
 import json
 import math
+import shutil
 from dataclasses import replace
 from pathlib import Path
 
@@ -290,7 +291,7 @@ def test_reward_recovery_is_judged_ours_against_pebble_with_holm_over_its_own_fa
     words = recovery_plain_words(found)[0]
     assert "holds for held-out accuracy at 20; Spearman at 20" in words
     assert "reversed for held-out accuracy at 40; Spearman at 40" in words
-    assert "of 4 comparisons 2 hold" in words
+    assert "of 4 comparisons 2 hold;" in words
     assert recovery_plain_words([])[0].startswith("- Not judged yet")
 
 
@@ -378,6 +379,16 @@ def test_a_study_resumed_without_its_run_directories_takes_the_committed_records
     assert again.codes == ("old1234",)
     study_page.write(SMALL, grid, False, "zenpref reproduce cpu", out, 2, again)
     assert json.loads((out.parent / "cpu-study.json").read_text()) == data
+    # With no run directory at all, the committed figures are left as they were, not redrawn from
+    # the records' rounded figures.
+    shutil.rmtree(here.run_dir)
+    (figures_dir / "final_return_vs_labels.png").write_bytes(b"committed")
+    study_page.write(
+        SMALL, grid, False, "zenpref reproduce cpu", out, 2, study_page.committed_study(SMALL, out)
+    )
+    assert (figures_dir / "final_return_vs_labels.png").read_bytes() == b"committed"
+    assert json.loads((out.parent / "cpu-study.json").read_text()) == data
+    assert "(cpu-figures/final_return_vs_labels.png)" in out.read_text()
 
 
 def test_a_study_whose_run_directories_are_all_present_writes_the_json_it_wrote_without_records(tmp_path):

@@ -278,27 +278,37 @@ def _value(run: Run, attr: str) -> float:
 def figures(task: StudyTask, at: Grouped, out: Path) -> tuple[list[Path], list[str]]:
     """The figures, and what the page must say of those that committed records could not draw:
     a record keeps no curve, so a budget's return-vs-steps figure is drawn from the runs whose
-    directories are present, and where none is, the committed figure (if any) is left as it was."""
+    directories are present, and where none is, the committed figure (if any) is left as it was.
+    A figure against the budget whose runs are all records is left as committed too: it was drawn
+    from the runs' own figures, which the records keep rounded."""
     out.mkdir(parents=True, exist_ok=True)
     notes: list[str] = []
-    paths = [
-        budget_figure(at, "final_return", "final return (mean, 95 % band)",
-                      f"{task.name}: final return vs labels", out / "final_return_vs_labels.png"),
-        budget_figure(at, "heldout_accuracy", "held-out preference accuracy (final)",
-                      f"{task.name}: reward recovery vs labels", out / "heldout_accuracy_vs_labels.png"),
-        budget_figure(at, "spearman", "Spearman, learned vs true reward (final)",
-                      f"{task.name}: reward recovery vs labels", out / "spearman_vs_labels.png"),
-    ]  # fmt: skip
+    everything = [r for groups in at.values() for group in groups.values() for r in group]
+    only_records = bool(everything) and all(r.record is not None for r in everything)
+    paths = []
+    for attr, ylabel, what, name in (
+        ("final_return", "final return (mean, 95 % band)", "final return", "final_return_vs_labels.png"),
+        ("heldout_accuracy", "held-out preference accuracy (final)", "reward recovery",
+         "heldout_accuracy_vs_labels.png"),
+        ("spearman", "Spearman, learned vs true reward (final)", "reward recovery", "spearman_vs_labels.png"),
+    ):  # fmt: skip
+        path = out / name
+        if not (only_records and path.exists()):
+            budget_figure(at, attr, ylabel, f"{task.name}: {what} vs labels", path)
+        paths.append(path)
     for labels, groups in sorted(at.items()):
         every = [r for group in groups.values() for r in group]
         runs = [r for r in every if r.record is None]
         path = out / f"returns_vs_steps_labels-{labels}.png"
         if every and len(runs) < len(every):
-            kept = "left as committed" if path.exists() else "not drawn"
+            kept = (
+                "left as committed, drawn when their run directories were here"
+                if path.exists()
+                else "not drawn"
+            )
             notes.append(
                 f"`{path.name}`: {len(every) - len(runs)} of its {len(every)} runs are committed records, "
-                "which keep no curve; "
-                + (f"drawn from the other {len(runs)}." if runs else f"{kept}, from the run directories.")
+                "which keep no curve; " + (f"drawn from the other {len(runs)}." if runs else f"{kept}.")
             )
             if not runs and path.exists():
                 paths.append(path)

@@ -260,8 +260,9 @@ def recovery_plain_words(found: list[RecoveryVerdict]) -> list[str]:
         f"{v.measure} at {v.labels}" for v, p in zip(found, recovery_holm(found), strict=True) if p < 0.05
     ]
     held = sum(v.verdict == "holds" for v in found)
+    hold = "holds" if held == 1 else "hold"
     return [
         f"- **ours recovers the true reward better than pebble** — {' — '.join(parts)}: of {len(found)} "
-        f"comparisons {held} hold; after Holm's correction over the {len(found)}, "
+        f"comparisons {held} {hold}; after Holm's correction over the {len(found)}, "
         + (f"these remain below 0.05: {'; '.join(survive)}." if survive else "none remains below 0.05.")
     ]
