@@ -230,6 +230,27 @@ def _budgets(text: str | None) -> tuple[int, ...] | None:
     return budgets
 
 
+@reproduce_app.command("aggregate")
+def reproduce_aggregate(
+    results: Path = typer.Option(Path("docs/results"), help="Where the study JSONs are and the page goes."),
+    reps: int = typer.Option(10_000, min=100, help="Bootstrap draws."),
+) -> None:
+    """ours vs pebble over every cell of both tasks: rliable's IQM and probability of improvement,
+    stratified bootstrap intervals, from the committed study JSONs -> aggregate.md, aggregate.json."""
+    try:
+        import rliable  # noqa: F401
+    except ImportError:
+        fail("rliable is not installed: pip install -r requirements/ci.txt (rliable 1.2.0, arch<8)")
+    from zenpref.runtime.study.aggregate import write
+
+    command = "zenpref " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    try:
+        written = write(results, command, reps)
+    except ValueError as exc:
+        fail(str(exc))
+    typer.echo(f"wrote {written} and {written.with_suffix('.json')}")
+
+
 @reproduce_app.command("gpu")
 def reproduce_gpu(
     task: str = typer.Option("quadruped-walk", help="quadruped-walk (1000 labels) or sweep-into (10 000)."),
