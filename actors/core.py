@@ -57,7 +57,10 @@ def eval_seeds(eval_seed: int, episodes: int) -> list[int]:
 
 
 def lockstep_episodes(
-    envs: Sequence[Env], act: Callable[[np.ndarray], np.ndarray], record: Callable[[int], None] | None = None
+    envs: Sequence[Env],
+    act: Callable[[np.ndarray], np.ndarray],
+    record: Callable[[int], None] | None = None,
+    on_step: Callable[[int, np.ndarray, np.ndarray, float], None] | None = None,
 ) -> list[Episode]:
     """One episode on each of `envs`, all stepped together: each step is one call of `act`
     (observations `[n, obs_dim]` -> actions `[n, act_dim]`) on the episodes still running, in
@@ -65,7 +68,8 @@ def lockstep_episodes(
     Episodes may end at different steps (a termination, a success, a shorter time limit).
 
     `record(i)` is called after `envs[i]`'s reset and after each of its steps (a video's frames,
-    read from that environment's state); it must not touch the episode.
+    read from that environment's state); it must not touch the episode. `on_step(i, obs, action,
+    reward)` sees each step of `envs[i]`: the observation acted on, the action and its true reward.
     """
     obs = []
     for i, env in enumerate(envs):
@@ -78,7 +82,10 @@ def lockstep_episodes(
         actions = act(np.stack([obs[i] for i in running]))
         still = []
         for i, action in zip(running, actions, strict=True):
+            acted_on = obs[i]
             result = envs[i].step(action)
+            if on_step is not None:
+                on_step(i, acted_on, action, result.reward)
             totals[i] += result.reward
             successes[i] = max(successes[i], result.success)
             steps[i] += 1
@@ -109,6 +116,23 @@ _FIELDS = (
     "version",
     "physics",
 )
+
+
+class EvalTrace:
+    """Every step of an evaluation's episodes: the inputs of the learned reward, `[obs, action]`,
+    and the true reward, per episode (what the evaluator scores the reward model on)."""
+
+    def __init__(self, episodes: int) -> None:
+        self.sa: list[list[np.ndarray]] = [[] for _ in range(episodes)]
+        self.rewards: list[list[float]] = [[] for _ in range(episodes)]
+
+    def add(self, index: int, obs: np.ndarray, action: np.ndarray, reward: float) -> None:
+        self.sa[index].append(np.concatenate([obs, action]).astype(np.float32))
+        self.rewards[index].append(float(reward))
+
+    def episodes(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        """(sa `[T, D]`, true rewards `[T]`) of each episode that took a step."""
+        return [(np.stack(sa), np.asarray(r)) for sa, r in zip(self.sa, self.rewards, strict=True) if sa]
 
 
 class ActorCore:
@@ -143,6 +167,7 @@ class ActorCore:
         # Evaluation episodes 1.. on plain environments (eval_env plays episode 0): made at the
         # first evaluation, which is when their number is known, and kept for the next ones.
         self._eval_extra: list[Env] = []
+        self.last_eval: EvalTrace | None = None  # the newest evaluation's steps
         self.rng = np.random.default_rng(int(seeds[cfg.envs + 1]))
         torch.manual_seed(int(seeds[cfg.envs + 1]))
         self.policy = SquashedGaussianActor(
@@ -261,7 +286,10 @@ class ActorCore:
         video's frames, taken from `eval_env`'s state); it must not touch the episode.
         """
         envs = self.eval_envs(episodes)
-        played = lockstep_episodes(envs, lambda obs: self._act(obs, deterministic=True), _first_only(record))
+        trace = EvalTrace(episodes)
+        act = lambda obs: self._act(obs, deterministic=True)  # noqa: E731
+        played = lockstep_episodes(envs, act, _first_only(record), trace.add)
+        self.last_eval = trace
         return EvalResult(
             env_steps=env_steps,
             policy_version=self.policy_version,

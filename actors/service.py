@@ -25,6 +25,7 @@ from zenpref.actors.driver import (
     Stop,
     Wait,
 )
+from zenpref.actors.eval_reward import EvalRewardScorer
 from zenpref.common import wire
 from zenpref.common.checkpoint import Checkpointer
 from zenpref.common.config import ExperimentConfig
@@ -102,6 +103,12 @@ class ActorShell(RoleShell):
         self.out = bus.publisher(bus.keys.traj(core.actor_id))
         self.policy = bus.latest(bus.keys.policy_weights, lambda p: wire.decode_weights(p, "policy"))
         self.flow = bus.latest(bus.keys.flow, wire.decode_flow)
+        # The evaluator scores the learned reward on its episodes against the true reward (issue 37);
+        # sac-gt has no learned reward.
+        self.scorer: EvalRewardScorer | None = None
+        if driver.evaluator and cfg.learner.reward_source == "model":
+            self.reward = bus.latest(bus.keys.reward_weights, lambda p: wire.decode_weights(p, "reward"))
+            self.scorer = EvalRewardScorer(core.spec.obs_dim, core.spec.act_dim, cfg.reward)
 
     def start(self) -> None:
         log.info("actor %s up: %s, %d envs", self.core.actor_id, self.core.spec.task, self.cfg.actor.envs)
@@ -141,10 +148,22 @@ class ActorShell(RoleShell):
     def _evaluate(self, due: Evaluate) -> None:
         recording = self.eval_videos if due.video else None
         result, video_fields = videos.evaluate(self.core, due.episodes, due.step_mark, recording)
-        fields = eval_fields(result, due.reward_version) | video_fields
+        fields = eval_fields(result, due.reward_version) | video_fields | self._reward_fields()
         self.bus.publish_metrics(due.step_mark, due.labels, fields)
         self.driver.evaluated(due.step_mark)
         self.checkpoint()
+
+    def _reward_fields(self) -> dict[str, float]:
+        """The newest reward model against the true reward on the evaluation just played."""
+        if self.scorer is None or self.core.last_eval is None:
+            return {}
+        weights = self.reward.poll()
+        if weights is not None:
+            try:
+                self.scorer.take(weights.arrays, weights.version)
+            except WeightsError as err:
+                self.bus.rejections.add("weights", f"reward v{weights.version}: {err}")
+        return self.scorer.fields(self.core.last_eval.episodes())
 
     def _step(self) -> None:
         for chunk in self.core.step():

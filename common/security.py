@@ -139,7 +139,10 @@ def _rule(rule_id: str, messages: list[str], flows: list[str], keys: list[str]) 
 
 def _actor_rules() -> list[dict[str, Any]]:
     """What every actor may do whoever it is: read its inputs, report metrics."""
-    reads = [f"{RUN}/weights/policy", f"{RUN}/flow", f"{RUN}/control", f"{RUN}/config"]
+    # Reward weights too: the evaluating actor scores the learned reward on its episodes (issue
+    # 37); they say no more about the run than the policy does, and no actor may publish them.
+    reads = [f"{RUN}/weights/{w}" for w in ("policy", "reward")]
+    reads += [f"{RUN}/flow", f"{RUN}/control", f"{RUN}/config"]
     return [
         # One key for every actor's metrics: the record's `instance` field names the actor,
         # and an ACL sees keys, not payloads.

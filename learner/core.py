@@ -14,6 +14,7 @@ from zenpref.common.compute import Compute
 from zenpref.common.config import LearnerConfig, RewardConfig, ScheduleConfig
 from zenpref.common.envs import EnvSpec
 from zenpref.common.flow import SamplesPerInsertLimiter
+from zenpref.common.reward_diagnostics import buffer_fields, member_summary, standardiser
 from zenpref.common.reward_model import RewardEnsemble
 from zenpref.common.state_entropy import centred_entropy_reward, knn_distance, running_moments
 from zenpref.common.types import REWARD_VERSION_ENV, REWARD_VERSION_NONE, Experience
@@ -57,6 +58,13 @@ class LearnerCore:
         )
         # QPA's hybrid replay draws from this many newest rows: its episodes times their length.
         self.hybrid_rows = cfg.hybrid_episodes * spec.max_episode_steps
+        # The policy's newest states, for the disagreement diagnostic: its last episode's worth.
+        self.newest_rows = spec.max_episode_steps
+        # The reward version's raw scale on the buffer (drift), and with `reward_standardize` the
+        # (offset, scale) every label of this version is given under.
+        self.reward_raw_std: float | None = None
+        self.reward_offset, self.reward_scale = 0.0, 1.0
+        self.diagnostics: dict[str, float] = {}  # the newest version's, until the driver files them
         self.feedback_spent = False  # the reward service's query budget is spent (QPA: replay uniform again)
         self.env_steps = 0
         self.updates = 0
@@ -89,9 +97,31 @@ class LearnerCore:
         obs_t, action_t = torch.from_numpy(obs).to(self.device), torch.from_numpy(action).to(self.device)
         with torch.no_grad(), precision_context(self.cfg.precision, self.device):
             if self.cfg.rune_beta0 <= 0:
-                return self.reward_model.mean_reward(obs_t, action_t).float().cpu().numpy()
+                return self._standardised(
+                    self.reward_model.mean_reward(obs_t, action_t).float().cpu().numpy()
+                )
             members = self.reward_model(self.reward_model.inputs(obs_t, action_t)).float()
-        return members.mean(0).cpu().numpy(), rune.disagreement(members).cpu().numpy()
+        return self._standardised(members.mean(0).cpu().numpy()), rune.disagreement(members).cpu().numpy()
+
+    def _standardised(self, reward: np.ndarray) -> np.ndarray:
+        if not self.cfg.reward_standardize:
+            return reward
+        return (reward - self.reward_offset) / self.reward_scale
+
+    def _members(self, chunk: int) -> np.ndarray:
+        """Every member's raw reward on each buffer row, `[E, N]`, in chunks of rows."""
+        n, parts = len(self.buffer), []
+        for start in range(0, n, chunk):
+            obs = torch.from_numpy(self.buffer.obs[start : min(start + chunk, n)]).to(self.device)
+            action = torch.from_numpy(self.buffer.action[start : min(start + chunk, n)]).to(self.device)
+            with torch.no_grad(), precision_context(self.cfg.precision, self.device):
+                parts.append(self.reward_model(self.reward_model.inputs(obs, action)).float().cpu().numpy())
+        return np.concatenate(parts, axis=1)
+
+    def _newest(self) -> np.ndarray:
+        n = len(self.buffer)
+        count = min(self.newest_rows, n)
+        return (self.buffer.index - count + np.arange(count)) % max(n, 1)
 
     def set_reward_weights(self, arrays: dict[str, np.ndarray], version: int) -> dict[str, float]:
         """Load a new reward model and relabel the whole buffer with it.
@@ -106,6 +136,7 @@ class LearnerCore:
         load_arrays(self.reward_model, arrays)
         first = not self.has_reward_model
         self.reward_version = version
+        self.diagnostics = self._diagnose(first) if len(self.buffer) else {}
         self.relabelled_rows = self.buffer.relabel(self._label, version, self.cfg.relabel_chunk)
         metrics: dict[str, float] = {"learner/relabelled_rows": float(self.relabelled_rows)}
         if first:
@@ -114,6 +145,18 @@ class LearnerCore:
             for index in range(self.cfg.reset_updates):
                 metrics.update(self._gradient_step(index, hybrid=False))
         return metrics
+
+    def _diagnose(self, first: bool) -> dict[str, float]:
+        """The new version on the buffer before it is relabelled (issue 37's diagnostics: they
+        touch no RNG and change no label; the driver files them as one record), and the remedy's
+        standardiser."""
+        mean, spread = member_summary(self._members(self.cfg.relabel_chunk))
+        previous = None if first else self.buffer.reward[: len(self.buffer), 0].astype(np.float64)
+        fields = buffer_fields(mean, spread, previous, self.reward_raw_std, self._newest())
+        self.reward_raw_std = float(mean.std())
+        if self.cfg.reward_standardize:
+            self.reward_offset, self.reward_scale = standardiser(mean)
+        return {f"learner/{k}": v for k, v in fields.items()}
 
     def end_of_feedback(self) -> None:
         """The reward service has spent its query budget: QPA's code mixes recent transitions
@@ -204,6 +247,7 @@ class LearnerCore:
                 "nonfinite_policies": self.nonfinite_policies,
                 "feedback_spent": self.feedback_spent,
             },
+            "reward_standardiser": [self.reward_offset, self.reward_scale, self.reward_raw_std],
             "rng": self.rng.bit_generator.state,
             "torch_rng": torch.get_rng_state(),
         }
@@ -216,5 +260,8 @@ class LearnerCore:
         vars(self.entropy_stats).update(state["entropy_stats"])
         for key, value in state["counters"].items():
             setattr(self, key, bool(value) if key == "feedback_spent" else int(value))
+        # A checkpoint from before the standardiser has none: its run did not standardise.
+        offset, scale, raw_std = state.get("reward_standardiser", (0.0, 1.0, None))
+        self.reward_offset, self.reward_scale, self.reward_raw_std = offset, scale, raw_std
         self.rng.bit_generator.state = state["rng"]
         torch.set_rng_state(state["torch_rng"])

@@ -47,6 +47,9 @@ class LearnerOutgoing:
     checkpoint: bool = False
     rejections: list[tuple[str, str]] = field(default_factory=list)  # (reason, detail)
     idle: bool = False  # no update was owed: the shell may wait for input
+    # A new reward version's diagnostics (learner core `_diagnose`): one metrics record of its own,
+    # so that every version is filed, not only those a heartbeat happens to follow.
+    reward_diagnostics: dict[str, float] = field(default_factory=dict)
 
 
 class LearnerDriver:
@@ -263,6 +266,7 @@ class LearnerDriver:
         # republishes its model with the labels stored since (as the learner always has).
         self.labels = weights.labels
         if weights.version > held:
+            out.reward_diagnostics, core.diagnostics = core.diagnostics, {}
             log.info(
                 "reward v%d (%d labels): relabelled %d rows", weights.version, self.labels, len(core.buffer)
             )

@@ -117,6 +117,10 @@ class LearnerShell(RoleShell):
             self.bus.rejections.add(reason, detail)
         if out.flow is not None:
             self.flow_out.put(wire.encode_flow(out.flow))
+        if out.reward_diagnostics:
+            core = self.driver.core
+            fields = out.reward_diagnostics | {"reward_version": core.reward_version}
+            self.bus.publish_metrics(core.env_steps, self.driver.labels, fields)
         if out.checkpoint:
             self.checkpoint()
 

@@ -8,6 +8,7 @@ import math
 import numpy as np
 
 from zenpref.common.baselines import random_policy_return
+from zenpref.runtime.study import diagnostics
 from zenpref.runtime.study.analysis import (
     Run,
     bootstrap_difference,
@@ -82,6 +83,8 @@ def report(runs: list[Run], command: str, fraction: float = 0.9) -> str:
             row += [fmt(float(np.mean(values)), 2) if values else "—"]
         lines.append("| " + " | ".join(row) + " |")
     lines += ["", *ordering(groups, rand, sac)]
+    diagnosed = diagnostics.table({m: [r.path for r in groups[m]] for m in ordered(groups)})
+    lines += ["", *diagnosed] if diagnosed else []
     return "\n".join(lines) + "\n"
 
 

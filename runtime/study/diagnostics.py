@@ -1,0 +1,86 @@
+"""Reading issue 37's reward diagnostics back from a run's metrics: per reward version on the
+learner's replay buffer (scale, drift, where the newest states fall in the members' disagreement)
+and per evaluation on the policy's own episodes (Spearman of learned with true reward per step and
+per window). `zenpref report` shows them per method; the results pages draw on the same summary."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from zenpref.common.metrics import read_metrics
+
+# What a run's summary holds, with the table's header for each.
+SUMMARY = {
+    "eval_spearman_step": "Spearman on eval episodes, per step (last eval)",
+    "eval_spearman_window": "per segment-length window (last eval)",
+    "scale_std_last": "learned reward's std on the buffer (last version)",
+    "drift_spearman_mean": "rank agreement with the version before (mean)",
+    "drift_scale_mean": "std over the version before's (mean)",
+    "newest_top_share_mean": "share of newest states in the top tenth of disagreement (mean)",
+    "eval_disagreement_ratio": "disagreement on eval states over the buffer's (last)",
+}
+
+
+def versions(records: list[dict]) -> list[dict]:
+    """The learner's per-version records, in version order (one a version: a resumed learner that
+    filed one twice keeps the later)."""
+    by_version = {r["reward_version"]: r for r in records if r.get("learner/reward_scale_std") is not None}
+    return [by_version[v] for v in sorted(by_version)]
+
+
+def evaluations(records: list[dict]) -> list[dict]:
+    """The evaluations that scored a reward model, in step order."""
+    scored = [r for r in records if r.get("eval/reward_version_scored") is not None]
+    return sorted(scored, key=lambda r: r["env_steps"])
+
+
+def _mean(values: list[float]) -> float:
+    values = [v for v in values if v is not None and not math.isnan(v)]
+    return float(np.mean(values)) if values else float("nan")
+
+
+def summary(run_dir: Path) -> dict[str, float]:
+    """The run's diagnostics in `SUMMARY`'s terms; NaN where the run has none (sac-gt, a run
+    made before they existed)."""
+    records = read_metrics(Path(run_dir) / "metrics.jsonl")
+    per_version, evals = versions(records), evaluations(records)
+    out = dict.fromkeys(SUMMARY, float("nan"))
+    if per_version:
+        last = per_version[-1]
+        out["scale_std_last"] = last["learner/reward_scale_std"]
+        out["drift_spearman_mean"] = _mean([r.get("learner/reward_drift_spearman") for r in per_version])
+        out["drift_scale_mean"] = _mean([r.get("learner/reward_drift_scale") for r in per_version])
+        shares = [r.get("learner/reward_disagreement_newest_top_share") for r in per_version]
+        out["newest_top_share_mean"] = _mean(shares)
+    if evals:
+        final = evals[-1]
+        out["eval_spearman_step"] = final.get("eval/reward_spearman_step", float("nan"))
+        out["eval_spearman_window"] = final.get("eval/reward_spearman_window", float("nan"))
+        if per_version and per_version[-1].get("learner/reward_disagreement_mean"):
+            ratio = (
+                final.get("eval/reward_disagreement", float("nan"))
+                / per_version[-1]["learner/reward_disagreement_mean"]
+            )
+            out["eval_disagreement_ratio"] = float(ratio)
+    return {k: (None if v is None else float(v)) for k, v in out.items()}
+
+
+def table(groups: dict[str, list[Path]]) -> list[str]:
+    """Per method: the mean over its runs of each summary field (runs without it left out)."""
+    summaries = {method: [summary(p) for p in paths] for method, paths in groups.items()}
+    if not any(not math.isnan(s[k]) for runs in summaries.values() for s in runs for k in SUMMARY):
+        return []
+    lines = [
+        "## Reward diagnostics (issue 37)",
+        "",
+        "| method | " + " | ".join(SUMMARY.values()) + " |",
+        "|---|" + "---|" * len(SUMMARY),
+    ]
+    for method, runs in summaries.items():
+        cells = [_mean([s[k] for s in runs]) for k in SUMMARY]
+        shown = ("—" if math.isnan(c) else f"{c:.3f}" for c in cells)
+        lines.append(f"| {method} | " + " | ".join(shown) + " |")
+    return lines
