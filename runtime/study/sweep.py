@@ -56,7 +56,7 @@ CODE_DIRS = ("actors", "bench", "common", "learner", "oracle", "reward_service",
 def code_version() -> str:
     """The commit of the code this process runs, `-dirty` if its code folders (not results or
     docs) have uncommitted changes."""
-    root = Path(__file__).resolve().parent.parent
+    root = Path(__file__).resolve().parents[2]  # the checkout: CODE_DIRS are relative to it
     try:
         commit = subprocess.run(
             ["git", "-C", str(root), "rev-parse", "--short", "HEAD"], capture_output=True, text=True
