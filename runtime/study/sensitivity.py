@@ -271,6 +271,21 @@ def _code(items: Iterable[str]) -> str:
     return ", ".join(f"`{i}`" for i in items) or "—"
 
 
+# Why the remedy is registered now, before item 3's diagnostics have run on a grid: the one short
+# run they had (5 000 steps of ours on this task, 50-step segments) put the learned reward's
+# standard deviation on the replay buffer at 0.045-0.057 a step, a scale at which SAC's entropy
+# bonus may outweigh what the reward ranks; standardising each version is the cheap remedy that
+# hypothesis names, and registering it now costs nothing if the grid's diagnostics point elsewhere.
+REMEDY_WHY = (
+    "**Why the remedy is in the plan.** It was registered before item 3's diagnostics had run on "
+    "any grid, on a hypothesis: in the one short run they had then (5 000 steps of ours on this "
+    "task with 50-step segments), the learned reward's standard deviation on the replay buffer was "
+    "0.045–0.057 a step, a scale at which SAC's entropy bonus may outweigh what the reward ranks. "
+    "Standardising each reward version over the buffer is the cheap remedy that hypothesis names; "
+    "the tests above judge it whatever the diagnostics later say."
+)
+
+
 def plan_markdown() -> str:
     """docs/results/sensitivity-plan.md: the registered plan, from the data above, and nothing that
     changes between machines or commits (so that the runner can check the file against it)."""
@@ -292,6 +307,8 @@ def plan_markdown() -> str:
         "",
         "(If the winner is `ours`, its remedy arm is `ours-standardize`: the tuning's arm, on the "
         "confirmation seeds.)",
+        "",
+        REMEDY_WHY,
     ]
     lines = [
         "# Sensitivity sweep of the paper's losses: the plan, registered before any run (issue 37)",
