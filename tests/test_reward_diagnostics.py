@@ -1,6 +1,7 @@
 """Issue 37's reward diagnostics: the pure functions, the learner's per-version record and its
 standardising remedy, and the evaluator's scoring of the learned reward on its own episodes."""
 
+import dataclasses
 import json
 
 import numpy as np
@@ -17,6 +18,7 @@ from zenpref.common.reward_diagnostics import buffer_fields, episode_fields, sta
 from zenpref.common.reward_model import RewardEnsemble
 from zenpref.common.weights import WeightsError, module_arrays
 from zenpref.runtime.study import diagnostics
+from zenpref.runtime.study.analysis import Run
 
 
 def test_buffer_fields_measure_scale_drift_and_where_the_newest_states_fall():
@@ -139,3 +141,38 @@ def test_the_summary_reads_versions_and_evaluations_from_metrics(tmp_path):
     assert got["newest_top_share_mean"] == pytest.approx(0.2)
     assert got["eval_spearman_window"] == 0.7 and got["eval_disagreement_ratio"] == pytest.approx(1.5)
     assert diagnostics.table({"ours": [tmp_path]})[0].startswith("## Reward diagnostics")
+
+
+def _run(path, method, seed, window_rho):
+    path.mkdir()
+    records = [
+        {"role": "learner", "env_steps": 10, "reward_version": 1, "learner/reward_scale_std": 0.1 * seed,
+         "learner/reward_disagreement_mean": 0.1, "learner/reward_disagreement_newest_top_share": 0.1},
+        {"role": "actor", "env_steps": 30, "eval/true_return": 1.0, "eval/reward_version_scored": 1,
+         "eval/reward_spearman_step": 0.1, "eval/reward_spearman_window": window_rho,
+         "eval/reward_disagreement": 0.2},
+    ]  # fmt: skip
+    (path / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records))
+    steps = np.array([30.0])
+    return Run(
+        path, method, "smoke", seed, "dmc:cartpole-swingup", "bpref", steps, steps, steps, steps, spearman=0.5
+    )
+
+
+def test_a_study_page_shows_the_diagnostics_of_ours_and_pebble_and_its_records_keep_them(tmp_path):
+    ours = [_run(tmp_path / f"o{s}", "ours", s, 0.2 + 0.01 * s) for s in (1, 2, 3)]
+    pebble = [_run(tmp_path / f"p{s}", "pebble", s, 0.6 + 0.01 * s) for s in (1, 2, 3)]
+    lines = diagnostics.section({20: {"ours": ours, "pebble": pebble}})
+    window = next(line for line in lines if line.startswith("| 20 | per segment-length window"))
+    assert "-0.400" in window  # ours 0.22 against pebble 0.62 on the eval windows
+    kept = diagnostics.record_fields(ours[0])["diagnostics"]
+    assert kept["eval_spearman_window"] == 0.21 and kept["eval_disagreement_ratio"] == 2.0
+    # A committed record stands in with the figures it kept.
+    stand_in = dataclasses.replace(ours[0], path=tmp_path / "absent", record={"diagnostics": kept})
+    assert diagnostics.run_summary(stand_in)["eval_spearman_window"] == 0.21
+    # Runs made before the diagnostics: no section, and records without the field.
+    old = [dataclasses.replace(r, path=tmp_path / "absent") for r in ours]
+    (tmp_path / "absent").mkdir()
+    (tmp_path / "absent" / "metrics.jsonl").write_text("")
+    assert diagnostics.section({20: {"ours": old, "pebble": old}}) == []
+    assert diagnostics.record_fields(old[0]) == {}

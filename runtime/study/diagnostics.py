@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from zenpref.common.metrics import read_metrics
+from zenpref.runtime.study.analysis import Run, bootstrap_difference, interval_text
 
 # What a run's summary holds, with the table's header for each.
 SUMMARY = {
@@ -84,3 +85,66 @@ def table(groups: dict[str, list[Path]]) -> list[str]:
         shown = ("—" if math.isnan(c) else f"{c:.3f}" for c in cells)
         lines.append(f"| {method} | " + " | ".join(shown) + " |")
     return lines
+
+
+def run_summary(run: Run) -> dict[str, float]:
+    """A study run's summary: from its directory, or from its committed record's `diagnostics`."""
+    if run.record is not None:
+        saved = run.record.get("diagnostics") or {}
+        return {k: float("nan") if saved.get(k) is None else float(saved[k]) for k in SUMMARY}
+    return summary(run.path)
+
+
+def record_fields(run: Run) -> dict[str, dict[str, float | None]]:
+    """What a study record keeps of the diagnostics: nothing for a run that has none (so that the
+    JSON of a grid made before them reads as it did)."""
+    got = run_summary(run)
+    if all(math.isnan(v) for v in got.values()):
+        return {}
+    return {"diagnostics": {k: None if math.isnan(v) else round(v, 4) for k, v in got.items()}}
+
+
+def _values(runs: list[Run], key: str) -> np.ndarray:
+    if key == "spearman":
+        values = np.array([r.spearman for r in runs], float)
+    else:
+        values = np.array([run_summary(r)[key] for r in runs], float)
+    return values[~np.isnan(values)]
+
+
+def section(at: dict[int, dict[str, list[Run]]], better: str = "ours", worse: str = "pebble") -> list[str]:
+    """Issue 37's diagnostics on a study page: at each budget, `better` and `worse` on each
+    measure (the mean over their runs) and their difference with its 95 % bootstrap interval,
+    beside the query-segment Spearman the recovery verdicts judge. Shown, not judged: they are
+    the evidence for the mechanism docs/results names, not claims of the paper."""
+    rows = []
+    measures = {"spearman": "Spearman on random bank segments (the recovery row's)", **SUMMARY}
+    for labels, groups in sorted(at.items()):
+        a_runs, b_runs = groups.get(better, []), groups.get(worse, [])
+        for key, name in measures.items():
+            a, b = _values(a_runs, key), _values(b_runs, key)
+            if len(a) < 2 or len(b) < 2:
+                continue
+            d = bootstrap_difference(a, b)
+            rows.append(
+                f"| {labels} | {name} | {a.mean():.3f} (n={len(a)}) | {b.mean():.3f} (n={len(b)}) "
+                f"| {interval_text(d, 3)} |"
+            )
+    if all("random bank segments" in row for row in rows):
+        return []  # no run has the diagnostics: runs made before them
+    return [
+        "## Why a better-ranked reward returns no more: the diagnostics (issue 37)",
+        "",
+        "Per run, from its metrics (runtime/study/diagnostics.py): the learner's record of each reward "
+        "version on its replay buffer (the ensemble mean's standard deviation there, the version's "
+        "rank agreement with the one before and its scale over it, the share of the policy's newest "
+        "episode that falls in the buffer's top tenth of member disagreement: a tenth if it goes "
+        "nowhere stranger than the buffer), and the evaluator's score of the newest reward on the "
+        "policy's own evaluation episodes (Spearman with the true reward per step and per "
+        "segment-length window; the members' disagreement there over the buffer's). Means over seeds, "
+        f"{better} − {worse} with its 95 % bootstrap interval; shown, not judged.",
+        "",
+        f"| labels | measure | {better} | {worse} | difference (95 % CI) |",
+        "|---|---|---|---|---|",
+        *rows,
+    ]

@@ -18,7 +18,7 @@ import numpy as np  # noqa: E402
 
 from zenpref.bench.common import machine  # noqa: E402
 from zenpref.common.baselines import random_policy_return  # noqa: E402
-from zenpref.runtime.study import bpref_row, study_history  # noqa: E402
+from zenpref.runtime.study import bpref_row, diagnostics, study_history  # noqa: E402
 from zenpref.runtime.study.analysis import (  # noqa: E402
     Run,
     bootstrap_difference,
@@ -96,7 +96,7 @@ def record(run: Run, labels: int) -> dict:
         "spearman": _clean(run.spearman),
         "labels_used": int(run.labels[-1]),
         "wall_s": wall_s(run),
-    }
+    } | diagnostics.record_fields(run)
 
 
 StudyKey = tuple[str, str, int, int]  # the task's cells (StudyTask.name), method, labels (0: sac-gt), seed
@@ -479,6 +479,8 @@ def write(
         *recovery_table(found, main),
         "",
     ]
+    diagnosed = diagnostics.section(main)
+    lines += [*diagnosed, ""] if diagnosed else []
     if study.reference:
         reference = bpref_row.section(
             out.parent / study.reference, middle(study.main), main[middle(study.main)]
