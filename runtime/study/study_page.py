@@ -64,16 +64,25 @@ def _clean(value: float) -> float | None:
     return None if value is None or math.isnan(value) else round(float(value), 4)
 
 
+def _result(run: Run) -> dict:
+    try:
+        return json.loads((run.path / "result.json").read_text())
+    except (OSError, json.JSONDecodeError):
+        return {}
+
+
 def wall_s(run: Run) -> float | None:
     """The run's share of its process's wall time: a pack of N seeds' wall over N (what a run
     costs a core), a single run's wall; a committed record's own."""
     if run.record is not None:
         return run.record.get("wall_s")
-    try:
-        result = json.loads((run.path / "result.json").read_text())
-    except (OSError, json.JSONDecodeError):
-        return None
-    return core_seconds(result)
+    return core_seconds(result) if (result := _result(run)) else None
+
+
+def code_fields(run: Run) -> dict[str, str]:
+    """The commit the run's code was at, so that a page rendered from its record can name it."""
+    code = _result(run).get("code")
+    return {"code": code} if code else {}
 
 
 def core_seconds(result: dict) -> float | None:
@@ -85,18 +94,22 @@ def core_seconds(result: dict) -> float | None:
 def record(run: Run, labels: int) -> dict:
     if run.record is not None:  # written back as committed, so a resumed grid's JSON keeps it as it was
         return dict(run.record)
-    return {
-        "method": run.method,
-        "labels": 0 if run.method == "sac-gt" else labels,
-        "seed": run.seed,
-        "final_return": _clean(run.returns[-1]),
-        "mean_return": _clean(normalized_auc(run)),
-        "heldout_accuracy": _clean(run.heldout_accuracy),
-        "pearson": _clean(run.pearson),
-        "spearman": _clean(run.spearman),
-        "labels_used": int(run.labels[-1]),
-        "wall_s": wall_s(run),
-    } | diagnostics.record_fields(run)
+    return (
+        {
+            "method": run.method,
+            "labels": 0 if run.method == "sac-gt" else labels,
+            "seed": run.seed,
+            "final_return": _clean(run.returns[-1]),
+            "mean_return": _clean(normalized_auc(run)),
+            "heldout_accuracy": _clean(run.heldout_accuracy),
+            "pearson": _clean(run.pearson),
+            "spearman": _clean(run.spearman),
+            "labels_used": int(run.labels[-1]),
+            "wall_s": wall_s(run),
+        }
+        | code_fields(run)
+        | diagnostics.record_fields(run)
+    )
 
 
 StudyKey = tuple[str, str, int, int]  # the task's cells (StudyTask.name), method, labels (0: sac-gt), seed
@@ -385,6 +398,8 @@ def coverage(
         if (rec := stands_in(job, committed.records, job_key)) is not None:
             from_records += 1
             walls.append(rec.get("wall_s") or 0.0)
+            if rec.get("code"):  # records made since they keep their code name it themselves
+                codes.add(rec["code"])
             continue
         with contextlib.suppress(OSError, json.JSONDecodeError):
             result = json.loads((job.run_dir / "result.json").read_text())
