@@ -71,6 +71,9 @@ class LearnerCore:
         self.policy_version = 0
         self.relabelled_rows = 0
         self.nonfinite_policies = 0
+        # The critic reset's updates not yet made: the first model came to an empty buffer (a
+        # learner resumed without a checkpoint beside a reward service that holds a model).
+        self.reset_updates_owed = 0
 
     # --- data -------------------------------------------------------------------------------
     def observe(self, exp: Experience) -> None:
@@ -127,7 +130,8 @@ class LearnerCore:
         """Load a new reward model and relabel the whole buffer with it.
 
         The first model ends the unsupervised phase: the critic is reset (the actor kept)
-        and `reset_updates` extra updates follow, as PEBBLE does.
+        and `reset_updates` extra updates follow, as PEBBLE does: at once, or, if the buffer
+        holds no row to sample, owed and made at the start of the next `update`.
         """
         if self.env_reward:
             raise LearnerError("the sac-gt learner takes no reward model")
@@ -142,8 +146,22 @@ class LearnerCore:
         if first:
             if self.cfg.critic_reset:  # RIME keeps it: its warm-started reward continues the intrinsic one
                 self.agent.reset_critic()
-            for index in range(self.cfg.reset_updates):
-                metrics.update(self._gradient_step(index, hybrid=False))
+            # Batches are drawn with replacement (B-Pref's randint), so any row fills one and
+            # only an empty buffer cannot. The test is "> 0 rows", not "a batch's worth": every
+            # first model that found rows, which is every one that did not crash before, is
+            # handled as it was, draw for draw, whatever its batch size and seed steps.
+            if len(self.buffer):
+                metrics.update(self._reset_steps(self.cfg.reset_updates))
+            else:
+                self.reset_updates_owed = self.cfg.reset_updates
+        return metrics
+
+    def _reset_steps(self, count: int) -> dict[str, float]:
+        """The critic reset's extra updates, numbered from 0 (the SAC step index that paces
+        the target and actor updates) and always uniform, not hybrid; `updates` is not counted."""
+        metrics: dict[str, float] = {}
+        for index in range(count):
+            metrics.update(self._gradient_step(index, hybrid=False))
         return metrics
 
     def _diagnose(self, first: bool) -> dict[str, float]:
@@ -179,11 +197,19 @@ class LearnerCore:
         return self.limiter.updates_allowed(self.env_steps, self.updates)
 
     def update(self) -> dict[str, float]:
+        reset: dict[str, float] = {}
+        if self.reset_updates_owed:
+            # Owed since the first model found an empty buffer: made before the first update on
+            # the learned reward, as they would have been, and not at the first row. No update
+            # is due before the seed steps (the limiter), so they see a seed phase's rows, not a
+            # chunk's. Still extra: `updates`, which the samples-per-insert ratio counts, is not.
+            owed, self.reset_updates_owed = self.reset_updates_owed, 0
+            reset = self._reset_steps(owed)
         # QPA's hybrid replay: on the learned reward, until the budget is spent (not the reset updates).
         hybrid = self.cfg.hybrid_share > 0 and self.phase == "reward" and not self.feedback_spent
         metrics = self._gradient_step(self.updates, hybrid)
         self.updates += 1
-        return metrics
+        return reset | metrics if reset else metrics  # nothing owed: the step's own, as before
 
     def _gradient_step(self, step: int, hybrid: bool) -> dict[str, float]:
         size = self.cfg.sac.batch_size
@@ -250,6 +276,7 @@ class LearnerCore:
             "reward_standardiser": [self.reward_offset, self.reward_scale, self.reward_raw_std],
             "rng": self.rng.bit_generator.state,
             "torch_rng": torch.get_rng_state(),
+            "reset_updates_owed": self.reset_updates_owed,
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -265,3 +292,5 @@ class LearnerCore:
         self.reward_offset, self.reward_scale, self.reward_raw_std = offset, scale, raw_std
         self.rng.bit_generator.state = state["rng"]
         torch.set_rng_state(state["torch_rng"])
+        # A checkpoint from before the key owes none: its first model found rows, or none came yet.
+        self.reset_updates_owed = int(state.get("reset_updates_owed", 0))

@@ -270,6 +270,9 @@ class LearnerDriver:
             log.info(
                 "reward v%d (%d labels): relabelled %d rows", weights.version, self.labels, len(core.buffer)
             )
+            if core.reset_updates_owed:  # so that a resumed run's log says where they went
+                owed = core.reset_updates_owed
+                log.info("empty buffer: the critic reset's %d updates wait for the first update", owed)
         else:
             log.info(
                 "reward v%d (%d labels): v%d already held, not relabelled", weights.version, self.labels, held

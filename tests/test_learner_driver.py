@@ -304,6 +304,24 @@ def test_a_resumed_driver_goes_on_from_its_checkpoint_and_republishes_its_policy
     assert young.start(sent).flow is not None and len(sent) == 1
 
 
+def test_a_learner_resumed_with_no_checkpoint_takes_the_held_model_and_makes_its_reset_updates_later():
+    """Issue 38: the reward service resumes holding v3, the learner without a checkpoint (an empty
+    buffer). The model is taken (it raised "high <= 0" before) and the critic reset's updates wait
+    for the first update due; they are extra, so the ratio and the flow count the updates alone."""
+    d = driver()
+    d.resume(driver().state({}))
+    d.roles_alive({"reward", "oracle"})
+    out = d.tick(0.0, reward_weights(3, labels=40), Sent())
+    assert out.rejections == [] and d.core.reward_version == 3 and d.labels == 40
+    assert d.core.reset_updates_owed == 2 and d.core.updates == 0 and out.idle
+    feed(d, SEED + 10)
+    sent = Sent()
+    out = d.tick(0.1, None, sent)
+    assert d.core.reset_updates_owed == 0 and d.core.updates == 10 and d.flow().updates == 10
+    assert d.allowance() == SEED + 10 + SLACK and sent.versions[0] == 1
+    assert "learner/losses_critic_loss" in d.heartbeat(1.0, 0).fields
+
+
 # -- policy publication paced by time (learner.publish_every_s) -------------------------------
 def test_the_first_policy_goes_out_at_once_and_the_next_not_before_the_time_bound():
     clock = Clock(now=5.0)
