@@ -139,10 +139,10 @@ def _rule(rule_id: str, messages: list[str], flows: list[str], keys: list[str]) 
 
 def _actor_rules() -> list[dict[str, Any]]:
     """What every actor may do whoever it is: read its inputs, report metrics."""
-    # Reward weights too: the evaluating actor scores the learned reward on its episodes (issue
-    # 37); they say no more about the run than the policy does, and no actor may publish them.
-    reads = [f"{RUN}/weights/{w}" for w in ("policy", "reward")]
-    reads += [f"{RUN}/flow", f"{RUN}/control", f"{RUN}/config"]
+    # Not the reward weights: an actor never holds the reward model. So under --secure the
+    # evaluating actor cannot score the learned reward on its episodes (issue 37's diagnostic, which
+    # it then leaves out); the learner's diagnostics of each version are unaffected.
+    reads = [f"{RUN}/weights/policy", f"{RUN}/flow", f"{RUN}/control", f"{RUN}/config"]
     return [
         # One key for every actor's metrics: the record's `instance` field names the actor,
         # and an ACL sees keys, not payloads.
