@@ -10,12 +10,12 @@ import time
 import numpy as np
 import torch
 
-from zenpref.actors.build import actor_precision
 from zenpref.actors.core import ActorCore
+from zenpref.bench.chosen_precision import actor_choice
 from zenpref.bench.common import machine
 from zenpref.common import wire
 from zenpref.common.config import ExperimentConfig
-from zenpref.common.envs import make_env
+from zenpref.common.envs import make_env, probe_spec
 from zenpref.common.policy import SquashedGaussianActor
 from zenpref.common.weights import module_arrays
 from zenpref.common.zenoh_config import BusSettings, free_port
@@ -68,9 +68,18 @@ def _receiver(endpoint: str, run: str, ready: mp.Event, expected: mp.Queue, coun
         counts.put(received)
 
 
-def compare(cfg: ExperimentConfig, envs: int, steps: int, repeats: int) -> dict:
+def compare(
+    cfg: ExperimentConfig,
+    envs: int,
+    steps: int,
+    repeats: int,
+    precision: str | None = None,
+    emulated_bf16: bool = False,
+) -> dict:
     """The real actor core with a policy, publishing every chunk to a receiver in another
-    process, timed in alternation with the bare pool (medians over `repeats`)."""
+    process, timed in alternation with the bare pool (medians over `repeats`). `precision`:
+    "auto" (as an actor of this many environments would choose: actors/build.py), fp32 or bf16;
+    None: the config's `actor.precision`."""
     import dataclasses
 
     import zenoh
@@ -78,8 +87,14 @@ def compare(cfg: ExperimentConfig, envs: int, steps: int, repeats: int) -> dict:
     from zenpref.common.zenoh_config import zenoh_config
 
     cfg = dataclasses.replace(cfg, actor=dataclasses.replace(cfg.actor, envs=envs))
-    # "auto" chosen as an actor of this size would choose it (`zenpref bench actor` passes fp32 or bf16).
-    cfg = dataclasses.replace(cfg, actor=dataclasses.replace(cfg.actor, precision=actor_precision(cfg)))
+    chosen = actor_choice(
+        cfg.learner.sac,
+        envs,
+        lambda: probe_spec(cfg.env.task, cfg.env.metaworld_mode).obs_dim,
+        precision or cfg.actor.precision,
+        emulated_bf16,
+    )
+    cfg = dataclasses.replace(cfg, actor=dataclasses.replace(cfg.actor, precision=chosen.precision))
     core = ActorCore("bench", cfg.env, cfg.actor, cfg.learner.sac, seed=0)
     sac = cfg.learner.sac
     core.set_policy(
@@ -116,6 +131,7 @@ def compare(cfg: ExperimentConfig, envs: int, steps: int, repeats: int) -> dict:
     actor, peer = statistics.median(actor_rates), statistics.median(bare_rates)
     return {
         "envs": envs,
+        **chosen.fields(),
         "env_steps_per_s": round(actor),
         "peer": "bare env stepping, random actions",
         "peer_env_steps_per_s": round(peer),
@@ -125,10 +141,17 @@ def compare(cfg: ExperimentConfig, envs: int, steps: int, repeats: int) -> dict:
 
 
 def measure(
-    cfg: ExperimentConfig, envs: tuple[int, ...] = (1, 4, 16), steps: int = 4000, repeats: int = 3
+    cfg: ExperimentConfig,
+    envs: tuple[int, ...] = (1, 4, 16),
+    steps: int = 4000,
+    repeats: int = 3,
+    precision: str | None = None,
+    emulated_bf16: bool = False,
 ) -> dict:
+    """`precision` as `compare`'s, resolved for each count of environments on its own (a run's
+    actor resolves `auto` for its own `envs`)."""
     torch.set_num_threads(1)  # an actor process gets one thread (runtime/run/topology.py)
-    rows = [compare(cfg, n, steps, repeats) for n in envs]
+    rows = [compare(cfg, n, steps, repeats, precision, emulated_bf16) for n in envs]
     sac = cfg.learner.sac
     policy = f"{sac.hidden}x{sac.depth}"
     return {

@@ -13,6 +13,7 @@ from typing import Any, Protocol
 
 import torch
 
+from zenpref.bench.chosen_precision import cpu_flags, native_bf16
 from zenpref.common.config import ExperimentConfig
 
 
@@ -33,6 +34,8 @@ class Launch(Protocol):
 
 
 def machine() -> dict:
+    """What a figure was taken on, native bf16 above all: a figure from a CPU with it is not one
+    for a CPU without it (docs/performance.md states each table's flags for that reason)."""
     cpu = platform.processor() or ""
     try:
         with open("/proc/cpuinfo") as handle:
@@ -42,6 +45,8 @@ def machine() -> dict:
     return {
         "cpu": cpu,
         "cpus": os.cpu_count(),
+        "cpu_flags": cpu_flags(),
+        "native_bf16": native_bf16(),
         "torch_threads": torch.get_num_threads(),
         "torch": torch.__version__,
         "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,

@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from zenpref.bench.chosen_precision import learner_choice
 from zenpref.bench.common import interleaved, machine, median_ms
 from zenpref.common.config import ExperimentConfig
 from zenpref.common.envs import EnvSpec
@@ -103,18 +104,22 @@ def measure(
     cfg: ExperimentConfig,
     obs_dim: int,
     act_dim: int,
-    precision: str = "bf16",
+    precision: str = "auto",
     device: str = "cpu",
     iterations: int = 10,
     repeats: int = 5,
     with_peer: bool = True,
+    emulated_bf16: bool = False,
 ) -> dict:
-    core = ours(cfg, obs_dim, act_dim, precision, device)
+    """`precision`: "auto" (what a run's learner would compute in at these sizes), fp32 or bf16;
+    bf16 on a CPU without native bf16 only with `emulated_bf16` (bench/chosen_precision.py)."""
+    chosen = learner_choice(cfg.learner.sac, obs_dim, act_dim, precision, device, emulated_bf16)
+    core = ours(cfg, obs_dim, act_dim, chosen.precision, device)
     out = {
         "bench": "learner",
         "preset": cfg.preset,
         "sizes": sizes(cfg, obs_dim, act_dim),
-        "precision": precision,
+        **chosen.fields(),
         "device": device,
         "machine": machine(),
         "iterations": iterations,

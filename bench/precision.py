@@ -8,6 +8,7 @@ import tempfile
 from concurrent.futures import ProcessPoolExecutor
 from functools import partial
 
+from zenpref.bench.chosen_precision import NO_NATIVE, EmulatedBf16, native_bf16, refusal
 from zenpref.bench.common import RunSerial
 from zenpref.common.presets import resolve
 
@@ -34,9 +35,17 @@ def measure(
     seeds: int = 3,
     parallel: int = 2,
     overrides: tuple[str, ...] = (),
+    emulated_bf16: bool = False,
 ) -> dict:
     """`overrides` (`--set`) reach any task, e.g. the CPU study's dm_control one:
-    `--preset smoke --set env.task=dmc:cartpole-swingup --set schedule.total_env_steps=40000`."""
+    `--preset smoke --set env.task=dmc:cartpole-swingup --set schedule.total_env_steps=40000`.
+    On a CPU without native bf16 the bf16 runs would be emulated, many times slower than fp32
+    and their wall times none a run with `auto` has: refused unless `emulated_bf16`."""
+    native = native_bf16()
+    if not native and not emulated_bf16:
+        raise EmulatedBf16(
+            refusal("bench precision's bf16 runs", "Run it on a CPU with AMX-BF16 or AVX512-BF16")
+        )
     jobs = [(preset, method, seed, p, overrides) for seed in range(1, seeds + 1) for p in ("fp32", "bf16")]
     with ProcessPoolExecutor(parallel) as pool:  # run_serial is a module-level function: it pickles
         runs = list(pool.map(partial(_one, run_serial), jobs))
@@ -56,6 +65,7 @@ def measure(
         "preset": preset,
         "method": method,
         "overrides": list(overrides),
+        "bf16": "native" if native else f"emulated: {NO_NATIVE}",
         "runs": runs,
         "summary": summary,
     }

@@ -15,6 +15,7 @@ from collections.abc import Callable
 import torch
 from torch.profiler import ProfilerActivity, profile
 
+from zenpref.bench.chosen_precision import learner_choice
 from zenpref.bench.common import machine, median_ms
 from zenpref.bench.learner import ours, sizes
 from zenpref.common.config import ExperimentConfig
@@ -29,20 +30,23 @@ def profile_update(
     cfg: ExperimentConfig,
     obs_dim: int,
     act_dim: int,
-    precision: str = "fp32",
+    precision: str = "auto",
     device: str = "cpu",
     updates: int = 20,
     warmup: int = 5,
     with_peer: bool = False,
+    emulated_bf16: bool = False,
 ) -> dict:
     """`with_peer`: profile SB3's `train()` step at the same sizes too, and give the ratio that
-    an update with nothing but its GEMMs would reach against it (the eager floor's ratio)."""
-    core = ours(cfg, obs_dim, act_dim, precision, device)
+    an update with nothing but its GEMMs would reach against it (the eager floor's ratio).
+    `precision` as `bench learner`'s: "auto" is what a run's learner would compute in."""
+    chosen = learner_choice(cfg.learner.sac, obs_dim, act_dim, precision, device, emulated_bf16)
+    core = ours(cfg, obs_dim, act_dim, chosen.precision, device)
     out = {
         "bench": "profile",
         "preset": cfg.preset,
         "sizes": sizes(cfg, obs_dim, act_dim),
-        "precision": precision,
+        **chosen.fields(),
         "device": device,
         "machine": machine(),
         "updates": updates,

@@ -11,9 +11,10 @@ import numpy as np
 import torch
 from torch import nn
 
+from zenpref.bench.chosen_precision import learner_choice, reward_choice
 from zenpref.bench.common import interleaved, machine
 from zenpref.bench.learner import random_experience
-from zenpref.common.config import RewardConfig
+from zenpref.common.config import RewardConfig, SACConfig
 from zenpref.common.reward_model import RewardEnsemble
 from zenpref.reward_service.bank import TrajectoryBank
 from zenpref.reward_service.losses import action_distance_loss, triplet_loss
@@ -128,14 +129,21 @@ def measure(
     cfg: RewardConfig,
     obs_dim: int,
     act_dim: int,
-    precision: str = "bf16",
+    precision: str = "auto",
     labels: int = 1000,
     relabel_rows: int = 1_000_000,
     iterations: int = 3,
     repeats: int = 5,
     bpref_dir: Path | None = None,
+    *,
+    sac: SACConfig,
+    emulated_bf16: bool = False,
 ) -> dict:
-    """`bpref_dir`: a checkout of rll-research/BPref, to calibrate the peer against its own code."""
+    """`bpref_dir`: a checkout of rll-research/BPref, to calibrate the peer against its own code.
+    `precision` "auto" is what a run would compute each part in: a training step as the reward
+    service resolves it for that step's rows (so CE only and all losses each for their own), and
+    relabelling in the learner's precision, resolved for `sac` (the run's learner relabels);
+    fp32 or bf16 for all three (bf16 without native bf16 only with `emulated_bf16`)."""
     rng = np.random.default_rng(0)
     bank = bank_of_random_episodes(obs_dim, act_dim)
     _, sa0 = bank.sample_segments(labels, cfg.segment, rng)
@@ -143,20 +151,30 @@ def measure(
     y = (rng.random(labels) < 0.5).astype(np.float32)
     sizes = {"obs": obs_dim, "act": act_dim, "members": cfg.members, "hidden": cfg.hidden}
     sizes |= {"depth": cfg.depth, "batch_pairs": cfg.batch_pairs, "segment": cfg.segment}
-    out: dict = {"bench": "reward", "sizes": sizes, "precision": precision, "machine": machine()}
+    out: dict = {"bench": "reward", "sizes": sizes, "machine": machine()}
+    variants = {
+        "ce": dataclasses.replace(cfg, triplet_weight=0.0, ad_weight=0.0),
+        "all_losses": cfg,
+    }
+    chosen = {
+        name: reward_choice(v, obs_dim, act_dim, precision, emulated_bf16) for name, v in variants.items()
+    }
+    # relabel() below computes on the CPU, whatever the learner's device.
+    relabel_in = learner_choice(sac, obs_dim, act_dim, precision, "cpu", emulated_bf16)
+    for name in variants:
+        out |= chosen[name].fields(f"precision_{name}")
+    out |= relabel_in.fields("precision_relabel")
     data = (sa0, sa1, y, bank, rng)
-    for name, variant in (
-        ("ce", dataclasses.replace(cfg, triplet_weight=0.0, ad_weight=0.0, precision=precision)),
-        ("all_losses", dataclasses.replace(cfg, precision=precision)),
-    ):
-        ms, peer_ms = training_step_ms(variant, obs_dim, act_dim, data, iterations, repeats)
+    for name, variant in variants.items():
+        resolved = dataclasses.replace(variant, precision=chosen[name].precision)
+        ms, peer_ms = training_step_ms(resolved, obs_dim, act_dim, data, iterations, repeats)
         out[f"ms_per_step_{name}"] = round(ms, 1)
         out[f"peer_ms_per_step_{name}"] = round(peer_ms, 1)
         out[f"speedup_{name}"] = round(peer_ms / ms, 2)
     out["peer"] = "B-Pref's train_reward minibatch as a per-member loop (PerMemberLoop), fp32"
     if bpref_dir is not None:
         out.update(calibrate_against_bpref(bpref_dir, cfg, obs_dim, act_dim, data, repeats))
-    out.update(relabel(cfg, obs_dim, act_dim, precision, relabel_rows))
+    out.update(relabel(cfg, obs_dim, act_dim, relabel_in.precision, relabel_rows))
     return out
 
 

@@ -1,4 +1,5 @@
-"""The stacked SAC update alone: ms per call and per seed at N seeds stacked, fp32 against bf16.
+"""The stacked SAC update alone: ms per call and per seed at N seeds stacked, fp32 against bf16
+(bf16 by default only on a CPU with native bf16: elsewhere it would be emulated, never a run's).
 
 `stacked_sac_update` on random batches of the study's cell (cartpole's 5 + 1 dimensions, the
 smoke preset's 64 x 2 networks and batch 128 unless told otherwise), one thread, the two
@@ -13,6 +14,7 @@ import time
 
 import torch
 
+from zenpref.bench.chosen_precision import timed_precisions
 from zenpref.bench.common import machine
 from zenpref.common.config import CorePrecision, SACConfig
 from zenpref.learner.replay import TransitionBatch
@@ -59,15 +61,19 @@ def _ms_per_call(stack: SACStack, batches: list[dict[int, SACRequest]], seconds:
 
 def measure(
     sizes: tuple[int, ...],
-    precisions: tuple[CorePrecision, ...] = ("fp32", "bf16"),
+    precisions: tuple[CorePrecision, ...] | None = None,
     seconds: float = 3.0,
     repeats: int = 2,
     hidden: int = 64,
     batch: int = 128,
     obs_dim: int = 5,
     act_dim: int = 1,
+    emulated_bf16: bool = False,
 ) -> dict:
-    """Median over `repeats` of ms per stacked update, each timed for about `seconds`."""
+    """Median over `repeats` of ms per stacked update, each timed for about `seconds`.
+    `precisions` None: fp32, and bf16 where this CPU has it natively; bf16 on a CPU without
+    native bf16 only with `emulated_bf16` (bench/chosen_precision.py)."""
+    precisions, why = timed_precisions(precisions, emulated_bf16)
     torch.set_num_threads(1)
     cfg = SACConfig(hidden=hidden, depth=2, batch_size=batch)
     rows = []
@@ -85,6 +91,8 @@ def measure(
             )
     return {
         "machine": machine(),
+        "precisions": list(precisions),
+        "precisions_why": why,
         "sizes": {"hidden": hidden, "depth": 2, "batch": batch, "obs_dim": obs_dim, "act_dim": act_dim},
         "rows": rows,
     }

@@ -9,8 +9,10 @@ import time
 import numpy as np
 import torch
 
+from zenpref.bench.chosen_precision import check_requested, learner_choice, reward_choice, timed_precisions
 from zenpref.bench.common import machine, median_ms
 from zenpref.bench.reward import bank_of_random_episodes, relabel
+from zenpref.common.config import CorePrecision
 from zenpref.common.presets import resolve
 from zenpref.common.reward_model import RewardEnsemble
 from zenpref.learner.replay import TransitionBatch
@@ -32,39 +34,43 @@ def sac_ms(hidden: int, depth: int, batch: int, obs_dim: int, act_dim: int, prec
     return median_ms(lambda: sac_update(agent, b, b.reward, next(step)), iterations=5, repeats=3)
 
 
-def sac_table(precisions: tuple[str, ...] = ("fp32", "bf16")) -> list[dict]:
+SAC_SIZES = ((1024, 256), (1024, 512), (1024, 1024), (1024, 2048), (256, 1024), (512, 1024), (2048, 1024))
+OBS, ACT = 78, 12  # quadruped's
+
+
+def sac_table(precisions: tuple[CorePrecision, ...] = ("fp32",)) -> list[dict]:
+    """ms per update in each of `precisions`, and, in `auto`, what a run's learner of that size
+    would compute in (its `precision=auto`), so a row says which of its columns a run would see."""
+    base = resolve("quadruped-walk", "ours").learner.sac
     rows = []
-    for batch in (256, 512, 1024, 2048):
+    for hidden, batch in SAC_SIZES:
+        sac = dataclasses.replace(base, hidden=hidden, depth=2, batch_size=batch)
         rows.append(
-            {"hidden": 1024, "depth": 2, "batch": batch}
-            | {p: round(sac_ms(1024, 2, batch, 78, 12, p), 1) for p in precisions}
-        )
-    for hidden in (256, 512, 2048):
-        rows.append(
-            {"hidden": hidden, "depth": 2, "batch": 1024}
-            | {p: round(sac_ms(hidden, 2, 1024, 78, 12, p), 1) for p in precisions}
+            {"hidden": hidden, "depth": 2, "batch": batch}
+            | {p: round(sac_ms(hidden, 2, batch, OBS, ACT, p), 1) for p in precisions}
+            | {"auto": learner_choice(sac, OBS, ACT, "auto", "cpu").precision}
         )
     return rows
 
 
-def relabel_table(precision: str = "bf16") -> list[dict]:
+def relabel_table(precision: CorePrecision = "fp32") -> list[dict]:
     cfg = resolve("quadruped-walk", "ours").reward
     rows = []
     for n in (10_000, 100_000, 1_000_000):
         started = time.perf_counter()
-        out = relabel(cfg, 78, 12, precision, n)
+        out = relabel(cfg, OBS, ACT, precision, n)
         rate = out["relabel_rows_per_s"]
         wall = round(time.perf_counter() - started, 1)
         rows.append({"rows": n, "seconds": round(n / rate, 2), "rows_per_s": rate, "wall_s": wall})
     return rows
 
 
-def round_table(precision: str = "bf16", epochs: int = 2) -> list[dict]:
+def round_table(precision: CorePrecision = "fp32", epochs: int = 2) -> list[dict]:
     """Seconds per epoch of a feedback round's training, by label count; a round runs up to
     `max_epochs` (50 on quadruped) epochs unless accuracy passes 97 % first."""
     base = resolve("quadruped-walk", "ours").reward
     cfg = dataclasses.replace(base, precision=precision, max_epochs=epochs, early_stop_accuracy=2.0)
-    bank = bank_of_random_episodes(78, 12)
+    bank = bank_of_random_episodes(OBS, ACT)
     rng = np.random.default_rng(0)
     rows = []
     for labels in (100, 200, 500, 1000):
@@ -72,7 +78,7 @@ def round_table(precision: str = "bf16", epochs: int = 2) -> list[dict]:
         _, sa1 = bank.sample_segments(labels, cfg.segment, rng)
         pairs = PairSet(cfg.segment, 90)
         pairs.add(sa0, sa1, (rng.random(labels) < 0.5).astype(np.float32))
-        trainer = RewardTrainer(RewardEnsemble.from_config(78, 12, cfg), cfg, rng)
+        trainer = RewardTrainer(RewardEnsemble.from_config(OBS, ACT, cfg), cfg, rng)
         started = time.perf_counter()
         stats = trainer.train(pairs, bank)
         per_epoch = (time.perf_counter() - started) / stats.epochs
@@ -86,11 +92,31 @@ def round_table(precision: str = "bf16", epochs: int = 2) -> list[dict]:
     return rows
 
 
-def measure() -> dict:
+def measure(precision: str = "auto", emulated_bf16: bool = False) -> dict:
+    """`precision` "auto": the SAC table in fp32, and in bf16 too where this CPU has it natively,
+    each row naming what a run would pick; relabelling and reward rounds in what a run at
+    quadruped sizes computes them in (relabelling in the learner's precision, a round in the
+    reward service's). fp32: all in fp32. bf16: the SAC table both ways, the rest in bf16 (on a
+    CPU without native bf16 only with `emulated_bf16`: it would be emulated)."""
+    check_requested(precision, "cpu", emulated_bf16)
+    cfg = resolve("quadruped-walk", "ours")
+    if precision == "fp32":
+        sac_precisions: tuple[CorePrecision, ...] = ("fp32",)
+        sac_why = "as set"
+    else:
+        sac_precisions, sac_why = timed_precisions(
+            None if precision == "auto" else ("fp32", "bf16"), emulated_bf16
+        )
+    relabel_in = learner_choice(cfg.learner.sac, OBS, ACT, precision, "cpu", emulated_bf16)
+    round_in = reward_choice(cfg.reward, OBS, ACT, precision, emulated_bf16)
     return {
         "bench": "scaling",
         "machine": machine(),
-        "sac_ms_per_update": sac_table(),
-        "relabel": relabel_table(),
-        "reward_round": round_table(),
+        "sac_precisions": list(sac_precisions),
+        "sac_precisions_why": sac_why,
+        "sac_ms_per_update": sac_table(sac_precisions),
+        **relabel_in.fields("relabel_precision"),
+        "relabel": relabel_table(relabel_in.precision),
+        **round_in.fields("reward_round_precision"),
+        "reward_round": round_table(round_in.precision),
     }

@@ -19,16 +19,20 @@ TINY = resolve("smoke", "ours")
 
 
 def test_learner_bench_measures_ours_and_stable_baselines3():
-    out = learner.measure(TINY, 3, 1, precision="bf16", iterations=2, repeats=1)
+    out = learner.measure(TINY, 3, 1, iterations=2, repeats=1)  # auto: fp32 at these sizes on any CPU
+    assert out["precision"] == "fp32" and out["precision_why"].startswith("auto: ")
     assert out["ms_per_update"] > 0 and out["peer_ms_per_update"] > 0
     ratio = out["peer_ms_per_update"] / out["ms_per_update"]
-    # The ratio is reported to 2 decimals: a small ratio (bf16 set-up at these sizes) is off by up
-    # to 0.005 from the unrounded one, far more than 2 % of it.
+    # The ratio is reported to 2 decimals: a small ratio is off by up to 0.005 from the unrounded
+    # one, far more than 2 % of it.
     assert out["speedup_vs_peer"] == pytest.approx(ratio, rel=0.02, abs=0.006)
 
 
 def test_sac_stack_bench_times_each_size_in_each_precision():
-    out = sac_stack.measure((1, 2), ("fp32", "bf16"), seconds=0.01, repeats=1, hidden=8, batch=8)
+    # bf16 asked for on any CPU: emulated where it is not native (tiny sizes, so still quick).
+    out = sac_stack.measure(
+        (1, 2), ("fp32", "bf16"), seconds=0.01, repeats=1, hidden=8, batch=8, emulated_bf16=True
+    )
     rows = out["rows"]
     assert [(r["seeds"], r["precision"]) for r in rows] == [(n, p) for n in (1, 2) for p in ("fp32", "bf16")]
     for r in rows:
@@ -50,7 +54,9 @@ def test_profile_bench_splits_an_update_into_operators_and_the_rest():
 
 def test_reward_bench_measures_both_variants_and_relabelling():
     cfg = dataclasses.replace(TINY.reward, segment=10, batch_pairs=8, ad_batch=8)
-    out = reward.measure(cfg, 3, 1, precision="fp32", labels=32, relabel_rows=5000, iterations=1, repeats=1)
+    sizes = {"labels": 32, "relabel_rows": 5000, "iterations": 1, "repeats": 1}
+    out = reward.measure(cfg, 3, 1, precision="fp32", sac=TINY.learner.sac, **sizes)
+    assert out["precision_ce"] == out["precision_all_losses"] == out["precision_relabel"] == "fp32"
     keys = (
         "ms_per_step_ce",
         "ms_per_step_all_losses",
@@ -64,6 +70,7 @@ def test_reward_bench_measures_both_variants_and_relabelling():
 def test_actor_bench_counts_every_chunk_at_a_real_receiver():
     out = actor.measure(TINY, envs=(2,), steps=400, repeats=1)
     run = out["runs"][0]
+    assert run["precision"] in ("fp32", "bf16") and run["precision_why"].startswith("auto: ")
     assert run["env_steps_per_s"] > 0 and run["peer_env_steps_per_s"] > 0
     assert run["chunks_published"] > 0
 

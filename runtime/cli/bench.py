@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
+from collections.abc import Iterator
 from pathlib import Path
 
 import typer
@@ -44,8 +46,43 @@ PresetOpt = typer.Option(
     "quadruped-walk", "--preset", help=f"Network sizes and batch from: {', '.join(PRESETS)}."
 )
 JsonOpt = typer.Option(False, "--json", help="Print one JSON object.")
-PrecisionOpt = typer.Option("bf16", help="fp32 or bf16 (mixed precision).")
+# auto by default: a bench times what a run would compute in (issue 39: a bf16 default timed
+# emulated bf16 on CPUs without it, ~100x slower, and made the ratios twenty times wrong).
+PrecisionOpt = typer.Option(
+    "auto",
+    help="auto (the default: what a run would compute in at these sizes, common/precision.py), fp32 or "
+    "bf16 (mixed precision; on a CPU without native bf16 only with --emulated-bf16).",
+)
+EmulatedOpt = typer.Option(
+    False,
+    "--emulated-bf16",
+    help="Allow bf16 on a CPU without native bf16 (AMX-BF16/AVX512-BF16): emulated, ~100x slower "
+    "than fp32, never what a run computes there.",
+)
 ThreadsOpt = typer.Option(2, help="torch threads (the issue's targets are for two).")
+
+
+@contextlib.contextmanager
+def _refused_as_bad_parameter() -> Iterator[None]:
+    """A precision a bench refuses (bench/chosen_precision.py) as a usage error: its message, exit 2.
+    No param_hint: the message names the option itself."""
+    from zenpref.bench.chosen_precision import EmulatedBf16
+
+    try:
+        yield
+    except EmulatedBf16 as err:
+        raise typer.BadParameter(str(err)) from err
+
+
+def _check_precision(precision: str, device: str = "cpu", emulated_bf16: bool = False) -> None:
+    """Refuse an unknown precision, or emulated bf16 not asked for, before anything is built."""
+    from zenpref.bench.chosen_precision import check_requested
+
+    if precision not in PRECISIONS:
+        choices = ", ".join(PRECISIONS)
+        raise typer.BadParameter(f"{precision!r} is not one of {choices}", param_hint="--precision")
+    with _refused_as_bad_parameter():
+        check_requested(precision, device, emulated_bf16)
 
 
 def _spec(preset: str) -> tuple:
@@ -92,40 +129,49 @@ def learner(
     device: str = typer.Option("cpu", help="cpu or cuda."),
     threads: int = ThreadsOpt,
     repeats: int = typer.Option(5),
+    iterations: int = typer.Option(10, min=1, help="Updates per timed sample."),
     no_peer: bool = typer.Option(False, "--no-peer", help="Skip Stable-Baselines3."),
+    emulated_bf16: bool = EmulatedOpt,
     json_out: bool = JsonOpt,
 ) -> None:
     """SAC updates/s at the preset's sizes, against Stable-Baselines3's SAC train()."""
+    _check_precision(precision, device, emulated_bf16)
     import torch
 
     from zenpref.bench.learner import measure
 
     torch.set_num_threads(threads)
     cfg, obs_dim, act_dim = _spec(preset)
-    _emit(
-        measure(cfg, obs_dim, act_dim, precision, device, repeats=repeats, with_peer=not no_peer),
-        json_out,
-    )
+    result = measure(
+        cfg, obs_dim, act_dim, precision, device, iterations=iterations, repeats=repeats,
+        with_peer=not no_peer, emulated_bf16=emulated_bf16,
+    )  # fmt: skip
+    _emit(result, json_out)
 
 
 @bench_app.command("profile")
 def profile(
     preset: str = PresetOpt,
-    precision: str = typer.Option("fp32", help="fp32 or bf16."),
+    precision: str = PrecisionOpt,
     device: str = typer.Option("cpu", help="cpu or cuda."),
     threads: int = ThreadsOpt,
     updates: int = typer.Option(20, help="SAC updates under the profiler."),
     peer: bool = typer.Option(False, "--peer", help="Profile SB3's SAC step too (the GEMM floor's ratio)."),
+    emulated_bf16: bool = EmulatedOpt,
     json_out: bool = JsonOpt,
 ) -> None:
     """Where a SAC update's time goes: operators per update, time inside them, the top ones."""
+    _check_precision(precision, device, emulated_bf16)
     import torch
 
     from zenpref.bench.profile import profile_update
 
     torch.set_num_threads(threads)
     cfg, obs_dim, act_dim = _spec(preset)
-    _emit(profile_update(cfg, obs_dim, act_dim, precision, device, updates=updates, with_peer=peer), json_out)
+    result = profile_update(
+        cfg, obs_dim, act_dim, precision, device, updates=updates, with_peer=peer, emulated_bf16=emulated_bf16
+    )
+    _emit(result, json_out)
 
 
 @bench_app.command("reward")
@@ -139,18 +185,22 @@ def reward(
         "--bpref",
         help="A checkout of rll-research/BPref: also time its own train_reward (calibration).",
     ),
+    emulated_bf16: bool = EmulatedOpt,
     json_out: bool = JsonOpt,
 ) -> None:
     """Ensemble training steps (CE only, all losses) and relabel rows/s vs a per-member loop."""
+    _check_precision(precision, "cpu", emulated_bf16)
     import torch
 
     from zenpref.bench.reward import measure
 
     torch.set_num_threads(threads)
     cfg, obs_dim, act_dim = _spec(preset)
-    _emit(
-        measure(cfg.reward, obs_dim, act_dim, precision, relabel_rows=relabel_rows, bpref_dir=bpref), json_out
-    )
+    result = measure(
+        cfg.reward, obs_dim, act_dim, precision, relabel_rows=relabel_rows, bpref_dir=bpref,
+        sac=cfg.learner.sac, emulated_bf16=emulated_bf16,
+    )  # fmt: skip
+    _emit(result, json_out)
 
 
 @bench_app.command("actor")
@@ -158,17 +208,20 @@ def actor(
     preset: str = PresetOpt,
     envs: list[int] = typer.Option([1, 4, 16], "--envs", help="Environments per actor (repeatable)."),
     steps: int = typer.Option(4000),
-    precision: str = typer.Option("fp32", help="Policy inference: fp32 or bf16."),
+    precision: str = typer.Option(
+        "auto",
+        help="Policy inference: auto (the default: what an actor with that many environments would "
+        "use), fp32 or bf16 (on a CPU without native bf16 only with --emulated-bf16).",
+    ),
+    emulated_bf16: bool = EmulatedOpt,
     json_out: bool = JsonOpt,
 ) -> None:
     """One actor's env steps/s (policy, chunks, publishing) against bare random stepping."""
-    import dataclasses
-
+    _check_precision(precision, "cpu", emulated_bf16)
     from zenpref.bench.actor import measure
 
     cfg, _, _ = _spec(preset)
-    cfg = dataclasses.replace(cfg, actor=dataclasses.replace(cfg.actor, precision=precision))
-    _emit(measure(cfg, tuple(envs), steps) | {"precision": precision}, json_out)
+    _emit(measure(cfg, tuple(envs), steps, precision=precision, emulated_bf16=emulated_bf16), json_out)
 
 
 @bench_app.command("transport")
@@ -192,14 +245,25 @@ def transport(
 
 
 @bench_app.command("scaling")
-def scaling(threads: int = ThreadsOpt, json_out: bool = JsonOpt) -> None:
+def scaling(
+    threads: int = ThreadsOpt,
+    precision: str = typer.Option(
+        "auto",
+        help="auto (the default): the SAC table in fp32, and in bf16 too where it is native, each row "
+        "naming what a run picks; relabelling and rounds as a quadruped run computes them. fp32: all "
+        "fp32. bf16: both for SAC, bf16 for the rest (without native bf16 only with --emulated-bf16).",
+    ),
+    emulated_bf16: bool = EmulatedOpt,
+    json_out: bool = JsonOpt,
+) -> None:
     """How cost grows: SAC with batch and width, relabel with replay size, rounds with labels."""
+    _check_precision(precision, "cpu", emulated_bf16)
     import torch
 
     from zenpref.bench.scaling import measure
 
     torch.set_num_threads(threads)
-    _emit(measure(), json_out)
+    _emit(measure(precision, emulated_bf16), json_out)
 
 
 @bench_app.command("precision")
@@ -208,13 +272,22 @@ def precision_(
     method: str = typer.Option("ours"),
     seeds: int = typer.Option(3, min=1),
     sets: list[str] = typer.Option([], "--set", help="Config overrides, e.g. env.task=dmc:cartpole-swingup."),
+    emulated_bf16: bool = typer.Option(
+        False,
+        "--emulated-bf16",
+        help="Run the bf16 side on a CPU without native bf16 (emulated, ~100x slower).",
+    ),
     json_out: bool = JsonOpt,
 ) -> None:
     """Learning curves with fp32 and with bf16 on the same preset and seeds (serial runs)."""
     from zenpref.bench.precision import measure
     from zenpref.runtime.run.serial import run_serial
 
-    _emit(measure(run_serial, preset, method, seeds, overrides=tuple(sets)), json_out)
+    with _refused_as_bad_parameter():
+        result = measure(
+            run_serial, preset, method, seeds, overrides=tuple(sets), emulated_bf16=emulated_bf16
+        )
+    _emit(result, json_out)
 
 
 @bench_app.command("recovery")
@@ -305,6 +378,7 @@ def pack(
     precision: str = typer.Option(
         "cell", help="cell: the study's fp32; or auto, fp32, bf16 for the learner, reward service and actor."
     ),
+    emulated_bf16: bool = EmulatedOpt,
     out: Path = typer.Option(None, help="Also write the result as JSON here."),
     json_out: bool = JsonOpt,
 ) -> None:
@@ -315,6 +389,8 @@ def pack(
     if precision not in ("cell", *PRECISIONS):
         choices = ", ".join(("cell", *PRECISIONS))
         raise typer.BadParameter(f"{precision!r} is not one of {choices}", param_hint="--precision")
+    if precision != "cell":
+        _check_precision(precision, "cpu", emulated_bf16)
     args = _cell_args(method, labels, steps)
     if precision != "cell":  # after the cell's fp32, so this one holds
         for role in ("learner", "reward", "actor"):
@@ -329,8 +405,13 @@ def pack(
 @bench_app.command("sac-stack")
 def sac_stack(
     sizes: str = typer.Option("1,2,4,8,16", help="Seeds stacked N (comma-separated)."),
-    precisions: str = typer.Option("fp32,bf16", help="Precisions to time at each N (comma-separated)."),
+    precisions: str = typer.Option(
+        None,
+        help="Precisions to time at each N (comma-separated); default fp32, and bf16 where this CPU has "
+        "it natively (elsewhere bf16 only with --emulated-bf16).",
+    ),
     seconds: float = typer.Option(3.0, min=0.01, help="Timed seconds of each measurement."),
+    emulated_bf16: bool = EmulatedOpt,
     out: Path = typer.Option(None, help="Also write the result as JSON here."),
     json_out: bool = JsonOpt,
 ) -> None:
@@ -339,12 +420,18 @@ def sac_stack(
     from zenpref.bench.sac_stack import measure
     from zenpref.common.config import CORE_PRECISIONS
 
-    chosen = tuple(p.strip() for p in precisions.split(","))
-    if bad := [p for p in chosen if p not in CORE_PRECISIONS]:
+    chosen = None if precisions is None else tuple(p.strip() for p in precisions.split(","))
+    if bad := [p for p in chosen or () if p not in CORE_PRECISIONS]:
         raise typer.BadParameter(
             f"{bad[0]!r} is not one of {', '.join(CORE_PRECISIONS)}", param_hint="--precisions"
         )
-    result = measure(tuple(int(n) for n in sizes.split(",")), chosen, seconds)  # type: ignore[arg-type]
+    with _refused_as_bad_parameter():
+        result = measure(
+            tuple(int(n) for n in sizes.split(",")),
+            chosen,  # type: ignore[arg-type]  # checked against CORE_PRECISIONS above
+            seconds,
+            emulated_bf16=emulated_bf16,
+        )
     _report(result, "rows", out, json_out)
 
 
