@@ -87,8 +87,8 @@ def tuning_table(groups: dict[str, list[dict]]) -> list[str]:
     lines = [
         "| setting | overrides beyond the cell's | seeds done | final return: mean ± 95 % t-band "
         "| − ours (95 % CI) | − pebble (95 % CI) | mean return over training | held-out accuracy "
-        "| Spearman |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| Spearman | reward std on the buffer | Spearman on eval windows |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     default, reference = groups.get(plan.DEFAULT.name, []), groups.get(plan.REFERENCE.name, [])
     for arm in plan.SETTINGS:
@@ -103,6 +103,10 @@ def tuning_table(groups: dict[str, list[dict]]) -> list[str]:
             _mean(recs, "mean_return", 1),
             _mean(recs, "heldout_accuracy", 3),
             _mean(recs, "spearman", 3),
+            # Issue 37's diagnostics (runtime/study/diagnostics.py): the scale the remedy changes,
+            # and how the reward ranks the policy's own evaluation episodes.
+            _mean([r.get("diagnostics") or {} for r in recs], "scale_std_last", 3),
+            _mean([r.get("diagnostics") or {} for r in recs], "eval_spearman_window", 3),
         ]
         lines.append("| " + " | ".join(cells) + " |")
     return lines
