@@ -14,11 +14,13 @@ from zenpref.actors.core import lockstep_episodes
 from zenpref.actors.eval_reward import EvalRewardScorer
 from zenpref.common.config import RewardConfig
 from zenpref.common.envs import make_env
+from zenpref.common.metrics import read_metrics
 from zenpref.common.reward_diagnostics import buffer_fields, episode_fields, standardiser, window_sums
 from zenpref.common.reward_model import RewardEnsemble
 from zenpref.common.weights import WeightsError, module_arrays
 from zenpref.runtime.study import diagnostics
-from zenpref.runtime.study.analysis import Run
+from zenpref.runtime.study.analysis import Run, load_runs
+from zenpref.runtime.study.report import report
 
 
 def test_buffer_fields_measure_scale_drift_and_where_the_newest_states_fall():
@@ -176,3 +178,25 @@ def test_a_study_page_shows_the_diagnostics_of_ours_and_pebble_and_its_records_k
     (tmp_path / "absent" / "metrics.jsonl").write_text("")
     assert diagnostics.section({20: {"ours": old, "pebble": old}}) == []
     assert diagnostics.record_fields(old[0]) == {}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("mode", ["smoke_serial_run", "smoke_distributed_run"])
+def test_a_whole_run_files_every_reward_versions_diagnostics_and_scores_its_evaluations(mode, request):
+    """In metrics.jsonl, as `zenpref report` reads them: one learner record per reward version
+    (serial and distributed alike), and every evaluation after the first model scored on its own
+    episodes against the true reward."""
+    run = request.getfixturevalue(mode)
+    records = read_metrics(run.run_dir / "metrics.jsonl")
+    filed = diagnostics.versions(records)
+    assert [r["reward_version"] for r in filed] == list(range(1, run.result.reward_version + 1))
+    assert all(r["learner/reward_scale_std"] > 0 for r in filed)
+    assert all(0.0 <= r["learner/reward_disagreement_newest_top_share"] <= 1.0 for r in filed)
+    assert all(-1.0 <= r["learner/reward_drift_spearman"] <= 1.0 for r in filed[1:])
+    scored = diagnostics.evaluations(records)
+    evals = [r for r in records if r.get("eval/true_return") is not None]
+    assert scored and len(scored) >= len(evals) - 1  # only an evaluation before the first model goes unscored
+    assert all(-1.0 <= r["eval/reward_spearman_step"] <= 1.0 for r in scored)
+    assert scored[-1]["eval/reward_version_scored"] >= 1
+    page = report(load_runs([run.run_dir]), "zenpref report")
+    assert "## Reward diagnostics (issue 37)" in page and "| ours |" in page.split("## Reward diagnostics")[1]
