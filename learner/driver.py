@@ -47,8 +47,8 @@ class LearnerOutgoing:
     checkpoint: bool = False
     rejections: list[tuple[str, str]] = field(default_factory=list)  # (reason, detail)
     idle: bool = False  # no update was owed: the shell may wait for input
-    # A new reward version's diagnostics (learner core `_diagnose`): one metrics record of its own,
-    # so that every version is filed, not only those a heartbeat happens to follow.
+    # A new reward version's diagnostics (learner core `_diagnose`): filed at once with a heartbeat,
+    # so that every version is, not only those a periodic heartbeat happens to follow.
     reward_diagnostics: dict[str, float] = field(default_factory=dict)
 
 

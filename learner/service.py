@@ -118,9 +118,11 @@ class LearnerShell(RoleShell):
         if out.flow is not None:
             self.flow_out.put(wire.encode_flow(out.flow))
         if out.reward_diagnostics:
-            core = self.driver.core
-            fields = out.reward_diagnostics | {"reward_version": core.reward_version}
-            self.bus.publish_metrics(core.env_steps, self.driver.labels, fields)
+            # A heartbeat now, carrying the new version's diagnostics: no version goes unfiled, and
+            # every learner record stays a whole heartbeat (what progress, status and the tests
+            # read as the learner's latest state; a record of the diagnostics alone misled them).
+            env_steps, labels, fields = self.heartbeat()
+            self.bus.publish_metrics(env_steps, labels, fields | out.reward_diagnostics)
         if out.checkpoint:
             self.checkpoint()
 
