@@ -17,6 +17,9 @@ from zenpref.runtime.study.analysis import Run, bootstrap_difference, interval_t
 SUMMARY = {
     "eval_spearman_step": "Spearman on eval episodes, per step (last eval)",
     "eval_spearman_window": "per segment-length window (last eval)",
+    # One evaluation is 5 episodes of one policy: the mean over every scored one is the steadier.
+    "eval_spearman_step_mean": "Spearman on eval episodes, per step (mean over evals)",
+    "eval_spearman_window_mean": "per segment-length window (mean over evals)",
     "scale_std_last": "learned reward's std on the buffer (last version)",
     "drift_spearman_mean": "rank agreement with the version before (mean)",
     "drift_scale_mean": "std over the version before's (mean)",
@@ -60,6 +63,8 @@ def summary(run_dir: Path) -> dict[str, float]:
         final = evals[-1]
         out["eval_spearman_step"] = final.get("eval/reward_spearman_step", float("nan"))
         out["eval_spearman_window"] = final.get("eval/reward_spearman_window", float("nan"))
+        out["eval_spearman_step_mean"] = _mean([r.get("eval/reward_spearman_step") for r in evals])
+        out["eval_spearman_window_mean"] = _mean([r.get("eval/reward_spearman_window") for r in evals])
         if per_version and per_version[-1].get("learner/reward_disagreement_mean"):
             ratio = (
                 final.get("eval/reward_disagreement", float("nan"))

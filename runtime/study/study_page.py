@@ -514,7 +514,20 @@ def write(
         ]
     if study.main == CPU_STUDY.main:  # the extended grid runs on this task
         lines += [FIELD_METHODS, "", SECOND_TASK, ""]
+        lines += _verdict(out.parent / VERDICT)
     out.write_text("\n".join(lines))
+
+
+# The study's verdict across its pages, written by hand in one file (README quotes it): the study's
+# own page carries it too, so that whoever reads cpu.md alone reads what holds.
+VERDICT = "verdict.md"
+
+
+def _verdict(path: Path) -> list[str]:
+    if not path.exists():
+        return []
+    body = path.read_text().split("\n", 1)[1].strip()  # its own title gives way to this page's
+    return ["## The verdict in one place", "", f"(From [{path.name}]({path.name}).)", "", body, ""]
 
 
 def _from_records(count: int, written: Path, committed: Committed) -> str:
