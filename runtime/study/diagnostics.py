@@ -109,11 +109,11 @@ def record_fields(run: Run) -> dict[str, dict[str, float | None]]:
     return {"diagnostics": {k: None if math.isnan(v) else round(v, 4) for k, v in got.items()}}
 
 
-def _values(runs: list[Run], key: str) -> np.ndarray:
+def _values(runs: list[Run], summaries: list[dict[str, float]], key: str) -> np.ndarray:
     if key == "spearman":
         values = np.array([r.spearman for r in runs], float)
     else:
-        values = np.array([run_summary(r)[key] for r in runs], float)
+        values = np.array([s[key] for s in summaries], float)
     return values[~np.isnan(values)]
 
 
@@ -126,8 +126,10 @@ def section(at: dict[int, dict[str, list[Run]]], better: str = "ours", worse: st
     measures = {"spearman": "Spearman on random bank segments (the recovery row's)", **SUMMARY}
     for labels, groups in sorted(at.items()):
         a_runs, b_runs = groups.get(better, []), groups.get(worse, [])
+        # Each run's metrics read once, not once a measure.
+        a_sums, b_sums = [run_summary(r) for r in a_runs], [run_summary(r) for r in b_runs]
         for key, name in measures.items():
-            a, b = _values(a_runs, key), _values(b_runs, key)
+            a, b = _values(a_runs, a_sums, key), _values(b_runs, b_sums, key)
             if len(a) < 2 or len(b) < 2:
                 continue
             d = bootstrap_difference(a, b)
