@@ -7,11 +7,11 @@ test survives a change of the checkpoint format or of LabelStore's API.
 
 from __future__ import annotations
 
-import sqlite3
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from tests.live_run import labels_db
 from zenpref.actors.driver import final_eval_step
 from zenpref.common.measures.metrics import read_metrics
 from zenpref.common.settings.config import ExperimentConfig
@@ -22,16 +22,14 @@ def stored_label_ids(run_dir: Path) -> set[str]:
     path = run_dir / "labels.sqlite"
     if not path.exists():
         return set()
-    with sqlite3.connect(f"file:{path}?mode=ro", uri=True) as db:
-        return {row[0] for row in db.execute("SELECT query_id FROM labels")}
+    return {row[0] for row in labels_db(run_dir, "SELECT query_id FROM labels")}
 
 
 def training_labels(run_dir: Path) -> int:
     path = run_dir / "labels.sqlite"
     if not path.exists():
         return 0
-    with sqlite3.connect(f"file:{path}?mode=ro", uri=True) as db:
-        return int(db.execute("SELECT COUNT(*) FROM labels WHERE purpose = 'train'").fetchone()[0])
+    return int(labels_db(run_dir, "SELECT COUNT(*) FROM labels WHERE purpose = 'train'")[0][0])
 
 
 @dataclass

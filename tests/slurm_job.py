@@ -5,13 +5,13 @@ from __future__ import annotations
 
 import json
 import socket
-import sqlite3
 import subprocess
 import sys
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
+from tests.live_run import labels_db
 from zenpref.common.service.zenoh_config import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -115,8 +115,7 @@ def labels(run_dir: Path) -> set[tuple[str, float]]:
     """The answered queries in labels.sqlite: (query id, label)."""
     if not (run_dir / "labels.sqlite").exists():
         return set()
-    with sqlite3.connect(f"file:{run_dir / 'labels.sqlite'}?mode=ro", uri=True) as db:
-        return set(db.execute("SELECT query_id, label FROM labels WHERE label IS NOT NULL"))
+    return set(labels_db(run_dir, "SELECT query_id, label FROM labels WHERE label IS NOT NULL"))
 
 
 def most_env_steps(run_dir: Path) -> dict[str, int]:

@@ -2,12 +2,11 @@
 the page calls saved reaches labels.sqlite (a soft label, each person's vote beside it) and a
 reward version trained on them follows."""
 
-import sqlite3
 import time
 
 import pytest
 
-from tests.live_run import LiveRun, http_json, progress, trained_record, wait_for
+from tests.live_run import LiveRun, http_json, labels_db, progress, trained_record, wait_for
 from zenpref.common.service.zenoh_config import free_port
 
 pytestmark = [pytest.mark.slow, pytest.mark.processes]
@@ -50,18 +49,15 @@ def test_two_people_per_query_every_saved_vote_reaches_training(tmp_path):
                 shown[who] += 1
         both = {q: v for q, v in votes.items() if len(v) == 2}
 
-        def db_rows(sql: str) -> list:
-            with sqlite3.connect(f"file:{run_dir / 'labels.sqlite'}?mode=ro", uri=True) as db:
-                return db.execute(sql).fetchall()
-
         def stored():
-            rows = db_rows(
-                "SELECT query_id, label, teacher, answered_at FROM labels WHERE teacher LIKE 'human:%'"
+            rows = labels_db(
+                run_dir,
+                "SELECT query_id, label, teacher, answered_at FROM labels WHERE teacher LIKE 'human:%'",
             )
             return rows if {r[0] for r in rows} >= set(both) else None
 
         labels = wait_for(stored, 60, "every two-person query in labels.sqlite")
-        cast = db_rows("SELECT query_id, labeller, label FROM votes")
+        cast = labels_db(run_dir, "SELECT query_id, labeller, label FROM votes")
         labels = {r[0]: r for r in labels}
         for query_id, people in both.items():
             given = [LABELS[c] for c in people.values() if LABELS[c] is not None]

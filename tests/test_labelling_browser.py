@@ -8,14 +8,13 @@ Set ZENPREF_SCREENSHOT=PATH to keep the screenshot it takes (docs/img/labelling.
 import os
 import shutil
 import signal
-import sqlite3
 import subprocess
 import time
 
 import pytest
 
 from tests.browser import body, chromium, open_page
-from tests.live_run import ZENPREF, progress, trained_record, wait_for
+from tests.live_run import ZENPREF, labels_db, progress, trained_record, wait_for
 from zenpref.common.measures.metrics import read_metrics
 from zenpref.common.service.zenoh_config import free_port
 
@@ -90,11 +89,11 @@ def test_a_person_labels_five_queries_with_the_keyboard_and_a_new_reward_version
 
         # They landed in labels.sqlite (via the reward service), as the scripted oracle's do.
         def stored():
-            with sqlite3.connect(f"file:{run_dir / 'labels.sqlite'}?mode=ro", uri=True) as db:
-                rows = db.execute(
-                    "SELECT query_id, label, teacher, answered_at, purpose FROM labels WHERE teacher = ?",
-                    (f"human:{WHO}",),
-                ).fetchall()
+            rows = labels_db(
+                run_dir,
+                "SELECT query_id, label, teacher, answered_at, purpose FROM labels WHERE teacher = ?",
+                (f"human:{WHO}",),
+            )
             return rows if len(rows) == 5 else None
 
         rows = {r[0]: r for r in wait_for(stored, 30, "five labels in labels.sqlite")}

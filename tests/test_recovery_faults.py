@@ -3,7 +3,6 @@ checkpoint) and of the whole run (`zenpref run --resume`). Labels acknowledged a
 
 import os
 import signal
-import sqlite3
 import subprocess
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -11,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.live_run import ZENPREF, LiveRun, wait_for
+from tests.live_run import ZENPREF, LiveRun, labels_db, wait_for
 from tests.run_phases import (
     Incarnation,
     all_records,
@@ -198,8 +197,6 @@ def late_rounds(asked: dict[int, tuple[int, int]], cfg) -> dict[int, tuple[int, 
 def rounds_asked(run_dir: Path) -> dict[int, tuple[int, int]]:
     """Round -> (the env step its training queries were asked at, the latest if a restart
     asked the rest of the round later, and how many were answered)."""
-    with sqlite3.connect(f"file:{run_dir / 'labels.sqlite'}?mode=ro", uri=True) as db:
-        rows = db.execute(
-            "SELECT round, MAX(asked_at_step), COUNT(*) FROM labels WHERE purpose = 'train' GROUP BY round"
-        ).fetchall()
+    sql = "SELECT round, MAX(asked_at_step), COUNT(*) FROM labels WHERE purpose = 'train' GROUP BY round"
+    rows = labels_db(run_dir, sql)
     return {r: (step, n) for r, step, n in rows}
