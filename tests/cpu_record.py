@@ -5,7 +5,9 @@ Opt-in, for finding what to shorten (issue 38: CI in 15 minutes):
     ZENPREF_TEST_CPU=cpu.jsonl .venv/bin/python -m pytest -p tests.cpu_record
 
 CPU is this process's and its reaped children's (`RUSAGE_CHILDREN`): the roles a test launches,
-Chromium, `zenpref` subprocesses. SLURM jobs run under slurmd, not as children, and are not
+Chromium, `zenpref` subprocesses; and the roles that a launch inside the test process forks from
+its forkserver (runtime/run/role_processes.py), which are the forkserver's children: its own CPU
+and its reaped children's, from /proc. SLURM jobs run under slurmd, not as children, and are not
 counted. Unlike wall time, a test's CPU seconds barely move when the machine is loaded, so they
 rank tests on a busy machine too. Setup (a shared run made by its first reader) counts to the
 test that triggered it. Each xdist worker appends its own lines.
@@ -18,6 +20,7 @@ import os
 import resource
 import time
 from collections.abc import Iterator
+from pathlib import Path
 
 import pytest
 
@@ -26,7 +29,21 @@ ENV = "ZENPREF_TEST_CPU"
 
 def cpu_seconds() -> float:
     own, children = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
-    return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
+    return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime + forkserver_seconds()
+
+
+def forkserver_seconds() -> float:
+    """The CPU of this process's multiprocessing forkserver and of the children it has reaped:
+    utime, stime, cutime and cstime of /proc/PID/stat (0 with no forkserver running)."""
+    from multiprocessing import forkserver
+
+    pid = getattr(forkserver._forkserver, "_forkserver_pid", None)
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text() if pid else ""
+    except OSError:  # it has exited
+        return 0.0
+    fields = stat[stat.rindex(")") + 2 :].split() if stat else []
+    return sum(int(f) for f in fields[11:15]) / os.sysconf("SC_CLK_TCK") if fields else 0.0
 
 
 @pytest.hookimpl(hookwrapper=True)

@@ -1,6 +1,7 @@
 """The opt-in per-test CPU recorder (tests/cpu_record.py) writes one line a test."""
 
 import json
+from pathlib import Path
 
 pytest_plugins = ["pytester"]
 
@@ -29,3 +30,34 @@ def test_sleeps():
     assert set(records) == {"test_spins", "test_sleeps"}
     assert records["test_spins"]["cpu_s"] >= 0.25 and records["test_spins"]["wall_s"] >= 0.25
     assert records["test_sleeps"]["wall_s"] >= 0.25 and records["test_sleeps"]["cpu_s"] < 0.2
+
+
+def test_roles_forked_by_the_forkserver_are_counted(pytester, tmp_path, monkeypatch):
+    """A launch in the test process forks its roles from a forkserver, whose children the test
+    process never reaps: their CPU is read from the forkserver's /proc entry."""
+    out = tmp_path / "cpu.jsonl"
+    monkeypatch.setenv("ZENPREF_TEST_CPU", str(out))
+    monkeypatch.setenv("PYTHONPATH", str(Path(__file__).resolve().parents[1]))  # tests.cpu_record
+    pytester.makepyfile(
+        test_forked="""
+import multiprocessing as mp
+import time
+
+def spin():
+    end = time.process_time() + 0.5
+    while time.process_time() < end:
+        pass
+
+def test_forks():
+    proc = mp.get_context("forkserver").Process(target=spin)
+    proc.start()
+    proc.join()
+    time.sleep(0.2)  # the forkserver reaps its child
+"""
+    )
+    result = pytester.runpytest_subprocess(
+        "-p", "tests.cpu_record", "-p", "no:cacheprovider", "-o", "addopts="
+    )
+    result.assert_outcomes(passed=1)
+    (record,) = map(json.loads, out.read_text().splitlines())
+    assert record["cpu_s"] >= 0.4, record

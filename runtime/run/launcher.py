@@ -24,6 +24,7 @@ from zenpref.runtime.run.feed import RunFeed
 from zenpref.runtime.run.recorder import Recorder
 from zenpref.runtime.run.restarts import restart_delay
 from zenpref.runtime.run.result import RunResult
+from zenpref.runtime.run.role_processes import RoleStart, role_context
 from zenpref.runtime.run.roles import role_process_main
 from zenpref.runtime.run.run_state import prepare_run_dir
 from zenpref.runtime.run.topology import RoleSpec, topology
@@ -149,7 +150,7 @@ def _supervisor(
     result: RunResult,
     say: Callable[[str], None],
 ) -> Supervisor:
-    ctx = mp.get_context("spawn")  # Zenoh sessions do not survive fork()
+    ctx = role_context()
     return Supervisor(
         lambda spec: _spawn(ctx, spec, cfg.to_json(), settings, run_dir),
         specs,
@@ -216,7 +217,7 @@ def _spawn(
         settings = dataclasses.replace(settings, secure=Secure(settings.secure.directory, identity(spec)))
     proc = ctx.Process(
         target=role_process_main,
-        args=(spec, config_json, settings, str(run_dir)),
+        args=(spec, config_json, settings, str(run_dir), RoleStart()),
         name=spec.instance,
         daemon=False,
     )

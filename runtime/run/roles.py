@@ -18,6 +18,7 @@ if TYPE_CHECKING:  # the CLI imports this module: torch and the shells only wher
     from zenpref.common.models.compute import Compute
     from zenpref.common.service.shell import RoleShell
     from zenpref.common.service.transport import Transport
+    from zenpref.runtime.run.role_processes import RoleStart
 
 
 def setup_logging(log_file: Path | None, level: int = logging.INFO) -> None:
@@ -87,8 +88,16 @@ def run_role(spec: RoleSpec, cfg: ExperimentConfig, settings: BusSettings, run_d
             shell.close()
 
 
-def role_process_main(spec: RoleSpec, config_json: str, settings: BusSettings, run_dir: str) -> None:
-    """What a spawned role process runs (multiprocessing, `spawn` start method)."""
+def role_process_main(
+    spec: RoleSpec, config_json: str, settings: BusSettings, run_dir: str, start: RoleStart | None = None
+) -> None:
+    """What a launcher's role process runs (forked by its forkserver, runtime/run/role_processes.py),
+    in the launcher's environment and working directory (`start`)."""
+    from zenpref.runtime.run.role_processes import name_process
+
+    name_process(f"zp-{spec.instance}")
+    if start is not None:
+        start.apply()
     log_file = Path(run_dir) / "logs" / f"{spec.instance}.log"
     setup_logging(log_file)
     # A role that has to be terminated leaves its threads' stacks in its log: why it hung.
