@@ -17,6 +17,27 @@ from zenpref.common.measures.metrics import read_metrics
 
 ZENPREF = str(Path(sys.executable).parent / "zenpref")
 
+# A live labelling run trains SAC while a person labels, but its tests check the labelling: the
+# page, the votes, the reward versions. A fifth of the updates and one-episode evaluations leave
+# the two cores to the clips, the page and the reward training they wait on (the browser test,
+# idle: 137 CPU-s and 79 s with the preset's, 110 CPU-s and 62 s with these).
+LABELLING_RUN = ("learner.updates_per_step=0.2", "schedule.eval_episodes=1")
+
+
+def settings(*overrides: str) -> list[str]:
+    """`--set` arguments of `zenpref run` for `section.field=value` overrides."""
+    return [arg for override in overrides for arg in ("--set", override)]
+
+
+def labelling_run_settings(keep_env: str) -> list[str]:
+    """LABELLING_RUN's settings, with small clips of every 4th frame unless the environment names
+    `keep_env` (a screenshot kept for the docs, which wants full-size clips of every 2nd frame):
+    the people here judge by the test's answers, not by the pictures, and rendering competes with
+    the run for the cores."""
+    if os.environ.get(keep_env):
+        return settings(*LABELLING_RUN, "oracle.clip_stride=2")
+    return settings(*LABELLING_RUN, "oracle.clip_stride=4", "oracle.clip_width=160", "oracle.clip_height=120")
+
 
 def wait_for(predicate, timeout: float, what: str, step: float = 0.5):
     """The first truthy value of `predicate()` within `timeout` seconds, else an AssertionError."""

@@ -6,7 +6,15 @@ import time
 
 import pytest
 
-from tests.live_run import LiveRun, http_json, labels_db, progress, trained_record, wait_for
+from tests.live_run import (
+    LiveRun,
+    http_json,
+    labelling_run_settings,
+    labels_db,
+    progress,
+    trained_record,
+    wait_for,
+)
 from zenpref.common.service.zenoh_config import free_port
 
 pytestmark = [pytest.mark.slow, pytest.mark.processes]
@@ -26,6 +34,7 @@ def test_two_people_per_query_every_saved_vote_reaches_training(tmp_path):
             "--preset", "smoke", "--set", "env.task=dmc:cartpole-swingup",
             "--set", "oracle.human_labels_per_query=2",
             "--set", "reward.partial_train_s=1000",  # the new version must come from these labels
+            *labelling_run_settings("ZENPREF_SCREENSHOT"),
             "--oracle", "human", "--http", f"127.0.0.1:{port}", "--steps", "200000",
             "--run-dir", str(run_dir), "--timeout", "900", "--name", "two-people",
         ],

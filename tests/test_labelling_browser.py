@@ -14,7 +14,7 @@ import time
 import pytest
 
 from tests.browser import body, chromium, open_page
-from tests.live_run import ZENPREF, labels_db, progress, trained_record, wait_for
+from tests.live_run import ZENPREF, labelling_run_settings, labels_db, progress, trained_record, wait_for
 from zenpref.common.measures.metrics import read_metrics
 from zenpref.common.service.zenoh_config import free_port
 
@@ -42,6 +42,7 @@ def test_a_person_labels_five_queries_with_the_keyboard_and_a_new_reward_version
     cmd = [
         ZENPREF, "run", "--preset", "smoke", "--set", "env.task=dmc:cartpole-swingup",
         "--set", "reward.partial_train_s=1000",  # the new version must come from the five labels
+        *labelling_run_settings("ZENPREF_SCREENSHOT"),
         "--oracle", "human", "--http", f"127.0.0.1:{port}", "--steps", "200000",
         "--run-dir", str(run_dir), "--timeout", "900", "--name", "browser-test",
     ]  # fmt: skip

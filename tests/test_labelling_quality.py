@@ -28,7 +28,7 @@ import numpy as np
 import pytest
 
 from tests.browser import Labeller
-from tests.live_run import ZENPREF, LiveRun, labels_db, progress, wait_for
+from tests.live_run import ZENPREF, LiveRun, labelling_run_settings, labels_db, progress, wait_for
 from zenpref.common.measures.metrics import read_metrics
 from zenpref.common.service.zenoh_config import free_port
 from zenpref.oracle.gold import GOLD_MIN_ASKED
@@ -72,16 +72,6 @@ def answer_gold(person: Person, query_id: str, truth: float, right: bool) -> Non
     person.gold.append(query_id)
 
 
-def clip_settings() -> list[str]:
-    """Small clips of every 4th frame: the people here judge by the gold answers, not by the
-    pictures, and on two cores rendering competes with the run. Full-size clips where the page's
-    screenshot is kept for the docs."""
-    if os.environ.get("ZENPREF_SCREENSHOT"):
-        return ["--set", "oracle.clip_stride=2"]
-    small = ("oracle.clip_stride=4", "oracle.clip_width=160", "oracle.clip_height=120")
-    return [arg for setting in small for arg in ("--set", setting)]
-
-
 @pytest.fixture(scope="module")
 def live(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("quality")
@@ -91,7 +81,7 @@ def live(tmp_path_factory):
             "--preset", "smoke", "--set", "env.task=dmc:cartpole-swingup",
             "--set", "oracle.human_labels_per_query=2", "--set", "oracle.human_gold_share=0.5",
             "--set", "oracle.human_gold_min=0.7", "--set", "oracle.human_drop_marked=true",
-            *clip_settings(), "--set", "reward.partial_train_s=2",
+            *labelling_run_settings("ZENPREF_SCREENSHOT"), "--set", "reward.partial_train_s=2",
             "--oracle", "human", "--http", f"127.0.0.1:{port}", "--steps", "200000",
             "--run-dir", str(run_dir), "--timeout", "900", "--name", "quality",
         ],

@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from tests.browser import Labeller, body
-from tests.live_run import LiveRun, labels_db, progress, trained_record, wait_for
+from tests.live_run import LiveRun, labelling_run_settings, labels_db, progress, trained_record, wait_for
 from zenpref.common.measures.metrics import read_metrics
 from zenpref.common.service.zenoh_config import free_port
 from zenpref.reward_service.clip_sets import ranking_facts
@@ -42,6 +42,7 @@ def live(tmp_path) -> Iterator:
             "--preset", "smoke", "--set", "env.task=dmc:cartpole-swingup", "--set", f"reward.feedback={kind}",
             "--set", f"reward.partial_train_labels={labels}",
             "--set", "reward.partial_train_s=1000",  # the new version must come from these answers
+            *labelling_run_settings("ZENPREF_SCREENSHOT_DIR"),
             "--oracle", "human", "--http", f"127.0.0.1:{port}", "--steps", "200000",
             "--run-dir", str(run_dir), "--timeout", "900", "--name", f"{kind}-test",
         ]  # fmt: skip
