@@ -23,7 +23,10 @@ import os
 from dataclasses import dataclass, field
 
 # The role shells' modules, as `open_role` imports them; torch, numpy and Zenoh come with them.
+# torch._dynamo too: torch.optim's first optimizer imports it (about 2 CPU-s) in every role that
+# trains, though nothing here compiles.
 PRELOAD = (
+    "torch._dynamo",
     "zenpref.runtime.run.roles",
     "zenpref.common.service.bus",
     "zenpref.learner.service",
