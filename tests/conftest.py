@@ -79,18 +79,34 @@ def smoke_config() -> ExperimentConfig:
     return resolve("smoke", "ours", name="system-test")
 
 
+def made_in_its_group(request: pytest.FixtureRequest) -> None:
+    """A shared run made for a test outside its xdist group (one that asked for it with
+    `request.getfixturevalue`, which the grouping cannot see) would be made again on the other
+    worker, minutes of both cores: refuse that, and say how to ask."""
+    item = getattr(request, "_pyfuncitem", None)
+    if item is not None and shared_group(item) != SESSION_GROUPS[request.fixturename]:
+        raise pytest.UsageError(
+            f"{item.nodeid} reads {request.fixturename} without naming it as an argument: name it, "
+            "so that the test joins the worker that makes the run once"
+        )
+
+
 @pytest.fixture(scope="session")
-def smoke_serial_run(tmp_path_factory) -> SmokeRun:
+def smoke_serial_run(tmp_path_factory, request) -> SmokeRun:
     from zenpref.runtime.run.serial import run_serial
+
+    made_in_its_group(request)
 
     cfg, run_dir = smoke_config(), tmp_path_factory.mktemp("smoke-serial") / "run"
     return SmokeRun(cfg, run_serial(cfg, run_dir), run_dir)
 
 
 @pytest.fixture(scope="session")
-def smoke_distributed_run(tmp_path_factory) -> SmokeRun:
+def smoke_distributed_run(tmp_path_factory, request) -> SmokeRun:
     """The same config as one process a role, with two actors."""
     from zenpref.runtime.run.launcher import launch
+
+    made_in_its_group(request)
 
     cfg, run_dir = smoke_config(), tmp_path_factory.mktemp("smoke-distributed") / "run"
     return SmokeRun(cfg, launch(cfg, run_dir, actors=2, timeout_s=400), run_dir)

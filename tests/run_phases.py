@@ -121,7 +121,10 @@ def run_phases(cfg: ExperimentConfig) -> list[Phase]:
         return stored > max(run.labels_at_start, cfg.reward.queries_per_round) and not run.trained_on(stored)
 
     def after_the_last_round(run: Incarnation) -> bool:  # the budget's model is out, steps remain
-        return run.trained_on(cfg.reward.max_feedback) and not run.learner_done()
+        # Steps remain by the learner's own word in this incarnation: a resumed reward service
+        # files its trained model at once, before the learner's first record says anything.
+        learner_going = bool(run.learner_steps()) and not run.learner_done()
+        return run.trained_on(cfg.reward.max_feedback) and learner_going
 
     def in_the_last_evaluation(run: Incarnation) -> bool:  # the learner is done, the last eval not filed
         return run.learner_done() and not evaluated_at(run.run_dir, last_eval)

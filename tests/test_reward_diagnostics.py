@@ -186,12 +186,15 @@ def test_a_study_page_shows_the_diagnostics_of_ours_and_pebble_and_its_records_k
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("mode", ["smoke_serial_run", "smoke_distributed_run"])
-def test_a_whole_run_files_every_reward_versions_diagnostics_and_scores_its_evaluations(mode, request):
+@pytest.mark.parametrize("mode", ["serial", "distributed"])
+def test_a_whole_run_files_every_reward_versions_diagnostics_and_scores_its_evaluations(
+    mode, smoke_serial_run, smoke_distributed_run
+):
     """In metrics.jsonl, as `zenpref report` reads them: one learner record per reward version
     (serial and distributed alike), and every evaluation after the first model scored on its own
-    episodes against the true reward."""
-    run = request.getfixturevalue(mode)
+    episodes against the true reward. Both runs as arguments, so that the test joins their xdist
+    group and reads the runs made once (conftest.py)."""
+    run = {"serial": smoke_serial_run, "distributed": smoke_distributed_run}[mode]
     records = read_metrics(run.run_dir / "metrics.jsonl")
     filed = diagnostics.versions(records)
     assert [r["reward_version"] for r in filed] == list(range(1, run.result.reward_version + 1))

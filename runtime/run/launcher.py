@@ -1,9 +1,9 @@
 """`zenpref run`: every role of a run as its own process on one Zenoh bus, watched to the end.
 
-The launcher listens on a loopback endpoint (or `--listen`), spawns the topology's roles
-connected to it, records every metric into the run directory, prints progress, notices
-roles joining and leaving (liveliness), and stops the run once the learner is done and the
-final evaluation is in.
+The launcher listens on a loopback endpoint (or `--listen`), starts the topology's roles
+connected to it (forked from one forkserver, runtime/run/role_processes.py), records every
+metric into the run directory, prints progress, notices roles joining and leaving (liveliness),
+and stops the run once the learner is done and the final evaluation is in.
 """
 
 from __future__ import annotations
@@ -152,7 +152,7 @@ def _supervisor(
 ) -> Supervisor:
     ctx = role_context()
     return Supervisor(
-        lambda spec: _spawn(ctx, spec, cfg.to_json(), settings, run_dir),
+        lambda spec: _start_role(ctx, spec, cfg.to_json(), settings, run_dir),
         specs,
         result,
         cfg.reliability.max_restarts,
@@ -206,7 +206,7 @@ class Launched:
         self.feed.wait()
 
 
-def _spawn(
+def _start_role(
     ctx: mp.context.BaseContext,
     spec: RoleSpec,
     config_json: str,

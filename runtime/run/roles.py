@@ -65,7 +65,7 @@ def open_role(
 
 def run_role(spec: RoleSpec, cfg: ExperimentConfig, settings: BusSettings, run_dir: str | None) -> None:
     """Serve one role on a Zenoh bus until the run stops or the role ends itself, then close it:
-    what a role's process runs (spawned by the launcher, or `zenpref learner|reward|oracle|actor`)."""
+    what a role's process runs (started by the launcher, or `zenpref learner|reward|oracle|actor`)."""
     import torch
 
     from zenpref.common.service.bus import Bus  # Zenoh: only in a process that serves on it
