@@ -71,6 +71,20 @@ SHORT_RUN = [
 ]
 
 
+# Networks a quarter the smoke preset's width and small batches, for the runs whose tests check
+# what the system does with a run (packs, records, files, restarts), not what it learns: the
+# updates cost a fraction, every role and message the same (the serial pack tests, idle:
+# see docs/performance.md, The test suite's time).
+SMALL_NETS = [
+    "learner.sac.hidden=16",
+    "learner.sac.batch_size=32",
+    "reward.hidden=16",
+    "reward.depth=2",
+    "reward.batch_pairs=16",
+    "reward.ad_batch=16",
+]
+
+
 def zenpref_cli(*args: object) -> tuple[int, str]:
     """`zenpref ARGS` in process: its exit code and output (a crash fails the test, not a code)."""
     from typer.testing import CliRunner

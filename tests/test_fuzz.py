@@ -8,6 +8,7 @@ import pytest
 import zenoh
 
 from tests.fuzzing import malformed, topics
+from tests.helpers import SMALL_NETS
 from zenpref.common.measures.metrics import read_metrics
 from zenpref.common.models.policy import SquashedGaussianActor
 from zenpref.common.models.reward_model import RewardEnsemble
@@ -68,7 +69,7 @@ def test_every_malformed_message_is_refused_by_every_decoder_of_its_topic():
 @pytest.mark.slow
 @pytest.mark.processes
 def test_a_live_run_rejects_and_counts_every_malformed_message_and_stays_up(tmp_path):
-    cfg = resolve("smoke", "ours", ["schedule.total_env_steps=5000"], name="fuzz")
+    cfg = resolve("smoke", "ours", ["schedule.total_env_steps=5000", *SMALL_NETS], name="fuzz")
     keys = wire.Keys(cfg.name)
     all_topics = topics(cfg, OBS, ACT)
     key_of = {

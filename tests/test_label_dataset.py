@@ -11,6 +11,7 @@ import h5py
 import numpy as np
 import pytest
 
+from tests.helpers import SMALL_NETS
 from tests.helpers import zenpref_cli as zenpref
 from zenpref.common.measures.metrics import read_metrics
 from zenpref.common.persistence import state
@@ -29,7 +30,7 @@ FIT_TOLERANCE = 0.1
 def run_dir(tmp_path_factory) -> Path:
     """A small serial run: two feedback rounds of 20 labels and 100 held-out pairs (15 s)."""
     directory = tmp_path_factory.mktemp("run") / "run"
-    cfg = resolve("smoke", "ours", ["schedule.total_env_steps=3000", "threads=1"])
+    cfg = resolve("smoke", "ours", ["schedule.total_env_steps=3000", "threads=1", *SMALL_NETS])
     run_serial(cfg, directory)
     return directory
 

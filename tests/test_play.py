@@ -13,6 +13,7 @@ import imageio.v2 as imageio
 import pytest
 import torch
 
+from tests.helpers import SMALL_NETS
 from zenpref.common.measures.metrics import read_metrics
 from zenpref.common.settings.presets import resolve
 from zenpref.runtime.artefacts.export import export_initial, export_run
@@ -40,7 +41,7 @@ def frames(path):
 def pendulum(tmp_path_factory):
     """A tiny serial run (its one evaluation at its last step) and its export."""
     root = tmp_path_factory.mktemp("play")
-    run_serial(resolve("smoke", "ours", ["schedule.total_env_steps=2000"]), root / "run")
+    run_serial(resolve("smoke", "ours", ["schedule.total_env_steps=2000", *SMALL_NETS]), root / "run")
     (record,) = [r for r in read_metrics(root / "run" / "metrics.jsonl") if "eval/true_return" in r]
     return root / "run", export_run(root / "run", root / "model").out_dir, record["eval/true_return"]
 

@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
+from tests.helpers import SMALL_NETS
 from zenpref.common.protocol import wire
 from zenpref.common.service.security import CREDENTIALS, Secure, SecurityError, add_actor, make_certs, revoke
 from zenpref.common.service.zenoh_config import BusSettings, free_port, zenoh_config
@@ -278,7 +279,7 @@ def test_a_whole_run_with_two_actors_works_under_the_secure_profile_each_actor_a
 
     out = tmp_path / "certs"
     assert zenpref("certs", str(out), "--actors", "2").returncode == 0
-    cfg = resolve("smoke", "pebble", ["schedule.total_env_steps=3000"], name="secure-run")
+    cfg = resolve("smoke", "pebble", ["schedule.total_env_steps=3000", *SMALL_NETS], name="secure-run")
     result = launch(cfg, tmp_path / "run", actors=2, timeout_s=400, secure_dir=out)
     assert result.endpoint.startswith("tls/")
     assert result.finished and result.labels > 0, (result.exit_codes, result.restarts)

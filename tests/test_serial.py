@@ -5,6 +5,7 @@ import json
 
 import pytest
 
+from tests.helpers import SMALL_NETS
 from zenpref.common.measures.baselines import random_policy_return
 from zenpref.common.measures.metrics import read_metrics
 from zenpref.common.settings.presets import resolve
@@ -12,7 +13,7 @@ from zenpref.runtime.run.serial import run_serial
 
 
 def test_same_seed_gives_the_same_run(tmp_path):
-    cfg = resolve("smoke", "ours", ["schedule.total_env_steps=2200", "schedule.eval_every=1100"])
+    cfg = resolve("smoke", "ours", ["schedule.total_env_steps=2200", "schedule.eval_every=1100", *SMALL_NETS])
     a = run_serial(cfg, tmp_path / "a")
     b = run_serial(cfg, tmp_path / "b")
     assert [e["eval/true_return"] for e in a.evals] == [e["eval/true_return"] for e in b.evals]

@@ -5,12 +5,13 @@ import json
 
 import pytest
 
+from tests.helpers import SMALL_NETS
 from zenpref.common.measures.metrics import read_metrics
 from zenpref.common.settings.config import METHODS
 from zenpref.common.settings.presets import resolve
 from zenpref.runtime.run.serial_pack import parse_seeds, run_pack, seed_dir
 
-SHORT = ["schedule.total_env_steps=1600", "schedule.eval_every=800", "schedule.eval_episodes=2"]
+SHORT = ["schedule.total_env_steps=1600", "schedule.eval_every=800", "schedule.eval_episodes=2", *SMALL_NETS]
 
 
 def timeless(run_dir):
@@ -49,7 +50,7 @@ def test_each_seed_writes_a_run_directory_of_its_own_and_the_pack_a_summary(tmp_
 @pytest.mark.parametrize("method", sorted(set(METHODS)))
 def test_every_method_packs(tmp_path, method):
     cfg = resolve("smoke", method, ["schedule.total_env_steps=1200", "schedule.eval_every=1200",
-                                    "schedule.eval_episodes=1"])  # fmt: skip
+                                    "schedule.eval_episodes=1", *SMALL_NETS])  # fmt: skip
     results = run_pack(cfg, [1, 2], tmp_path / "pack")
     assert all(r.finished and r.env_steps >= 1200 for r in results), [r.exit_codes for r in results]
     if cfg.uses_reward_model:

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pytest
 
+from tests.helpers import SMALL_NETS
 from zenpref.common.measures.baselines import random_policy_return
 from zenpref.common.measures.metrics import read_metrics
 from zenpref.common.settings.presets import resolve
@@ -50,7 +51,7 @@ def test_distributed_run_learns_with_every_role_and_actor_taking_part(smoke_dist
 
 
 def test_an_actor_killed_mid_run_is_noticed_restarted_and_the_run_finishes(tmp_path):
-    cfg = resolve("smoke", "pebble", ["schedule.total_env_steps=4000"], name="kill-test")
+    cfg = resolve("smoke", "pebble", ["schedule.total_env_steps=4000", *SMALL_NETS], name="kill-test")
     killed, status = {}, {}
 
     def kill_actor_1(result, procs):
@@ -89,7 +90,7 @@ def test_an_actor_killed_mid_run_is_noticed_restarted_and_the_run_finishes(tmp_p
 @pytest.mark.short_run
 @pytest.mark.parametrize("method", ["rune", "qpa", "rime"])
 def test_the_field_methods_finish_as_distributed_runs(tmp_path, method):
-    cfg = resolve("smoke", method, ["schedule.total_env_steps=3000"], name=f"{method}-test")
+    cfg = resolve("smoke", method, ["schedule.total_env_steps=3000", *SMALL_NETS], name=f"{method}-test")
     result = launch(cfg, tmp_path / "run", timeout_s=300)
     assert result.finished and result.env_steps >= 3000, result.exit_codes
     assert all(code == 0 for code in result.exit_codes.values()), result.exit_codes
