@@ -26,16 +26,23 @@ def busy_seconds() -> float:
     return (sum(fields) - fields[3] - fields[4]) / TICK  # less idle and iowait
 
 
+def proc_stat(pid: int | str) -> tuple[str, list[str]] | None:
+    """A process's name and the fields of /proc/PID/stat after it (the 3rd field on: fields[11]
+    is utime, [12] stime, [13] cutime, [14] cstime, in clock ticks); None once it has ended."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return None
+    return stat[stat.index("(") + 1 : stat.rindex(")")], stat[stat.rindex(")") + 2 :].split()
+
+
 def processes() -> dict[str, tuple[str, float]]:
     """pid -> (name, user + system CPU-seconds) of every process now alive."""
     seen = {}
     for pid in filter(str.isdigit, os.listdir("/proc")):
-        try:
-            stat = Path(f"/proc/{pid}/stat").read_text()
-        except OSError:  # it ended
-            continue
-        fields = stat[stat.rindex(")") + 2 :].split()
-        seen[pid] = (stat[stat.index("(") + 1 : stat.rindex(")")], (int(fields[11]) + int(fields[12])) / TICK)
+        if (stat := proc_stat(pid)) is not None:
+            name, fields = stat
+            seen[pid] = (name, (int(fields[11]) + int(fields[12])) / TICK)
     return seen
 
 

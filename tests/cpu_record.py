@@ -20,9 +20,10 @@ import os
 import resource
 import time
 from collections.abc import Iterator
-from pathlib import Path
 
 import pytest
+
+from tests.busy_cpu import TICK, proc_stat
 
 ENV = "ZENPREF_TEST_CPU"
 
@@ -38,12 +39,8 @@ def forkserver_seconds() -> float:
     from multiprocessing import forkserver
 
     pid = getattr(forkserver._forkserver, "_forkserver_pid", None)
-    try:
-        stat = Path(f"/proc/{pid}/stat").read_text() if pid else ""
-    except OSError:  # it has exited
-        return 0.0
-    fields = stat[stat.rindex(")") + 2 :].split() if stat else []
-    return sum(int(f) for f in fields[11:15]) / os.sysconf("SC_CLK_TCK") if fields else 0.0
+    stat = proc_stat(pid) if pid else None  # None too once it has exited
+    return sum(int(f) for f in stat[1][11:15]) / TICK if stat else 0.0
 
 
 @pytest.hookimpl(hookwrapper=True)

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.live_run import ZENPREF, LiveRun, labels_db, wait_for
+from tests.live_run import ZENPREF, LiveRun, labels_db, settings, wait_for
 from tests.run_phases import (
     Incarnation,
     all_records,
@@ -134,7 +134,7 @@ def test_a_run_killed_whole_in_each_phase_resumes_and_finishes_with_every_label(
     run_dir, total = tmp_path / "run", PHASED_TOTAL
     cfg = resolve("smoke", "pebble", [f"schedule.total_env_steps={total}", *PHASED], name="kill-phases")
     first = ["--preset", "smoke", "--method", "pebble", "--steps", str(total), "--run-dir", str(run_dir)]
-    first += [arg for s in PHASED for arg in ("--set", s)] + ["--name", "kill-phases"]
+    first += [*settings(*PHASED), "--name", "kill-phases"]
     kills: list[Kill] = []
     for number, (phase, in_phase) in enumerate(run_phases(cfg)):
         args = first if number == 0 else ["--resume", str(run_dir)]

@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 
 from tests.helpers import SMALL_NETS
+from tests.live_run import settings
 from zenpref.common.measures.metrics import read_metrics
 
 pytestmark = pytest.mark.slow
@@ -27,7 +28,7 @@ def test_a_serial_run_with_a_slow_teacher_finishes_without_zenoh(tmp_path):
     cmd = [
         ZENPREF, "run", "--preset", "smoke", "--serial", "--steps", "4000", "--run-dir", str(run_dir),
         "--set", "reward.max_feedback=60", "--set", "oracle.answer_delay_s=2",
-        *[arg for override in SMALL_NETS for arg in ("--set", override)],
+        *settings(*SMALL_NETS),
     ]  # fmt: skip
     out = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]

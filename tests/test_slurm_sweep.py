@@ -12,6 +12,8 @@ from pathlib import Path
 
 import pytest
 
+from tests.live_run import settings
+
 pytestmark = [pytest.mark.slow, pytest.mark.processes, pytest.mark.short_run]
 
 ZENPREF = str(Path(sys.executable).parent / "zenpref")
@@ -20,9 +22,7 @@ SHORT = ["schedule.total_env_steps=1000", "schedule.eval_every=1000", "schedule.
 
 def sweep(env: dict[str, str], out: Path, *args: str, sets: list[str] = SHORT) -> subprocess.CompletedProcess:
     cmd = [ZENPREF, "sweep", "--preset", "smoke", "--methods", "sac-gt", "--serial", "--slurm"]
-    cmd += ["--out", str(out)]
-    for override in sets:
-        cmd += ["--set", override]
+    cmd += ["--out", str(out), *settings(*sets)]
     return subprocess.run([*cmd, *args], env=env, capture_output=True, text=True, timeout=400)
 
 
@@ -68,7 +68,7 @@ def test_a_requeued_array_task_resumes_its_cell_from_its_checkpoints(slurm_clust
     grid, steps = tmp_path / "grid", 3000
     sets = [f"schedule.total_env_steps={steps}", "reliability.checkpoint_every_steps=1000"]
     cmd = [ZENPREF, "sweep", "--preset", "smoke", "--methods", "pebble", "--seeds", "1", "--slurm"]
-    cmd += ["--out", str(grid), *(arg for s in sets for arg in ("--set", s))]
+    cmd += ["--out", str(grid), *settings(*sets)]
     submitter = subprocess.Popen(cmd, env=slurm_cluster, stdout=subprocess.PIPE, text=True)
     assert submitter.stdout is not None
     array = next(line for line in submitter.stdout if "submitted job array" in line).split()[3].rstrip(":")

@@ -18,6 +18,7 @@ from pathlib import Path
 import pytest
 
 from tests.helpers import zenpref_cli
+from tests.live_run import settings
 from zenpref.bench import idle, study_run, study_run_page
 from zenpref.runtime.cli.bench import _cell_args
 
@@ -93,7 +94,7 @@ def test_three_sides_on_the_same_seeds_one_at_a_time_on_one_core(tmp_path):
         started.append(seed)
         return [sys.executable, "-c", FAKE_BPREF, str(run_dir), str(seed)], dict(os.environ)
 
-    cell_args = _cell_args("pebble", 40, None) + [arg for s in TINY for arg in ("--set", s)]
+    cell_args = _cell_args("pebble", 40, None) + settings(*TINY)
     pages: list[str] = []
 
     def on_result(result: dict) -> None:

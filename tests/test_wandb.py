@@ -18,6 +18,7 @@ import pytest
 from typer.testing import CliRunner
 
 from tests.helpers import SHORT_RUN
+from tests.live_run import settings
 from zenpref.common.measures.metrics import read_metrics
 from zenpref.common.settings.presets import resolve
 from zenpref.runtime.cli.app import app
@@ -86,7 +87,7 @@ def test_a_serial_run_logs_every_record_to_an_offline_wandb_run_in_its_directory
     env.pop("WANDB_DIR")
     env["WANDB_MODE"] = "disabled"
     command = [ZENPREF, "run", "--preset", "smoke", "--serial", "--run-dir", str(run_dir)]
-    command += [arg for s in SHORT for arg in ("--set", s)]
+    command += settings(*SHORT)
     command += ["--wandb", "--wandb-mode", "offline", "--wandb-project", "zp-test"]
     proc = subprocess.run(command, env=env, capture_output=True, text=True, timeout=240)
     assert proc.returncode == 0, proc.stdout + proc.stderr

@@ -12,13 +12,13 @@ from typing import TYPE_CHECKING
 
 from zenpref.common.service.bus_settings import BusSettings
 from zenpref.common.settings.config import ExperimentConfig
+from zenpref.runtime.run.role_processes import RoleStart, name_process
 from zenpref.runtime.run.topology import ROLES, RoleSpec
 
 if TYPE_CHECKING:  # the CLI imports this module: torch and the shells only where a role runs
     from zenpref.common.models.compute import Compute
     from zenpref.common.service.shell import RoleShell
     from zenpref.common.service.transport import Transport
-    from zenpref.runtime.run.role_processes import RoleStart
 
 
 def setup_logging(log_file: Path | None, level: int = logging.INFO) -> None:
@@ -93,8 +93,6 @@ def role_process_main(
 ) -> None:
     """What a launcher's role process runs (forked by its forkserver, runtime/run/role_processes.py),
     in the launcher's environment and working directory (`start`)."""
-    from zenpref.runtime.run.role_processes import name_process
-
     name_process(f"zp-{spec.instance}")
     if start is not None:
         start.apply()
